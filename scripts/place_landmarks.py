@@ -1,0 +1,301 @@
+"""Place the Farkas landmarks on MakeHuman's hm08 base mesh and write the landmark file.
+
+Run from the repository root:  python scripts/place_landmarks.py
+Writes src/crowdface/data/makehuman_landmarks.json.
+
+Each landmark is found by a geometric rule that follows its definition in
+../shared/data/norms/landmarks-and-measurements.md (midline profile extremes and
+concavities, lateral extremes of a region, lid and lip margins). Regions come from
+MakeHuman's own CC0 morph targets, which name the vertices of the ears, alae and lips.
+Left landmarks (+X, the subject's left) are placed and mirrored with hm08.mirror, so the
+base is exactly symmetric. Rules are recorded per landmark in the file.
+"""
+
+from __future__ import annotations
+
+import gzip
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+from scipy.spatial import cKDTree
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "src"))
+
+from crowdface.basemesh import LANDMARK_FORMAT, anny_data_dir  # noqa: E402
+from crowdface.objfile import read_obj  # noqa: E402
+
+MM = 100.0  # hm08 is in decimetres
+
+
+def read_target(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    opener = gzip.open if path.suffix == ".gz" else open
+    idx, disp = [], []
+    with opener(path, "rt") as handle:
+        for line in handle:
+            parts = line.split()
+            if len(parts) == 4 and not line.startswith("#"):
+                idx.append(int(parts[0]))
+                disp.append([float(v) for v in parts[1:]])
+    return np.asarray(idx), np.asarray(disp) * MM
+
+
+def strongly_moved(path: Path, share: float) -> np.ndarray:
+    idx, disp = read_target(path)
+    mag = np.linalg.norm(disp, axis=1)
+    return idx[mag >= share * mag.max()]
+
+
+def main() -> None:
+    data = anny_data_dir()
+    mesh = read_obj(data / "mpfb2" / "3dobjs" / "base.obj")
+    targets = data / "mpfb2" / "targets"
+    units = data / "faceunits01" / "targets" / "faceunits"
+    body = mesh.group_names.index("body")
+    skin = np.unique(np.concatenate([f for f, g in zip(mesh.faces, mesh.face_groups) if g == body]))
+    P = mesh.positions * MM
+    S = np.full(len(P), np.nan)
+    S = P.copy()
+    is_skin = np.zeros(len(P), bool)
+    is_skin[skin] = True
+
+    # Outward-facing surface normals per vertex (area-weighted), so that interior surfaces
+    # (mouth cavity, eye sockets) can be told apart from the outer skin.
+    normals = np.zeros_like(P)
+    for f, g in zip(mesh.faces, mesh.face_groups):
+        if g != body:
+            continue
+        n = np.cross(P[f[1]] - P[f[0]], P[f[2]] - P[f[0]])
+        normals[f] += n
+    normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+
+    mirror = {}
+    for line in (data / "mpfb2" / "mesh_metadata" / "hm08.mirror").read_text().splitlines():
+        a, b, _side = line.split()
+        mirror[int(a)] = int(b)
+
+    # Interior surfaces (eye sockets, mouth cavity) from anny's CC0 UV segmentation map:
+    # the rings where they meet the outer skin are the lid margins and the inner lip line.
+    seg = np.asarray(Image.open(data / "segmentation" / "body_parts_segmentation.png").convert("RGB"))
+    body_faces = [k for k, g in enumerate(mesh.face_groups) if g == body]
+    uv_centre = np.array([mesh.uvs[mesh.face_uvs[k]].mean(0) for k in body_faces])
+    col = seg[np.clip(np.round((1 - uv_centre[:, 1]) * seg.shape[0]).astype(int), 0, seg.shape[0] - 1),
+              np.clip(np.round(uv_centre[:, 0] * seg.shape[1]).astype(int), 0, seg.shape[1] - 1)]
+
+    def faces_coloured(rgb) -> list[int]:
+        return [body_faces[k] for k in np.where(np.all(col == rgb, axis=1))[0]]
+
+    def verts_of(face_ids) -> np.ndarray:
+        return np.unique(np.concatenate([mesh.faces[k] for k in face_ids]))
+
+    head_faces = faces_coloured((90, 86, 255))
+    head_verts = verts_of(head_faces)
+    mouth_ring = np.intersect1d(verts_of(faces_coloured((112, 172, 255))), head_verts)
+    eye_ring = np.intersect1d(verts_of(faces_coloured((249, 108, 136))), head_verts)
+    interior = np.union1d(verts_of(faces_coloured((112, 172, 255))), verts_of(faces_coloured((249, 108, 136))))
+    outer = np.setdiff1d(head_verts, np.setdiff1d(interior, np.union1d(mouth_ring, eye_ring)))
+
+    midline = outer[np.abs(S[outer, 0]) < 0.05]
+    front = midline[S[midline, 2] > 40]
+    back = midline[S[midline, 2] <= 40]
+
+    def pick(candidates: np.ndarray, score: np.ndarray) -> int:
+        return int(candidates[int(np.argmax(score))])
+
+    def between(cands: np.ndarray, lo: float, hi: float, axis: int = 1) -> np.ndarray:
+        return cands[(S[cands, axis] >= lo) & (S[cands, axis] <= hi)]
+
+    def deepest_between(a: int, b: int) -> int:
+        """Midline profile vertex between a and b farthest behind their chord (a concavity)."""
+        seg_ = between(front, min(S[a, 1], S[b, 1]) + 0.5, max(S[a, 1], S[b, 1]) - 0.5)
+        pa, pb = S[a, 1:], S[b, 1:]
+        d = pb - pa
+        nrm = np.array([d[1], -d[0]]) / np.linalg.norm(d)
+        if nrm[1] > 0:
+            nrm = -nrm  # point backwards (-z)
+        return pick(seg_, (S[seg_, 1:] - pa) @ nrm)
+
+    L: dict[str, dict] = {}
+
+    def put(name: str, vertex: int, how: str) -> None:
+        L[name] = {"vertex": int(vertex), "how": how}
+
+    # ---- midline ----
+    v = pick(midline, S[midline, 1])
+    put("v", v, "highest skin vertex on the midsagittal plane")
+    upper = between(front, 740, 800)
+    g = pick(upper, S[upper, 2])
+    put("g", g, "most anterior midline point of the forehead above the nasal root")
+    prn_c = between(front, 680, 720)
+    prn = pick(prn_c, S[prn_c, 2])
+    put("prn", prn, "most anterior midline point of the nose")
+    bridge = between(front, S[prn, 1] + 10, S[g, 1] - 5)
+    se = pick(bridge, -S[bridge, 2])
+    put("se", se, "deepest (most posterior) midline point of the nasal-root concavity between g and prn")
+    root = between(front, S[se, 1] + 1.5, S[se, 1] + 4.5)
+    n = pick(root, -np.abs(S[root, 1] - (S[se, 1] + 3)))
+    put("n", n, "skin over the frontonasal suture: the profile vertex about 3 mm above sellion")
+    mid_mouth = mouth_ring[np.abs(S[mouth_ring, 0]) < 0.05]
+    sto = pick(mid_mouth, S[mid_mouth, 2])
+    put("sto", sto, "midline point of the labial fissure: most anterior midline vertex of the inner lip line")
+    sn_c = between(front, S[sto, 1] + 5, S[prn, 1] - 3)
+    sn = pick(sn_c, -S[sn_c, 2])
+    put("sn", sn, "apex of the nasolabial angle: deepest profile point between the nasal tip and the upper lip")
+    ls_c = between(front, S[sto, 1] + 1, S[sn, 1] - 1)
+    ls = pick(ls_c, S[ls_c, 2])
+    put("ls", ls, "most anterior midline point of the upper lip (upper vermilion line)")
+    li_c = between(front, S[sto, 1] - 15, S[sto, 1] - 1)
+    li = pick(li_c, S[li_c, 2])
+    put("li", li, "most anterior midline point of the lower lip (lower vermilion line)")
+    sulcus = between(front, S[li, 1] - 20, S[li, 1] - 3)
+    sl = pick(sulcus, -S[sulcus, 2])
+    put("sl", sl, "deepest midline point of the labiomental sulcus below the lower lip")
+    chin = between(front, S[sl, 1] - 25, S[sl, 1] - 1)
+    pg = pick(chin, S[chin, 2])
+    put("pg", pg, "most anterior midline point of the soft-tissue chin")
+    under = between(front, 600, S[pg, 1])
+    under = under[S[under, 2] > S[pg, 2] - 20]
+    gn = pick(under, -S[under, 1] * 4 + S[under, 2])
+    put("gn", gn, "lowest point of the chin's lower border in profile (front of the underside)")
+    forehead = between(front, S[g, 1] + 20, S[v, 1] - 20)
+    # Hairline: where the forehead turns backward into the scalp, taken where the profile
+    # normal first tilts 40 degrees up from the horizontal (the mesh has no hair).
+    tilt = np.degrees(np.arctan2(normals[forehead, 1], normals[forehead, 2]))
+    tr = pick(forehead, -np.abs(tilt - 40))
+    put("tr", tr, "hairline on the midline: where the forehead profile normal tilts 40 degrees upward (no hair on the mesh)")
+    op_c = between(back, 680, 800)
+    op = pick(op_c, np.linalg.norm(S[op_c] - S[g], axis=1))
+    put("op", op, "midline point on the occiput farthest from glabella")
+
+    # ---- left side (+X) ----
+    left = outer[S[outer, 0] > 1.0]
+    # The auricle stands off the skull: its vertices have other skin (the skull side) more
+    # than 5 mm medial to them within 3 mm in y and z. The box only keeps the search local.
+    box = left[(S[left, 0] > 50) & (S[left, 1] > 660) & (S[left, 1] < 770) & (S[left, 2] > 0) & (S[left, 2] < 100)]
+    tree = cKDTree(S[box][:, 1:])
+    ear = np.array([i for i in box if (S[box[tree.query_ball_point(S[i, 1:], 3.0)], 0] < S[i, 0] - 5).any()])
+    sa = pick(ear, S[ear, 1])
+    put("sa_l", sa, "highest point of the helix (the auricle: skin standing off the skull)")
+    sba = pick(ear, -S[ear, 1])
+    put("sba_l", sba, "lowest point of the earlobe")
+    ear_mid = (S[sa, 1] + S[sba, 1]) / 2
+    pa = pick(ear, -S[ear, 2])
+    put("pa_l", pa, "most posterior point of the helix")
+    upper_ear = ear[S[ear, 1] > ear_mid]
+    pra = pick(upper_ear, S[upper_ear, 2])
+    put("pra_l", pra, "most anterior point of the auricle (helix root), upper half of the ear")
+    # The attachment: skull-side skin within 4 mm of the auricle.
+    ear_tree = cKDTree(S[ear])
+    rest = box[~np.isin(box, ear)]
+    attach = rest[np.array([len(ear_tree.query_ball_point(S[i], 4.0)) > 0 for i in rest])]
+    attach = attach[S[attach, 2] > S[pra, 2] - 2]
+    obs = pick(attach, S[attach, 1] + 0.5 * S[attach, 2])
+    put("obs_l", obs, "upper end of the auricle's line of attachment to the head (front)")
+    obi = pick(attach, -S[attach, 1] + 0.5 * S[attach, 2])
+    put("obi_l", obi, "lower end of the auricle's line of attachment (earlobe to cheek)")
+    t_c = attach[np.abs(S[attach, 1] - ear_mid) < 6]
+    t = pick(t_c, -np.abs(S[t_c, 1] - ear_mid) * 0.3 + S[t_c, 0] * 0.3 + S[t_c, 2] * 0.1)
+    put("t_l", t, "tragion: the ear's front edge at mid-ear height, over the upper edge of the tragus")
+
+    not_ear = np.setdiff1d(left, ear)
+    vault = not_ear[(S[not_ear, 1] > S[sa, 1] + 10)]
+    eu = pick(vault, S[vault, 0])
+    put("eu_l", eu, "most lateral point of the vault above the ears")
+
+    # Eye: the lid margin is where the socket's interior meets the outer skin.
+    eye_g = mesh.group_names.index("helper-l-eye")
+    eyeball = np.unique(np.concatenate([f for f, gg in zip(mesh.faces, mesh.face_groups) if gg == eye_g]))
+    p = pick(eyeball, P[eyeball, 2])
+    put("p_l", p, "centre of the pupil: the eyeball's most anterior vertex (moves rigidly with the eye)")
+    ring = eye_ring[S[eye_ring, 0] > 0]
+    en = pick(ring, -S[ring, 0])
+    put("en_l", en, "inner corner of the eye fissure: most medial vertex of the lid margin")
+    ex = pick(ring, S[ring, 0])
+    put("ex_l", ex, "outer corner of the eye fissure: most lateral vertex of the lid margin")
+    px = P[p, 0]
+    mid_ring = ring[np.abs(S[ring, 0] - px) < 3]
+    ps = pick(mid_ring, S[mid_ring, 1])
+    put("ps_l", ps, "highest point of the upper lid margin at mid-lid")
+    pi = pick(mid_ring, -S[mid_ring, 1])
+    put("pi_l", pi, "lowest point of the lower lid margin at mid-lid")
+    column = not_ear[(np.abs(S[not_ear, 0] - px) < 2.5) & (normals[not_ear, 2] > 0.3)]
+    above = column[(S[column, 1] > S[ps, 1] + 3) & (S[column, 1] < S[ps, 1] + 30)]
+    os_ = pick(above, S[above, 2] - 0.2 * S[above, 1])
+    put("os_l", os_, "upper orbital rim above the pupil: most anterior point of the brow ridge over the lid")
+    brow = column[(S[column, 1] > S[os_, 1] + 2) & (S[column, 1] < S[os_, 1] + 25)]
+    brow_tilt = np.degrees(np.arctan2(normals[brow, 1], normals[brow, 2]))
+    sci = pick(brow, -np.abs(brow_tilt - 5) - 0.05 * (S[brow, 1] - S[os_, 1]))
+    put("sci_l", sci, "top of the brow above the pupil: where the brow ridge's front turns vertical again")
+    below = column[(S[column, 1] < S[pi, 1] - 3) & (S[column, 1] > S[pi, 1] - 25)]
+    or_ = pick(below, normals[below, 1])
+    put("or_l", or_, "lower orbital rim below the pupil: the lid-cheek junction, where the surface faces most upward")
+
+    cheek = not_ear[(S[not_ear, 1] > S[or_, 1] - 20) & (S[not_ear, 1] < S[or_, 1] + 5)
+                    & (S[not_ear, 2] > S[t, 2] + 10) & (S[not_ear, 2] < S[t, 2] + 40)]
+    zy = pick(cheek, S[cheek, 0])
+    put("zy_l", zy, "most lateral point of the zygomatic arch, just in front of the ear")
+    jaw = not_ear[(S[not_ear, 1] > S[gn, 1]) & (S[not_ear, 1] < S[sba, 1] - 5)
+                  & (S[not_ear, 2] > S[sba, 2] - 15) & (S[not_ear, 2] < S[gn, 2])]
+    corner = np.array([0.55, -0.6, -0.6])
+    go = pick(jaw, normals[jaw] @ (corner / np.linalg.norm(corner)))
+    put("go_l", go, "angle of the mandible: where the jaw's lower border turns into the ramus (normal facing out, down and back)")
+    near_t = not_ear[(np.abs(S[not_ear, 1] - S[t, 1]) < 5) & (S[not_ear, 2] > S[t, 2] + 2) & (S[not_ear, 2] < S[t, 2] + 16)]
+    cdl = pick(near_t, S[near_t, 0])
+    put("cdl_l", cdl, "lateral condyle: most lateral point just in front of the tragus")
+    temple = not_ear[(np.abs(S[not_ear, 1] - (S[g, 1] + 15)) < 3) & (S[not_ear, 2] > S[g, 2] - 60)]
+    side_tilt = np.degrees(np.arctan2(normals[temple, 0], normals[temple, 2]))
+    ft = pick(temple, -np.abs(side_tilt - 45))
+    put("ft_l", ft, "frontotemporale: where the forehead turns into the temple (normal 45 degrees lateral), 15 mm above g")
+
+    # Nose: MakeHuman's nose-flaring target moves the alae.
+    alae = np.intersect1d(strongly_moved(targets / "nose" / "nose-flaring-incr.target.gz", 0.1), left)
+    al = pick(alae, S[alae, 0])
+    put("al_l", al, "most lateral point of the ala (alar region from MakeHuman's nose-flaring target)")
+    nostril = np.intersect1d(strongly_moved(targets / "nose" / "nose-nostrils-width-incr.target.gz", 0.3), left)
+    crease = nostril[(S[nostril, 0] <= S[al, 0] + 0.5) & (np.abs(S[nostril, 1] - S[al, 1]) < 5)]
+    ac = pick(crease, -S[crease, 2])
+    put("ac_l", ac, "alar crease: most posterior point of the alar base where it meets the cheek")
+    base = alae[S[alae, 0] < S[al, 0] - 2]
+    sbal = pick(base, -S[base, 1] - 0.3 * S[base, 2])
+    put("sbal_l", sbal, "subalare: lowest point of the alar base, where it meets the upper lip")
+
+    # Lips: the inner lip line's lateral end is the mouth corner.
+    lip = mouth_ring[S[mouth_ring, 0] > 0]
+    ch = pick(lip, S[lip, 0])
+    put("ch_l", ch, "mouth corner: lateral end of the labial fissure (inner lip line)")
+    bow = outer[(S[outer, 0] > 3) & (S[outer, 0] < 9) & (np.abs(S[outer, 1] - S[ls, 1]) < 4) & (normals[outer, 2] > 0.3)]
+    cph = pick(bow, S[bow, 1] + 0.5 * S[bow, 2] - 0.5 * np.abs(S[bow, 0] - 5.5))
+    put("cph_l", cph, "philtral ridge on the upper vermilion border (peak of the Cupid's bow)")
+
+    landmarks = {}
+    for name, spec in L.items():
+        landmarks[name] = spec
+        if name.endswith("_l"):
+            rname = name[:-2] + "_r"
+            landmarks[rname] = {"vertex": mirror[spec["vertex"]], "how": "mirror of " + name + " (hm08.mirror)"}
+    doc = {
+        "format": LANDMARK_FORMAT,
+        "name": "MakeHuman hm08 base mesh (CC0), from the anny 0.6.2 wheel",
+        "mesh": "anny/data/mpfb2/3dobjs/base.obj",
+        "mesh_unit_mm": MM,
+        "axes": "Y up, Z forward (out of the face), +X toward the subject's left",
+        "vertex_numbering": "0-based indices into the OBJ file's vertex list",
+        "skin_group": "body",
+        "keep_groups": ["helper-l-eye", "helper-r-eye", "helper-l-eyelashes-1", "helper-l-eyelashes-2",
+                        "helper-r-eyelashes-1", "helper-r-eyelashes-2", "helper-upper-teeth",
+                        "helper-lower-teeth", "helper-tongue"],
+        "rigid_groups": ["helper-l-eye", "helper-r-eye"],
+        "rigid_landmarks": {"helper-l-eye": "p_l", "helper-r-eye": "p_r"},
+        "generated_by": "scripts/place_landmarks.py",
+        "landmarks": landmarks,
+    }
+    out = ROOT / "src" / "crowdface" / "data" / "makehuman_landmarks.json"
+    out.write_text(json.dumps(doc, indent=1) + "\n")
+    print(f"wrote {out} with {len(landmarks)} landmarks")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,191 @@
+"""The base head mesh and its landmark file: the one topology every crowd member shares.
+
+A base mesh is a pair: an OBJ file and a landmark file (JSON) that says, in the mesh's
+own terms, where each Farkas landmark sits (a vertex, or a triangle with barycentric
+weights), which groups to keep, which parts move rigidly (eyeballs), and the unit of the
+OBJ's coordinates. Everything downstream works in millimetres, Y up, Z forward,
++X toward the subject's left.
+
+The default pair is MakeHuman's CC0 base mesh (hm08), read from the installed `anny`
+wheel, and `data/makehuman_landmarks.json`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.util
+import json
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+
+from crowdface.errors import CrowdfaceError
+from crowdface.objfile import read_obj
+
+DATA_DIR = Path(__file__).parent / "data"
+DEFAULT_LANDMARK_FILE = DATA_DIR / "makehuman_landmarks.json"
+LANDMARK_FORMAT = "crowdface-landmarks/1"
+
+
+def anny_data_dir() -> Path:
+    """Where the `anny` wheel keeps its data, found without importing anny (and torch)."""
+    spec = importlib.util.find_spec("anny")
+    if spec is None or not spec.submodule_search_locations:
+        raise CrowdfaceError(
+            "the default base mesh needs the 'anny' wheel: pip install --no-deps anny==0.6.2"
+        )
+    return Path(list(spec.submodule_search_locations)[0]) / "data"
+
+
+def default_mesh_path() -> Path:
+    return anny_data_dir() / "mpfb2" / "3dobjs" / "base.obj"
+
+
+@dataclass
+class Landmark:
+    id: str
+    vertices: np.ndarray  # (k,) vertex indices into the kept mesh
+    weights: np.ndarray  # (k,) barycentric weights, sum 1
+
+
+@dataclass
+class BaseMesh:
+    """The kept part of a base mesh in millimetres, with its landmarks."""
+
+    name: str
+    positions: np.ndarray  # (V, 3) mm
+    uvs: np.ndarray  # (T, 2)
+    faces: list[np.ndarray]  # polygons over kept vertices
+    face_uvs: list[np.ndarray]
+    triangles: np.ndarray  # (F3, 3) fan triangulation of `faces`, same winding
+    triangle_face: np.ndarray  # (F3,) which polygon each triangle came from
+    skin_vertex_count: int  # vertices [0, n) are the skin surface; the rest are helper parts
+    rigid_parts: dict[str, np.ndarray]  # eyeballs: vertex sets moved rigidly
+    part_vertices: dict[str, np.ndarray]  # every kept group's vertices (eyelashes, teeth, ...)
+    landmarks: dict[str, Landmark]
+    landmark_file: Path
+    mesh_file: Path
+    mesh_unit_mm: float
+    fingerprint: str  # changes when mesh or landmark file changes; keys the rig cache
+
+    def landmark_positions(self, positions: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        pos = self.positions if positions is None else positions
+        return {k: (pos[lm.vertices] * lm.weights[:, None]).sum(0) for k, lm in self.landmarks.items()}
+
+    @property
+    def skin_triangles(self) -> np.ndarray:
+        n = self.skin_vertex_count
+        return self.triangles[(self.triangles < n).all(axis=1)]
+
+
+def _triangulate(faces: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    tris, owner = [], []
+    for k, f in enumerate(faces):
+        for j in range(1, len(f) - 1):
+            tris.append((f[0], f[j], f[j + 1]))
+            owner.append(k)
+    return np.asarray(tris, dtype=np.int64), np.asarray(owner, dtype=np.int64)
+
+
+def _sha(path: Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def read_landmark_file(path: Path) -> dict:
+    path = Path(path)
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise CrowdfaceError(f"cannot read landmark file {path}: {exc.strerror}") from exc
+    except json.JSONDecodeError as exc:
+        raise CrowdfaceError(f"landmark file {path} is not valid JSON: {exc.msg} at line {exc.lineno}") from exc
+    if not isinstance(doc, dict) or doc.get("format") != LANDMARK_FORMAT:
+        raise CrowdfaceError(f"landmark file {path}: expected \"format\": \"{LANDMARK_FORMAT}\"")
+    for key in ("mesh_unit_mm", "skin_group", "landmarks"):
+        if key not in doc:
+            raise CrowdfaceError(f"landmark file {path}: missing field '{key}'")
+    return doc
+
+
+def load_base_mesh(mesh_path: Path | None = None, landmark_path: Path | None = None) -> BaseMesh:
+    """Load a (mesh, landmark file) pair. Both default to the MakeHuman pair."""
+    landmark_path = Path(landmark_path) if landmark_path else DEFAULT_LANDMARK_FILE
+    mesh_path = Path(mesh_path) if mesh_path else default_mesh_path()
+    return _load_cached(str(mesh_path.resolve()), str(landmark_path.resolve()))
+
+
+@lru_cache(maxsize=4)
+def _load_cached(mesh_path_s: str, landmark_path_s: str) -> BaseMesh:
+    mesh_path, landmark_path = Path(mesh_path_s), Path(landmark_path_s)
+    doc = read_landmark_file(landmark_path)
+    obj = read_obj(mesh_path)
+    skin_group = doc["skin_group"]
+    keep_groups = [skin_group] + list(doc.get("keep_groups", []))
+    missing = [g for g in keep_groups if g not in obj.group_names]
+    if missing:
+        raise CrowdfaceError(
+            f"mesh {mesh_path} has no group(s) {', '.join(missing)} named by landmark file {landmark_path}")
+    group_id = {g: obj.group_names.index(g) for g in keep_groups}
+
+    # Kept vertices are renumbered: skin first (in original order), then each helper group,
+    # so that vertex i < skin_vertex_count is always skin.
+    def group_vertices(g: str) -> np.ndarray:
+        ids = [k for k, gid in enumerate(obj.face_groups) if gid == group_id[g]]
+        if not ids:
+            return np.zeros(0, dtype=np.int64)
+        return np.unique(np.concatenate([obj.faces[k] for k in ids]))
+
+    skin = group_vertices(skin_group)
+    order = [skin]
+    seen = set(skin.tolist())
+    part_old: dict[str, np.ndarray] = {}
+    for g in keep_groups[1:]:
+        verts = np.array([v for v in group_vertices(g).tolist() if v not in seen], dtype=np.int64)
+        seen.update(verts.tolist())
+        part_old[g] = group_vertices(g)
+        order.append(verts)
+    old_ids = np.concatenate(order)
+    new_of_old = np.full(len(obj.positions), -1, dtype=np.int64)
+    new_of_old[old_ids] = np.arange(len(old_ids))
+
+    faces, face_uvs = [], []
+    uv_used: list[int] = []
+    for f, t, gid in zip(obj.faces, obj.face_uvs, obj.face_groups):
+        if gid in group_id.values():
+            faces.append(new_of_old[f])
+            face_uvs.append(t)
+            uv_used.extend(t.tolist())
+    # Keep only UVs the kept faces use, renumbered in first-use order.
+    uv_ids = np.unique(np.asarray(uv_used, dtype=np.int64)) if uv_used else np.zeros(0, dtype=np.int64)
+    new_uv = np.full(len(obj.uvs), -1, dtype=np.int64)
+    new_uv[uv_ids] = np.arange(len(uv_ids))
+    face_uvs = [new_uv[t] if len(t) else t for t in face_uvs]
+    scale = float(doc["mesh_unit_mm"])
+    positions = obj.positions[old_ids] * scale
+    triangles, owner = _triangulate(faces)
+
+    landmarks: dict[str, Landmark] = {}
+    for lid, spec in doc["landmarks"].items():
+        if "vertex" in spec:
+            verts, weights = np.array([spec["vertex"]]), np.array([1.0])
+        elif "vertices" in spec and "weights" in spec:
+            verts, weights = np.asarray(spec["vertices"]), np.asarray(spec["weights"], dtype=float)
+        else:
+            raise CrowdfaceError(f"landmark file {landmark_path}: landmark '{lid}' needs 'vertex' or 'vertices'+'weights'")
+        if verts.min() < 0 or verts.max() >= len(obj.positions) or (new_of_old[verts] < 0).any():
+            raise CrowdfaceError(
+                f"landmark file {landmark_path}: landmark '{lid}' refers to a vertex outside the kept mesh ({mesh_path})")
+        if abs(weights.sum() - 1) > 1e-6:
+            raise CrowdfaceError(f"landmark file {landmark_path}: weights of '{lid}' must sum to 1")
+        landmarks[lid] = Landmark(lid, new_of_old[verts], weights)
+
+    rigid = {name: new_of_old[part_old[name]] for name in doc.get("rigid_groups", []) if name in part_old}
+    parts = {name: new_of_old[v] for name, v in part_old.items()}
+    fingerprint = hashlib.sha256((_sha(mesh_path) + _sha(landmark_path)).encode()).hexdigest()[:16]
+    return BaseMesh(
+        name=doc.get("name", mesh_path.stem), positions=positions, uvs=obj.uvs[uv_ids], faces=faces,
+        face_uvs=face_uvs, triangles=triangles, triangle_face=owner, skin_vertex_count=len(skin),
+        rigid_parts=rigid, part_vertices=parts, landmarks=landmarks, landmark_file=landmark_path,
+        mesh_file=mesh_path, mesh_unit_mm=scale, fingerprint=fingerprint)

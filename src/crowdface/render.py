@@ -1,0 +1,127 @@
+"""Headless CPU rendering: a z-buffered orthographic rasteriser for previews and contact sheets.
+
+No GPU, no display: pure numpy plus Pillow for text and PNG. Good enough to look at
+shape (Lambert shading with a key and a fill light), not a production renderer.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+from PIL import Image, ImageDraw
+
+from crowdface.atomic import atomic_write_bytes
+
+
+def rotation_y(degrees: float) -> np.ndarray:
+    a = math.radians(degrees)
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def render_view(positions: np.ndarray, triangles: np.ndarray, yaw_degrees: float = 0.0,
+                size: int = 256, centre: np.ndarray | None = None, extent: float | None = None,
+                markers: np.ndarray | None = None) -> Image.Image:
+    """Render triangles seen from +Z after turning the model by `yaw_degrees` about Y.
+
+    `centre` and `extent` (the half-width of the square view, in model units) frame the
+    shot; passing the same values for every member keeps a contact sheet comparable.
+    `markers` (M, 3) are drawn as red dots where they are visible.
+    """
+    rot = rotation_y(yaw_degrees)
+    used = np.unique(triangles)
+    if centre is None:
+        centre = (positions[used].min(0) + positions[used].max(0)) / 2
+    p = (positions - centre) @ rot.T
+    if extent is None:
+        extent = float(np.abs(p[used, :2]).max()) * 1.05
+    scale = size / (2 * extent)
+    sx = (p[:, 0] * scale + size / 2)
+    sy = (size / 2 - p[:, 1] * scale)
+    depth = p[:, 2]
+
+    tri = triangles
+    a, b, c = p[tri[:, 0]], p[tri[:, 1]], p[tri[:, 2]]
+    normals = np.cross(b - a, c - a)
+    lengths = np.linalg.norm(normals, axis=1)
+    keep = (normals[:, 2] > 0) & (lengths > 0)  # back-face culling: counter-clockwise faces the camera
+    tri = tri[keep]
+    normals = normals[keep] / lengths[keep, None]
+    key = np.array([-0.4, 0.5, 0.77])
+    key /= np.linalg.norm(key)
+    fill = np.array([0.6, 0.1, 0.8])
+    fill /= np.linalg.norm(fill)
+    shade = 0.18 + 0.62 * np.clip(normals @ key, 0, 1) + 0.25 * np.clip(normals @ fill, 0, 1)
+
+    zbuf = np.full((size, size), -np.inf)
+    image = np.full((size, size), 0.93)
+    x0, y0, x1, y1 = sx[tri[:, 0]], sy[tri[:, 0]], sx[tri[:, 1]], sy[tri[:, 1]]
+    x2, y2 = sx[tri[:, 2]], sy[tri[:, 2]]
+    xmin = np.clip(np.floor(np.minimum(np.minimum(x0, x1), x2)), 0, size - 1).astype(int)
+    xmax = np.clip(np.ceil(np.maximum(np.maximum(x0, x1), x2)), 0, size - 1).astype(int)
+    ymin = np.clip(np.floor(np.minimum(np.minimum(y0, y1), y2)), 0, size - 1).astype(int)
+    ymax = np.clip(np.ceil(np.maximum(np.maximum(y0, y1), y2)), 0, size - 1).astype(int)
+    z0, z1, z2 = depth[tri[:, 0]], depth[tri[:, 1]], depth[tri[:, 2]]
+    for i in range(len(tri)):
+        if xmax[i] < xmin[i] or ymax[i] < ymin[i]:
+            continue
+        gx, gy = np.meshgrid(np.arange(xmin[i], xmax[i] + 1) + 0.5, np.arange(ymin[i], ymax[i] + 1) + 0.5)
+        d = (y1[i] - y2[i]) * (x0[i] - x2[i]) + (x2[i] - x1[i]) * (y0[i] - y2[i])
+        if abs(d) < 1e-12:
+            continue
+        w0 = ((y1[i] - y2[i]) * (gx - x2[i]) + (x2[i] - x1[i]) * (gy - y2[i])) / d
+        w1 = ((y2[i] - y0[i]) * (gx - x2[i]) + (x0[i] - x2[i]) * (gy - y2[i])) / d
+        w2 = 1 - w0 - w1
+        inside = (w0 >= -1e-6) & (w1 >= -1e-6) & (w2 >= -1e-6)
+        if not inside.any():
+            continue
+        z = w0 * z0[i] + w1 * z1[i] + w2 * z2[i]
+        rows = gy.astype(int)
+        cols = gx.astype(int)
+        region = zbuf[rows, cols]
+        win = inside & (z > region)
+        zbuf[rows[win], cols[win]] = z[win]
+        image[rows[win], cols[win]] = shade[i]
+    rgb = np.stack([image * 0.95, image * 0.86, image * 0.80], axis=-1)
+    img = Image.fromarray((np.clip(rgb, 0, 1) * 255).astype(np.uint8), "RGB")
+    if markers is not None and len(markers):
+        draw = ImageDraw.Draw(img)
+        q = (markers - centre) @ rot.T
+        for (mx, my, mz) in q:
+            px, py = mx * scale + size / 2, size / 2 - my * scale
+            ix, iy = int(px), int(py)
+            visible = 0 <= ix < size and 0 <= iy < size and mz >= zbuf[iy, ix] - 0.02 * extent
+            r = max(2, size // 120)
+            draw.ellipse([px - r, py - r, px + r, py + r],
+                         fill=(220, 30, 30) if visible else None, outline=(220, 30, 30))
+    return img
+
+
+def contact_sheet(tiles: list[tuple[str, list[Image.Image]]], columns: int = 4) -> Image.Image:
+    """Grid of labelled tiles; each tile is a row of views of one member."""
+    if not tiles:
+        raise ValueError("contact sheet needs at least one tile")
+    views = tiles[0][1]
+    tile_w = sum(v.width for v in views)
+    tile_h = views[0].height + 18
+    rows = math.ceil(len(tiles) / columns)
+    sheet = Image.new("RGB", (columns * tile_w, rows * tile_h), (255, 255, 255))
+    draw = ImageDraw.Draw(sheet)
+    for k, (label, images) in enumerate(tiles):
+        ox, oy = (k % columns) * tile_w, (k // columns) * tile_h
+        x = ox
+        for im in images:
+            sheet.paste(im, (x, oy + 18))
+            x += im.width
+        draw.text((ox + 4, oy + 3), label, fill=(20, 20, 20))
+    return sheet
+
+
+def save_png(image: Image.Image, path: Path) -> None:
+    import io
+
+    buffer = io.BytesIO()
+    image.save(buffer, format="PNG")
+    atomic_write_bytes(Path(path), buffer.getvalue())
