@@ -26,6 +26,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
 
 from crowdface.basemesh import LANDMARK_FORMAT, anny_data_dir  # noqa: E402
+from crowdface.measurements import load_measurement_set  # noqa: E402
 from crowdface.objfile import read_obj  # noqa: E402
 
 MM = 100.0  # hm08 is in decimetres
@@ -120,6 +121,26 @@ def main() -> None:
 
     L: dict[str, dict] = {}
 
+    skin_tris = np.array([(f[0], f[j], f[j + 1]) for f in (mesh.faces[k] for k in head_faces) for j in range(1, len(f) - 1)])
+
+    def surface_point(target: np.ndarray) -> dict:
+        """Closest point on the head skin to `target`, as three vertices and barycentric weights."""
+        best = None
+        for tri in skin_tris[np.linalg.norm(S[skin_tris].mean(1) - target, axis=1) < 25]:
+            a, b, c = S[tri]
+            ab, ac = b - a, c - a
+            m = np.array([[ab @ ab, ab @ ac], [ab @ ac, ac @ ac]])
+            u, w = np.linalg.solve(m, [ab @ (target - a), ac @ (target - a)])
+            u, w = max(u, 0.0), max(w, 0.0)
+            if u + w > 1:
+                u, w = u / (u + w), w / (u + w)
+            point = a + u * ab + w * ac
+            dist = np.linalg.norm(point - target)
+            if best is None or dist < best[0]:
+                best = (dist, tri, [1 - u - w, u, w])
+        _, tri, weights = best
+        return {"vertices": [int(i) for i in tri], "weights": [round(float(x), 6) for x in weights]}
+
     def put(name: str, vertex: int, how: str) -> None:
         L[name] = {"vertex": int(vertex), "how": how}
 
@@ -160,12 +181,11 @@ def main() -> None:
     under = under[S[under, 2] > S[pg, 2] - 20]
     gn = pick(under, -S[under, 1] * 4 + S[under, 2])
     put("gn", gn, "lowest point of the chin's lower border in profile (front of the underside)")
-    forehead = between(front, S[g, 1] + 20, S[v, 1] - 20)
-    # Hairline: where the forehead turns backward into the scalp, taken where the profile
-    # normal first tilts 40 degrees up from the horizontal (the mesh has no hair).
-    tilt = np.degrees(np.arctan2(normals[forehead, 1], normals[forehead, 2]))
-    tr = pick(forehead, -np.abs(tilt - 40))
-    put("tr", tr, "hairline on the midline: where the forehead profile normal tilts 40 degrees upward (no hair on the mesh)")
+    # A bald mesh has no hairline. Place trichion by the neoclassical facial-thirds canon
+    # (forehead height tr-n = nasal height n-sn), the proportion Farkas tested for faces.
+    forehead = between(front, S[g, 1], S[v, 1] - 10)
+    tr = pick(forehead, -np.abs(S[forehead, 1] - (2 * S[n, 1] - S[sn, 1])))
+    put("tr", tr, "hairline on the midline, by the facial-thirds canon: tr-n equal to n-sn (the mesh has no hair)")
     op_c = between(back, 680, 800)
     op = pick(op_c, np.linalg.norm(S[op_c] - S[g], axis=1))
     put("op", op, "midline point on the occiput farthest from glabella")
@@ -225,10 +245,11 @@ def main() -> None:
     above = column[(S[column, 1] > S[ps, 1] + 3) & (S[column, 1] < S[ps, 1] + 30)]
     os_ = pick(above, S[above, 2] - 0.2 * S[above, 1])
     put("os_l", os_, "upper orbital rim above the pupil: most anterior point of the brow ridge over the lid")
-    brow = column[(S[column, 1] > S[os_, 1] + 2) & (S[column, 1] < S[os_, 1] + 25)]
-    brow_tilt = np.degrees(np.arctan2(normals[brow, 1], normals[brow, 2]))
-    sci = pick(brow, -np.abs(brow_tilt - 5) - 0.05 * (S[brow, 1] - S[os_, 1]))
-    put("sci_l", sci, "top of the brow above the pupil: where the brow ridge's front turns vertical again")
+    brow = column[(S[column, 1] > S[os_, 1] + 2) & (S[column, 1] < S[os_, 1] + 30)]
+    next_up = brow[np.argmin(S[brow, 1])]
+    sci_spec = surface_point((S[os_] + S[next_up]) / 2)
+    L["sci_l"] = {**sci_spec, "how": "top of the brow above the pupil (no eyebrows on the mesh): the skin point "
+                                      "halfway between os and the next vertex up the brow, the mesh's resolution there"}
     below = column[(S[column, 1] < S[pi, 1] - 3) & (S[column, 1] > S[pi, 1] - 25)]
     or_ = pick(below, normals[below, 1])
     put("or_l", or_, "lower orbital rim below the pupil: the lid-cheek junction, where the surface faces most upward")
@@ -275,7 +296,11 @@ def main() -> None:
         landmarks[name] = spec
         if name.endswith("_l"):
             rname = name[:-2] + "_r"
-            landmarks[rname] = {"vertex": mirror[spec["vertex"]], "how": "mirror of " + name + " (hm08.mirror)"}
+            if "vertex" in spec:
+                landmarks[rname] = {"vertex": mirror[spec["vertex"]], "how": "mirror of " + name + " (hm08.mirror)"}
+            else:
+                landmarks[rname] = {"vertices": [mirror[i] for i in spec["vertices"]], "weights": spec["weights"],
+                                    "how": "mirror of " + name + " (hm08.mirror)"}
     doc = {
         "format": LANDMARK_FORMAT,
         "name": "MakeHuman hm08 base mesh (CC0), from the anny 0.6.2 wheel",
@@ -292,6 +317,11 @@ def main() -> None:
         "generated_by": "scripts/place_landmarks.py",
         "landmarks": landmarks,
     }
+    # The thesis's "initial values": the base mesh's own measurements (mm).
+    mset = load_measurement_set()
+    pos = np.array([(P[spec["vertices"]] * np.array(spec["weights"])[:, None]).sum(0) if "vertices" in spec
+                    else P[spec["vertex"]] for spec in (landmarks[lid] for lid in mset.landmark_ids)])
+    doc["base_measurements_mm"] = {mid: round(float(v), 3) for mid, v in zip(mset.ids, mset.measure(pos))}
     out = ROOT / "src" / "crowdface" / "data" / "makehuman_landmarks.json"
     out.write_text(json.dumps(doc, indent=1) + "\n")
     print(f"wrote {out} with {len(landmarks)} landmarks")

@@ -1,0 +1,268 @@
+"""Derive crowdface's population files from the raw data in ../shared/data.
+
+Run from the repository root:  python scripts/derive_populations.py [--data ../shared/data]
+Writes src/crowdface/data/populations/*.json: per population and sex, the mean and SD (mm)
+of every measurement the source covers, with the source, the technique and how each
+number was obtained, plus a within-sex correlation matrix where individual records exist.
+
+Nothing here is estimated beyond plain arithmetic on the source data:
+- 3DFN: the eight one-year bins 18..25 are pooled exactly:
+  mean = sum(n_i m_i) / N;  var = [sum((n_i - 1) s_i^2) + sum(n_i (m_i - M)^2)] / (N - 1).
+- ANSUR II and NIOSH 2003: sample mean, SD (ddof 1) and Pearson correlations over the
+  individual records of one self-identified group and sex (no weights; see the READMEs).
+Measurements a source lacks are not written here; crowdface fills them at load time by
+the documented rule in crowdface.populations and marks them derived.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+OUT = ROOT / "src" / "crowdface" / "data" / "populations"
+
+TDFN_CITATION = ("Weinberg SM, Raffensperger ZD, Kesterke MJ, et al. (2016) The 3D Facial Norms Database: Part 1. "
+                 "Cleft Palate-Craniofacial Journal 53(6):e185-e197; FaceBase summary table tdfnsummary.csv "
+                 "(facebase-org/facialnorms-minisite @36afcee)")
+ANSUR_CITATION = ("Gordon CC et al. (2014) 2012 Anthropometric Survey of U.S. Army Personnel (ANSUR II), "
+                  "NATICK/TR-15/007; public working databases ANSUR_II_MALE_Public.csv / ANSUR_II_FEMALE_Public.csv")
+NIOSH_CITATION = ("Zhuang Z, Bradtmiller B (2005) Head-and-face anthropometric survey of U.S. respirator users. "
+                  "J Occup Environ Hyg 2(11):567-576; individual records RespiratorUsersData-all-subjects.csv")
+
+# 3DFN field -> (crowdface measurement, technique)
+TDFN_FIELDS = {
+    "maxcranwidth": ("eu-eu", "spreading caliper"),
+    "minfrntwidth": ("ft-ft", "spreading caliper"),
+    "maxfacewidth": ("zy-zy", "spreading caliper"),
+    "mandwidth": ("go-go", "spreading caliper pressed through the masseter onto bone"),
+    "maxcranlength": ("g-op", "spreading caliper"),
+    "cranbasewidth": ("t-t", "3dMD surface, landmark-to-landmark distance"),
+    "upfacedepth_r": ("t-n_r", "3dMD surface, landmark-to-landmark distance"),
+    "upfacedepth_l": ("t-n_l", "3dMD surface, landmark-to-landmark distance"),
+    "midfacedepth_r": ("t-sn_r", "3dMD surface, landmark-to-landmark distance"),
+    "midfacedepth_l": ("t-sn_l", "3dMD surface, landmark-to-landmark distance"),
+    "lowfacedepth_r": ("t-gn_r", "3dMD surface, landmark-to-landmark distance"),
+    "lowfacedepth_l": ("t-gn_l", "3dMD surface, landmark-to-landmark distance"),
+    "morphfaceheight": ("n-gn", "3dMD surface, landmark-to-landmark distance"),
+    "upfaceheight": ("n-sto", "3dMD surface, landmark-to-landmark distance"),
+    "lowfaceheight": ("sn-gn", "3dMD surface, landmark-to-landmark distance"),
+    "incanthwidth": ("en-en", "3dMD surface, landmark-to-landmark distance"),
+    "outcanthwidth": ("ex-ex", "3dMD surface, landmark-to-landmark distance"),
+    "palpfislength_r": ("en-ex_r", "3dMD surface, landmark-to-landmark distance"),
+    "palpfislength_l": ("en-ex_l", "3dMD surface, landmark-to-landmark distance"),
+    "nasalwidth": ("al-al", "3dMD surface, landmark-to-landmark distance"),
+    "subnasalwidth": ("sbal-sbal", "3dMD surface, landmark-to-landmark distance"),
+    "nasalpro": ("sn-prn", "3dMD surface, landmark-to-landmark distance"),
+    "nasalalalength_r": ("ac-prn_r", "3dMD surface, landmark-to-landmark distance"),
+    "nasalalalength_l": ("ac-prn_l", "3dMD surface, landmark-to-landmark distance"),
+    "nasalheight": ("n-sn", "3dMD surface, landmark-to-landmark distance"),
+    "nasalbdglength": ("n-prn", "3dMD surface, landmark-to-landmark distance"),
+    "labfiswidth": ("ch-ch", "3dMD surface, landmark-to-landmark distance"),
+    "philwidth": ("cph-cph", "3dMD surface, landmark-to-landmark distance"),
+    "phillength": ("sn-ls", "3dMD surface, landmark-to-landmark distance"),
+    "uplipheight": ("sn-sto", "3dMD surface, landmark-to-landmark distance"),
+    "lowlipheight": ("sto-sl", "3dMD surface, landmark-to-landmark distance"),
+    "upvermheight": ("ls-sto", "3dMD surface, landmark-to-landmark distance"),
+    "lowvermheight": ("sto-li", "3dMD surface, landmark-to-landmark distance"),
+    "cutlowlipheight": ("li-sl", "3dMD surface, landmark-to-landmark distance"),
+}
+
+# ANSUR II column -> (measurement ids it gives, scale to mm, technique)
+ANSUR_COLUMNS = {
+    "headbreadth": (["eu-eu"], 1.0, "spreading caliper"),
+    "headlength": (["g-op"], 1.0, "spreading caliper"),
+    "bizygomaticbreadth": (["zy-zy"], 1.0, "spreading caliper"),
+    "mentonsellionlength": (["se-gn"], 1.0, "sliding caliper, sellion to menton (menton = Farkas gn)"),
+    "tragiontopofhead": (["v-t_r", "v-t_l"], 1.0,
+                         "anthropometer, vertical distance right tragion to top of head in the Frankfort plane; "
+                         "measured on the right only, used for both sides"),
+    "earlength": (["sa-sba_r", "sa-sba_l"], 1.0, "caliper, right ear along its long axis; used for both ears"),
+    "earbreadth": (["pra-pa_r", "pra-pa_l"], 1.0, "caliper, right ear across its long axis; used for both ears"),
+    "interpupillarybreadth": (["p-p"], 0.1, "pupillometer (file stores 0.1 mm)"),
+}
+ANSUR_GROUPS = {1: "White", 2: "Black", 3: "Hispanic", 4: "Asian"}
+
+NIOSH_COLUMNS = {
+    "HEADBR": (["eu-eu"], "spreading caliper"),
+    "HEADLTH": (["g-op"], "spreading caliper"),
+    "MINFRBR": (["ft-ft"], "spreading caliper; reads 4-6 mm below 3DFN minfrntwidth"),
+    "BIZYGOBR": (["zy-zy"], "spreading caliper"),
+    "BIGONLBR": (["go-go"], "spreading caliper on the skin at the jaw angles; about 15 mm above 3DFN's bone-pressed mandwidth"),
+    "NOSEBR": (["al-al"], "sliding caliper"),
+    "LIPLTH": (["ch-ch"], "sliding caliper"),
+    "SUBNASAL": (["se-sn"], "sliding caliper, sellion to subnasale"),
+    "MENSELL": (["se-gn"], "sliding caliper, sellion to menton (menton = Farkas gn)"),
+    "NOSEPRO": (["sn-prn"], "sliding caliper depth, subnasale to pronasale"),
+    "INTPUPBR": (["p-p"], "pupillometer"),
+}
+NIOSH_GROUPS = {1: "White", 2: "African-American", 3: "Hispanic", 4: "Other"}
+MIN_GROUP_N = 50  # smallest sample per sex that gets its own population
+
+
+def sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def stat(mean: float, sd: float, n: int, technique: str, source: str, method: str) -> dict:
+    return {"mean": round(float(mean), 3), "sd": round(float(sd), 3), "n": int(n),
+            "technique": technique, "source": source, "method": method}
+
+
+def correlation_block(columns: dict[str, np.ndarray], ids_of: dict[str, list[str]], source: str) -> dict:
+    names = list(columns)
+    data = np.column_stack([columns[c] for c in names])
+    corr = np.corrcoef(data, rowvar=False)
+    # Expand columns that give several measurements (right ear used for both ears).
+    measures, owner = [], []
+    for k, c in enumerate(names):
+        for mid in ids_of[c]:
+            measures.append(mid)
+            owner.append(k)
+    matrix = [[round(float(corr[a, b]), 4) for b in owner] for a in owner]
+    return {"measures": measures, "matrix": matrix, "source": source,
+            "method": "Pearson correlation of the individual records, ddof 1, no weights; a measurement copied to "
+                      "both sides (right ear, right tragion) correlates 1 with its copy"}
+
+
+def derive_3dfn(data: Path) -> dict:
+    path = data / "3dfn" / "tdfnsummary.csv"
+    rows = list(csv.DictReader(path.open()))
+    sexes = {}
+    for sex_code, sex in (("1", "male"), ("2", "female")):
+        stats = {}
+        for field, (mid, technique) in TDFN_FIELDS.items():
+            bins = [r for r in rows if r["field"] == field and r["sex"] == sex_code
+                    and 18 <= float(r["age_floor"]) <= 25]
+            if len(bins) != 8:
+                raise SystemExit(f"3DFN {field} {sex}: expected 8 one-year bins 18..25, found {len(bins)}")
+            n = np.array([float(b["n"]) for b in bins])
+            m = np.array([float(b["mean"]) for b in bins])
+            s = np.array([float(b["sd"]) for b in bins])
+            big_n = n.sum()
+            mean = (n * m).sum() / big_n
+            var = (((n - 1) * s**2).sum() + (n * (m - mean) ** 2).sum()) / (big_n - 1)
+            stats[mid] = stat(mean, np.sqrt(var), big_n, technique, f"3DFN field {field}, ages 18-25",
+                              "pooled from the eight one-year bins (within-bin variance plus spread of bin means)")
+        sexes[sex] = {"n": int(max(v["n"] for v in stats.values())), "stats": stats}
+    return {
+        "id": "3dfn-eur",
+        "label": "3D Facial Norms: US European ancestry",
+        "group": "European ancestry (3DFN)",
+        "age_range": "18-25 years",
+        "citation": TDFN_CITATION,
+        "data_file": {"path": "3dfn/tdfnsummary.csv", "sha256": sha256(path)},
+        "sexes": sexes,
+        "correlation_note": "3DFN publishes summary statistics only: no correlations. crowdface uses the stated "
+                            "structure of crowdface.populations (NIOSH White within-sex correlations for the "
+                            "measures NIOSH covers, by landmark pair, and the general-size rule elsewhere).",
+        "borrow_correlation_from": "niosh2003-white",
+    }
+
+
+def read_ansur(data: Path) -> dict[str, list[dict]]:
+    out = {}
+    for sex, name in (("male", "ANSUR_II_MALE_Public.csv"), ("female", "ANSUR_II_FEMALE_Public.csv")):
+        with (data / "ansur2" / name).open(encoding="latin-1", newline="") as handle:
+            out[sex] = list(csv.DictReader(handle))
+    return out
+
+
+def derive_ansur(data: Path) -> list[dict]:
+    records = read_ansur(data)
+    pops = []
+    for code, group in ANSUR_GROUPS.items():
+        sexes = {}
+        for sex, rows in records.items():
+            rows = [r for r in rows if int(r["DODRace"]) == code]
+            if len(rows) < MIN_GROUP_N:
+                continue
+            columns = {c: np.array([float(r[c]) * scale for r in rows]) for c, (_ids, scale, _t) in ANSUR_COLUMNS.items()}
+            stats = {}
+            for c, (ids, _scale, technique) in ANSUR_COLUMNS.items():
+                x = columns[c]
+                for mid in ids:
+                    stats[mid] = stat(x.mean(), x.std(ddof=1), len(x), technique, f"ANSUR II column {c}",
+                                      "computed from the individual records by scripts/derive_populations.py")
+            ages = [int(r["Age"]) for r in rows]
+            sexes[sex] = {"n": len(rows), "age_min": min(ages), "age_max": max(ages), "stats": stats,
+                          "correlation": correlation_block(columns, {c: v[0] for c, v in ANSUR_COLUMNS.items()},
+                                                           f"ANSUR II, DODRace {code} ({group}), {sex}")}
+        ages = [s[k] for s in sexes.values() for k in ("age_min", "age_max")]
+        pops.append({
+            "id": f"ansur2-{group.lower()}",
+            "label": f"ANSUR II (US Army 2012): {group}",
+            "group": f"DODRace {code} = {group} (self-identified)",
+            "age_range": f"{min(ages)}-{max(ages)} years (all ages in the public file)",
+            "citation": ANSUR_CITATION,
+            "data_file": {"path": "ansur2/", "sha256": {n: sha256(data / "ansur2" / n) for n in
+                                                      ("ANSUR_II_MALE_Public.csv", "ANSUR_II_FEMALE_Public.csv")}},
+            "sexes": sexes,
+        })
+    return pops
+
+
+def derive_niosh(data: Path) -> list[dict]:
+    path = data / "niosh2003" / "RespiratorUsersData-all-subjects.csv"
+    with path.open(newline="") as handle:
+        rows = [r for r in csv.DictReader(handle) if r["SUBNO"].strip()]
+
+    def num(v: str) -> float:
+        x = float(v.replace(",", ""))
+        return np.nan if x <= -9999 else x
+
+    pops = []
+    age_of = {"1": "18-29", "2": "30-44", "3": "45-66"}
+    for code, group in NIOSH_GROUPS.items():
+        sexes = {}
+        for sex_code, sex in (("1", "male"), ("2", "female")):
+            sel = [r for r in rows if r["SEX"] == sex_code and r["RACEGRP"] == str(code)]
+            columns = {c: np.array([num(r[c]) for r in sel]) for c in NIOSH_COLUMNS}
+            complete = np.all([~np.isnan(v) for v in columns.values()], axis=0)
+            columns = {c: v[complete] for c, v in columns.items()}
+            n = int(complete.sum())
+            if n < MIN_GROUP_N:
+                continue
+            stats = {}
+            for c, (ids, technique) in NIOSH_COLUMNS.items():
+                for mid in ids:
+                    x = columns[c]
+                    stats[mid] = stat(x.mean(), x.std(ddof=1), len(x), technique, f"NIOSH 2003 column {c}",
+                                      "computed from the individual records (complete cases) by scripts/derive_populations.py")
+            groups = sorted({age_of[r["AGEGRP"]] for r in sel})
+            sexes[sex] = {"n": n, "age_groups": groups, "stats": stats,
+                          "correlation": correlation_block(columns, {c: v[0] for c, v in NIOSH_COLUMNS.items()},
+                                                           f"NIOSH 2003, RACEGRP {code} ({group}), {sex}")}
+        pops.append({
+            "id": f"niosh2003-{group.lower()}",
+            "label": f"NIOSH 2003 US respirator users: {group}",
+            "group": f"RACEGRP {code} = {group} (self-identified; codes inferred, see the data README)",
+            "age_range": "18-66 years (all three NIOSH age groups)",
+            "citation": NIOSH_CITATION,
+            "data_file": {"path": "niosh2003/RespiratorUsersData-all-subjects.csv", "sha256": sha256(path)},
+            "sexes": sexes,
+        })
+    return pops
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--data", type=Path, default=ROOT.parent / "shared" / "data")
+    args = parser.parse_args()
+    OUT.mkdir(parents=True, exist_ok=True)
+    pops = [derive_3dfn(args.data)] + derive_ansur(args.data) + derive_niosh(args.data)
+    for pop in pops:
+        pop = {"format": "crowdface-population/1", **pop, "generated_by": "scripts/derive_populations.py"}
+        path = OUT / f"{pop['id']}.json"
+        path.write_text(json.dumps(pop, indent=1) + "\n")
+        sizes = ", ".join(f"{s} n={v['n']}" for s, v in pop["sexes"].items())
+        print(f"wrote {path.relative_to(ROOT)}: {sizes}")
+
+
+if __name__ == "__main__":
+    main()

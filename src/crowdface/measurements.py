@@ -1,0 +1,132 @@
+"""The measurement set: Farkas landmark pairs, each along an axis or as a 3D distance (mm).
+
+Loaded from data/measurements.json. Measuring is vectorised: landmark positions are an
+array (..., L, 3) in the order of `MeasurementSet.landmark_ids`.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+
+from crowdface.errors import CrowdfaceError
+
+DATA_FILE = Path(__file__).parent / "data" / "measurements.json"
+AXES = {"x": 0, "y": 1, "z": 2}
+REGIONS = ("head", "face", "orbits", "nose", "mouth", "ears")
+
+
+@dataclass(frozen=True)
+class Measurement:
+    id: str
+    name: str
+    a: str
+    b: str
+    axis: str  # x, y, z or 3d
+    region: str
+    thesis_moves: str  # a, b or both
+    centre: str | None = None
+    pair: str | None = None  # the other side's measurement id
+    side: str | None = None  # l or r
+
+    @property
+    def landmarks(self) -> tuple[str, str]:
+        return (self.a, self.b)
+
+    @property
+    def bilateral_id(self) -> str:
+        """The id shared by the left and right measurement of a pair (e.g. en-ex)."""
+        return self.id[:-2] if self.side else self.id
+
+
+@dataclass(frozen=True)
+class LandmarkInfo:
+    id: str
+    code: str
+    name: str
+    region: str
+    midline: bool
+
+
+class MeasurementSet:
+    def __init__(self, measurements: list[Measurement], landmarks: list[LandmarkInfo]):
+        self.measurements = measurements
+        self.by_id = {m.id: m for m in measurements}
+        self.ids = [m.id for m in measurements]
+        self.landmarks = landmarks
+        self.landmark_ids = [lm.id for lm in landmarks]
+        self.landmark_index = {lid: k for k, lid in enumerate(self.landmark_ids)}
+        self.midline = np.array([lm.midline for lm in landmarks])
+        self._a = np.array([self.landmark_index[m.a] for m in measurements])
+        self._b = np.array([self.landmark_index[m.b] for m in measurements])
+        self._axis = np.array([AXES.get(m.axis, -1) for m in measurements])
+
+    def __len__(self) -> int:
+        return len(self.measurements)
+
+    def get(self, measurement_id: str) -> Measurement:
+        try:
+            return self.by_id[measurement_id]
+        except KeyError:
+            raise CrowdfaceError(f"unknown measurement '{measurement_id}' (see 'crowdface measurements')") from None
+
+    def measure(self, landmarks: np.ndarray) -> np.ndarray:
+        """Values (..., M) in mm of every measurement for landmark positions (..., L, 3) in mm.
+
+        An axis measure is coordinate(A) - coordinate(B); the data file orders A and B so
+        that this is positive on a face (A is left of, above or in front of B).
+        """
+        lm = np.asarray(landmarks, dtype=float)
+        d = lm[..., self._a, :] - lm[..., self._b, :]
+        idx = np.broadcast_to(np.maximum(self._axis, 0)[:, None], d.shape[:-1] + (1,))
+        projected = np.take_along_axis(d, idx, axis=-1)[..., 0]
+        return np.where(self._axis >= 0, projected, np.linalg.norm(d, axis=-1))
+
+    def jacobian_rows(self, landmarks: np.ndarray) -> np.ndarray:
+        """d(value)/d(landmark coordinates) for one face: (M, L*3)."""
+        J = np.zeros((len(self), len(self.landmark_ids) * 3))
+        for k, m in enumerate(self.measurements):
+            a, b = self._a[k], self._b[k]
+            if self._axis[k] >= 0:
+                ax = self._axis[k]
+                J[k, 3 * a + ax] += 1.0
+                J[k, 3 * b + ax] -= 1.0
+            else:
+                d = landmarks[a] - landmarks[b]
+                u = d / max(np.linalg.norm(d), 1e-9)
+                J[k, 3 * a:3 * a + 3] += u
+                J[k, 3 * b:3 * b + 3] -= u
+        return J
+
+    def as_json(self) -> list[dict]:
+        out = []
+        for m in self.measurements:
+            entry = {"id": m.id, "name": m.name, "landmarks": [m.a, m.b], "axis": m.axis, "region": m.region}
+            if m.centre:
+                entry["centre"] = m.centre
+            if m.pair:
+                entry["pair"] = m.pair
+            out.append(entry)
+        return out
+
+
+@lru_cache(maxsize=1)
+def load_measurement_set() -> MeasurementSet:
+    doc = json.loads(DATA_FILE.read_text(encoding="utf-8"))
+    landmarks = [LandmarkInfo(d["id"], d["code"], d["name"], d["region"], bool(d["midline"])) for d in doc["landmarks"]]
+    known = {lm.id for lm in landmarks}
+    measurements = []
+    for d in doc["measurements"]:
+        a, b = d["landmarks"]
+        for lid in (a, b, d.get("centre")):
+            if lid is not None and lid not in known:
+                raise CrowdfaceError(f"{DATA_FILE}: measurement {d['id']} names unknown landmark {lid}")
+        if d["region"] not in REGIONS:
+            raise CrowdfaceError(f"{DATA_FILE}: measurement {d['id']} has unknown region {d['region']}")
+        measurements.append(Measurement(d["id"], d["name"], a, b, d["axis"], d["region"], d["thesis_moves"],
+                                        d.get("centre"), d.get("pair"), d.get("side")))
+    return MeasurementSet(measurements, landmarks)
