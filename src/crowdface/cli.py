@@ -1,0 +1,141 @@
+"""The crowdface command line. Every number it prints or writes is in millimetres unless it says otherwise."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from crowdface.errors import CrowdfaceError
+
+app = typer.Typer(add_completion=False, no_args_is_help=True,
+                  help="Crowds of unique 3D faces from craniofacial anthropometry (mm; glTF in metres).")
+populations_app = typer.Typer(add_completion=False, invoke_without_command=True,
+                              help="List the populations, or import a published table.")
+app.add_typer(populations_app, name="populations")
+
+
+def fail(message: str) -> None:
+    typer.echo(f"crowdface: error: {message}", err=True)
+    raise typer.Exit(code=2)
+
+
+def guarded(fn):
+    """Turn a CrowdfaceError into one clear line and exit code 2."""
+    import functools
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except CrowdfaceError as exc:
+            fail(str(exc))
+    return wrapper
+
+
+@populations_app.callback()
+@guarded
+def populations(ctx: typer.Context,
+                as_json: bool = typer.Option(False, "--json", help="Machine-readable list with every norm.")) -> None:
+    """Populations: id, label, sexes, age range, sources, sample sizes."""
+    if ctx.invoked_subcommand is not None:
+        return
+    from crowdface.pipeline import base_values_for
+    from crowdface.populations import complete_norms, load_populations
+
+    pops = load_populations()
+    if as_json:
+        base = base_values_for(None, None)
+        out = []
+        for pop in pops.values():
+            entry = pop.summary()
+            for sex in pop.sexes:
+                entry[sex] = {mid: n.as_json() for mid, n in complete_norms(pop, sex, base, pops=pops).items()}
+            out.append(entry)
+        typer.echo(json.dumps(out, indent=1))
+        return
+    for pop in pops.values():
+        s = pop.summary()
+        sizes = ", ".join(f"{sex} n={n}" for sex, n in s["sample_sizes"].items())
+        measured = {sex: len(b.get("stats", {})) for sex, b in pop.sexes.items()}
+        typer.echo(f"{pop.id:28s} {pop.label}")
+        typer.echo(f"{'':28s} ages {pop.age_range}; {sizes}; measured: "
+                   + ", ".join(f"{k} {v}" for k, v in measured.items()))
+        typer.echo(f"{'':28s} source: {pop.citation[:110]}")
+
+
+@populations_app.command("import")
+@guarded
+def populations_import(
+        table: Path = typer.Argument(..., help="CSV or TSV with columns group, sex, measure, mean, sd, source (mm)."),
+        into: Optional[Path] = typer.Option(None, help="Directory for the population files "
+                                                       "(default: ~/.local/share/crowdface/populations)."),
+        prefix: str = typer.Option("farkas2005", help="Prefix of the new population ids.")) -> None:
+    """Add populations from a published table shaped like Farkas et al. 2005."""
+    from crowdface.populations import import_table, read_population
+
+    for path in import_table(table, into, prefix):
+        pop = read_population(path)
+        typer.echo(f"imported {pop.id} ({', '.join(pop.sexes)}) -> {path}")
+
+
+@app.command()
+@guarded
+def measurements(as_json: bool = typer.Option(False, "--json", help="Machine-readable list.")) -> None:
+    """The measurement set: id, name, landmarks, axis, region."""
+    from crowdface.measurements import load_measurement_set
+
+    mset = load_measurement_set()
+    if as_json:
+        typer.echo(json.dumps(mset.as_json(), indent=1))
+        return
+    for m in mset.measurements:
+        typer.echo(f"{m.id:12s} {m.region:7s} {m.axis:3s} {m.a}-{m.b:8s} {m.name}")
+
+
+@app.command()
+@guarded
+def generate(
+        out: Path = typer.Option(..., "--out", help="Directory for crowd.json, measurements.csv and meshes."),
+        name: Optional[str] = typer.Option(None, help="Crowd name (default: the output directory's name)."),
+        size: int = typer.Option(..., help="Number of members."),
+        female: float = typer.Option(50.0, help="Share of women, percent (0-100)."),
+        mix: str = typer.Option("3dfn-eur=100", help="Population mix, POP=PERCENT,... summing to 100."),
+        seed: int = typer.Option(0, help="Random seed; the same seed gives the same crowd."),
+        sampler: str = typer.Option("gaussian", help="gaussian (default) or thesis."),
+        truncate: float = typer.Option(3.0, help="Gaussian sampler: truncate each measure at +/- this many SD."),
+        solver: str = typer.Option("joint", help="Landmark solver: joint (default) or thesis."),
+        no_meshes: bool = typer.Option(False, "--no-meshes", help="Only crowd.json and measurements.csv."),
+        formats: str = typer.Option("obj,glb", help="Mesh formats to write: obj, glb (comma-separated)."),
+        gallery: bool = typer.Option(True, help="Also write gallery.glb with every member on a grid."),
+        contact_sheet: bool = typer.Option(True, "--contact-sheet/--no-contact-sheet", help="Render contact_sheet.png."),
+        head_only: bool = typer.Option(False, "--head-only", help="Export the head alone instead of the full body."),
+        base_mesh: Optional[Path] = typer.Option(None, help="A base mesh OBJ (needs --landmarks)."),
+        landmarks: Optional[Path] = typer.Option(None, help="The landmark file for --base-mesh."),
+        force: bool = typer.Option(False, "--force", help="Overwrite an existing crowd in --out."),
+) -> None:
+    """Generate a crowd: sample measurements, solve landmarks, deform the base mesh, export."""
+    from crowdface.crowd import CrowdSpec, parse_mix
+    from crowdface.pipeline import generate_crowd
+
+    if (base_mesh is None) != (landmarks is None) and base_mesh is not None:
+        raise CrowdfaceError("--base-mesh needs --landmarks (a landmark file for that mesh)")
+    spec = CrowdSpec(name=name or out.resolve().name, size=size, female_percent=female, mix=parse_mix(mix),
+                     seed=seed, sampler=sampler, truncate_sd=truncate)
+    fmt = [f.strip().lower() for f in formats.split(",") if f.strip()]
+    summary = generate_crowd(spec, out, force=force, meshes=not no_meshes, formats=fmt, solver=solver,
+                             gallery=gallery, contact_sheet=contact_sheet, head_only=head_only,
+                             mesh_path=base_mesh, landmark_path=landmarks,
+                             progress=lambda msg: typer.echo(msg, err=True))
+    typer.echo(summary)
+
+
+def main() -> None:  # pragma: no cover - console entry point
+    app()
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(app())

@@ -1,0 +1,345 @@
+"""Populations: per sex and measurement, a mean and SD in mm with where each came from.
+
+A population file (data/populations/*.json, written by scripts/derive_populations.py, or
+imported by `crowdface populations import`) holds only numbers taken from data. Every
+measurement a population lacks is filled when it is used, by the rule below, and marked
+`derived` everywhere it appears.
+
+Derivation rule for a measurement without data, in order (each marked derived, with the
+rule and the numbers it used in its `source`):
+1. Transfer from a reference population that measured it (DONORS: 3DFN, then ANSUR II
+   White, then NIOSH White, same sex): mean and SD = the donor's x r, where r is the median,
+   over the measures both populations measured, of (this population's mean / donor's mean).
+   Real faces' proportions, scaled to this population's measured size.
+2. If no donor measured it, the thesis's rule (3.1.4.3.2) on the base mesh: SD/mean = the
+   region's average SD/mean over the measured measures (RPIM - 1), and the mean is the base
+   mesh's value scaled by the region's average ratio of population mean to base value
+   (the thesis uses the base value itself; scaling keeps a small population small).
+   A region with no measured measure uses the averages over all measured measures.
+Rule 1 replaces the thesis rule where it can because the base mesh is a CG model, not a
+measured face: on MakeHuman's mesh en-en is 40.7 mm against 32.9 mm (3DFN men).
+
+Correlations ("a stated structure elsewhere"):
+- between measures a population's own individual records cover: their Pearson correlation;
+- a population without individual records (3DFN) borrows, by measurement id, the
+  correlations of the population named in `borrow_correlation_from`; NIOSH/ANSUR sellion
+  measures (se-sn, se-gn) stand in for the nasion ones (n-sn, n-gn) there;
+- every other pair: the general-size correlation, the mean within-sex correlation between
+  different measures over all shipped ANSUR II and NIOSH 2003 blocks (computed from the
+  files at load time; about 0.2), so that larger heads tend to carry larger features;
+- the matrix is then made positive definite by clipping eigenvalues (never needed for the
+  shipped files, but an import may need it).
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import json
+import os
+from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+
+from crowdface.atomic import atomic_write_text
+from crowdface.errors import CrowdfaceError
+from crowdface.measurements import MeasurementSet, load_measurement_set
+
+PACKAGED_DIR = Path(__file__).parent / "data" / "populations"
+POPULATION_FORMAT = "crowdface-population/1"
+SEXES = ("female", "male")
+SELLION_STANDS_FOR_NASION = {"se-sn": "n-sn", "se-gn": "n-gn"}
+
+
+def user_population_dir() -> Path:
+    return Path(os.environ.get("XDG_DATA_HOME", Path.home() / ".local" / "share")) / "crowdface" / "populations"
+
+
+def population_dirs() -> list[Path]:
+    dirs = [PACKAGED_DIR, user_population_dir()]
+    extra = os.environ.get("CROWDFACE_POPULATIONS")
+    if extra:
+        dirs.extend(Path(p) for p in extra.split(os.pathsep) if p)
+    return dirs
+
+
+@dataclass(frozen=True)
+class Norm:
+    mean: float  # mm
+    sd: float  # mm
+    derived: bool
+    source: str
+    technique: str = ""
+    n: int | None = None
+    method: str = ""
+
+    def as_json(self) -> dict:
+        out = {"mean": round(self.mean, 3), "sd": round(self.sd, 3), "derived": self.derived, "source": self.source}
+        if self.technique:
+            out["technique"] = self.technique
+        if self.n is not None:
+            out["n"] = self.n
+        if self.method:
+            out["method"] = self.method
+        return out
+
+
+@dataclass
+class Population:
+    id: str
+    label: str
+    group: str
+    age_range: str
+    citation: str
+    path: Path
+    version: str  # sha256 of the file, first 16 hex digits
+    sexes: dict[str, dict]  # raw per-sex blocks from the file
+    doc: dict = field(repr=False, default_factory=dict)
+
+    def measured(self, sex: str) -> dict[str, Norm]:
+        block = self.sex_block(sex)
+        return {mid: Norm(float(s["mean"]), float(s["sd"]), False, s.get("source", self.citation),
+                          s.get("technique", ""), s.get("n"), s.get("method", ""))
+                for mid, s in block["stats"].items()}
+
+    def sex_block(self, sex: str) -> dict:
+        if sex not in self.sexes:
+            raise CrowdfaceError(f"population '{self.id}' has no {sex} data (it has: {', '.join(self.sexes)})")
+        return self.sexes[sex]
+
+    def summary(self) -> dict:
+        return {"id": self.id, "label": self.label, "group": self.group, "age_range": self.age_range,
+                "sexes": list(self.sexes), "citation": self.citation, "version": self.version,
+                "sample_sizes": {s: b.get("n") for s, b in self.sexes.items()}}
+
+
+def _validate_population(doc: dict, path: Path, mset: MeasurementSet) -> None:
+    if not isinstance(doc, dict) or doc.get("format") != POPULATION_FORMAT:
+        raise CrowdfaceError(f"population file {path}: expected \"format\": \"{POPULATION_FORMAT}\"")
+    for key in ("id", "label", "sexes"):
+        if key not in doc:
+            raise CrowdfaceError(f"population file {path}: missing field '{key}'")
+    for sex, block in doc["sexes"].items():
+        if sex not in SEXES:
+            raise CrowdfaceError(f"population file {path}: unknown sex '{sex}' (use female or male)")
+        for mid, s in block.get("stats", {}).items():
+            mset.get(mid)
+            mean, sd = s.get("mean"), s.get("sd")
+            if not isinstance(mean, (int, float)) or not isinstance(sd, (int, float)) or mean <= 0 or sd <= 0:
+                raise CrowdfaceError(f"population file {path}: {sex} {mid} needs a positive mean and sd in mm")
+
+
+def read_population(path: Path) -> Population:
+    path = Path(path)
+    try:
+        raw = path.read_bytes()
+        doc = json.loads(raw.decode("utf-8"))
+    except OSError as exc:
+        raise CrowdfaceError(f"cannot read population file {path}: {exc.strerror}") from exc
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise CrowdfaceError(f"population file {path} is not valid JSON: {exc}") from exc
+    _validate_population(doc, path, load_measurement_set())
+    return Population(doc["id"], doc["label"], doc.get("group", ""), doc.get("age_range", "unknown"),
+                      doc.get("citation", ""), path, hashlib.sha256(raw).hexdigest()[:16], doc["sexes"], doc)
+
+
+def load_populations() -> dict[str, Population]:
+    pops: dict[str, Population] = {}
+    for directory in population_dirs():
+        if not directory.is_dir():
+            continue
+        for path in sorted(directory.glob("*.json")):
+            pop = read_population(path)
+            pops[pop.id] = pop
+    return pops
+
+
+def get_population(pop_id: str, pops: dict[str, Population] | None = None) -> Population:
+    pops = load_populations() if pops is None else pops
+    if pop_id not in pops:
+        raise CrowdfaceError(f"unknown population '{pop_id}' (known: {', '.join(sorted(pops))})")
+    return pops[pop_id]
+
+
+# ---------------------------------------------------------------- derivation rule
+
+DONORS = ("3dfn-eur", "ansur2-white", "niosh2003-white")
+
+
+def complete_norms(pop: Population, sex: str, base_values: dict[str, float],
+                   mset: MeasurementSet | None = None, pops: dict[str, Population] | None = None) -> dict[str, Norm]:
+    """A norm for every measurement: the population's data, or the documented rule."""
+    mset = mset or load_measurement_set()
+    pops = load_populations() if pops is None else pops
+    measured = pop.measured(sex)
+    region_of = {m.id: m.region for m in mset.measurements}
+    all_ids = [i for i in measured if i in base_values]
+    if not all_ids:
+        raise CrowdfaceError(f"population '{pop.id}' ({sex}) has no measurement crowdface can use")
+
+    donors = []
+    for donor_id in DONORS:
+        donor = pops.get(donor_id)
+        if donor is None or donor.id == pop.id or sex not in donor.sexes:
+            continue
+        theirs = donor.measured(sex)
+        shared = [i for i in all_ids if i in theirs]
+        if shared:
+            ratio = float(np.median([measured[i].mean / theirs[i].mean for i in shared]))
+            donors.append((donor, theirs, ratio, len(shared)))
+
+    def base_rule(ids: list[str]) -> tuple[float, float]:
+        ratio = float(np.mean([measured[i].mean / base_values[i] for i in ids]))
+        cv = float(np.mean([measured[i].sd / measured[i].mean for i in ids]))
+        return ratio, cv
+
+    out: dict[str, Norm] = {}
+    for m in mset.measurements:
+        if m.id in measured:
+            out[m.id] = measured[m.id]
+            continue
+        donor_hit = next(((d, t, r, k) for d, t, r, k in donors if m.id in t), None)
+        if donor_hit:
+            donor, theirs, ratio, shared = donor_hit
+            src = theirs[m.id]
+            out[m.id] = Norm(src.mean * ratio, src.sd * ratio, True,
+                             f"derived: {donor.id} {sex} {src.mean:.2f} +/- {src.sd:.2f} mm x {ratio:.4f} (median ratio "
+                             f"of {pop.id} to {donor.id} over {shared} shared measures); donor source: {src.source}",
+                             technique=src.technique, method="transfer")
+            continue
+        in_region = [i for i in all_ids if region_of[i] == m.region]
+        ratio, cv = base_rule(in_region) if in_region else base_rule(all_ids)
+        scope = f"region '{m.region}'" if in_region else "all measured measures (none in this region)"
+        mean = base_values[m.id] * ratio
+        out[m.id] = Norm(mean, mean * cv, True,
+                         f"derived (no population measured it): base mesh {base_values[m.id]:.2f} mm x {ratio:.4f}, "
+                         f"SD/mean {cv:.4f}: averages over {scope} of {pop.id} (thesis 3.1.4.3.2, scaled)",
+                         method="rule")
+    return out
+
+
+# ---------------------------------------------------------------- correlation structure
+
+@lru_cache(maxsize=1)
+def general_size_correlation() -> float:
+    """Mean within-sex correlation between different measures over the shipped individual data."""
+    values = []
+    for path in sorted(PACKAGED_DIR.glob("*.json")):
+        doc = json.loads(path.read_text(encoding="utf-8"))
+        for block in doc["sexes"].values():
+            corr = block.get("correlation")
+            if not corr:
+                continue
+            measures = corr["measures"]
+            matrix = np.asarray(corr["matrix"])
+            bases = [m[:-2] if m.endswith(("_l", "_r")) else m for m in measures]
+            for i in range(len(measures)):
+                for j in range(i + 1, len(measures)):
+                    if bases[i] != bases[j]:
+                        values.append(matrix[i, j])
+    return float(np.mean(values))
+
+
+def correlation_pairs(pop: Population, sex: str, pops: dict[str, Population] | None = None) -> tuple[dict, str]:
+    """Known correlations {(id_a, id_b): r} for one population and sex, and where they came from."""
+    block = pop.sex_block(sex)
+    corr = block.get("correlation")
+    source = f"{pop.id} individual records"
+    rename: dict[str, str] = {}
+    if not corr and pop.doc.get("borrow_correlation_from"):
+        donor_id = pop.doc["borrow_correlation_from"]
+        donor = get_population(donor_id, pops)
+        corr = donor.sex_block(sex).get("correlation")
+        source = f"borrowed from {donor_id} ({sex}) by landmark pair"
+        own = set(block["stats"])
+        rename = {k: v for k, v in SELLION_STANDS_FOR_NASION.items() if k not in own}
+    pairs = {}
+    if corr:
+        ms = [rename.get(m, m) for m in corr["measures"]]
+        mat = corr["matrix"]
+        for i, a in enumerate(ms):
+            for j, b in enumerate(ms):
+                if i != j:
+                    pairs[(a, b)] = float(mat[i][j])
+    return pairs, source
+
+
+def nearest_correlation(matrix: np.ndarray, floor: float = 1e-4) -> np.ndarray:
+    w, v = np.linalg.eigh((matrix + matrix.T) / 2)
+    if w.min() >= floor:
+        return matrix
+    fixed = (v * np.maximum(w, floor)) @ v.T
+    d = np.sqrt(np.diag(fixed))
+    return fixed / np.outer(d, d)
+
+
+# ---------------------------------------------------------------- import of Farkas-shaped tables
+
+IMPORT_COLUMNS = ("group", "sex", "measure", "mean", "sd", "source")
+
+
+def import_table(path: Path, into: Path | None = None, prefix: str = "farkas2005") -> list[Path]:
+    """Turn a table (group, sex, measure, mean, sd, source) into population files.
+
+    `measure` is a crowdface measurement id (see `crowdface measurements`). One file per
+    group, written atomically. Returns the written paths.
+    """
+    path = Path(path)
+    mset = load_measurement_set()
+    try:
+        text = path.read_text(encoding="utf-8-sig")
+    except OSError as exc:
+        raise CrowdfaceError(f"cannot read import table {path}: {exc.strerror}") from exc
+    except UnicodeDecodeError:
+        raise CrowdfaceError(f"import table {path} is not UTF-8 text") from None
+    lines = text.splitlines()
+    dialect = "excel-tab" if lines and "\t" in lines[0] else "excel"
+    reader = csv.DictReader(lines, dialect=dialect)
+    header = [h.strip().lower() for h in (reader.fieldnames or [])]
+    rows = list(reader)
+    missing = [c for c in IMPORT_COLUMNS if c not in header]
+    if missing:
+        raise CrowdfaceError(f"import table {path}: missing column(s) {', '.join(missing)}; "
+                             f"expected {', '.join(IMPORT_COLUMNS)}")
+    if not rows:
+        raise CrowdfaceError(f"import table {path} has a header but no rows")
+    groups: dict[str, dict] = {}
+    for lineno, row in enumerate(rows, 2):
+        row = {k.strip().lower(): (v or "").strip() for k, v in row.items() if k}
+        group = row["group"]
+        if not group:
+            raise CrowdfaceError(f"{path}:{lineno}: empty group")
+        sex = {"f": "female", "female": "female", "m": "male", "male": "male"}.get(row["sex"].lower())
+        if sex is None:
+            raise CrowdfaceError(f"{path}:{lineno}: sex '{row['sex']}' is not female/male")
+        measure = row["measure"]
+        if measure not in mset.by_id:
+            raise CrowdfaceError(f"{path}:{lineno}: unknown measurement '{measure}' (see 'crowdface measurements')")
+        try:
+            mean, sd = float(row["mean"]), float(row["sd"])
+        except ValueError:
+            raise CrowdfaceError(f"{path}:{lineno}: mean '{row['mean']}' and sd '{row['sd']}' must be numbers in mm") from None
+        if not (mean > 0 and sd > 0 and sd < mean and np.isfinite(mean) and np.isfinite(sd)):
+            raise CrowdfaceError(f"{path}:{lineno}: mean {mean} and sd {sd} must be positive mm with sd < mean")
+        if not row["source"]:
+            raise CrowdfaceError(f"{path}:{lineno}: every number needs a source")
+        stats = groups.setdefault(group, {}).setdefault(sex, {"stats": {}})["stats"]
+        if measure in stats:
+            raise CrowdfaceError(f"{path}:{lineno}: {group} {sex} {measure} appears twice")
+        stats[measure] = {"mean": mean, "sd": sd, "source": row["source"], "technique": "as published",
+                          "method": f"copied from the published table via {path.name}"}
+    into = Path(into) if into else user_population_dir()
+    written = []
+    for group, sexes in groups.items():
+        slug = "".join(c if c.isalnum() else "-" for c in group.lower()).strip("-")
+        doc = {"format": POPULATION_FORMAT, "id": f"{prefix}-{slug}", "label": f"Farkas et al. 2005: {group}",
+               "group": group, "age_range": "as published (Farkas et al. 2005: young adults)",
+               "citation": "Farkas LG, Katic MJ, Forrest CR, et al. (2005) International anthropometric study of "
+                           "facial morphology in various ethnic groups/races. J Craniofac Surg 16(4):615-646",
+               "imported_from": str(path), "sexes": {s: {"n": None, **b} for s, b in sexes.items()}}
+        out = into / f"{doc['id']}.json"
+        atomic_write_text(out, json.dumps(doc, indent=1) + "\n")
+        written.append(out)
+    return written

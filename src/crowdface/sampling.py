@@ -1,0 +1,472 @@
+"""From a crowd request to measurements: demographics, then one of two samplers.
+
+Randomness: member i draws only from the stream SeedSequence([seed, i, tag]), so a crowd is
+the same member by member however it is generated (all at once, in chunks, one by one).
+The demographic table draws from SeedSequence([seed, DEMOGRAPHICS]).
+
+Samplers (values in mm):
+- `thesis`: the thesis's method exactly (3.1.4.3 and 3.1.4.4): see `ThesisModel`.
+- `gaussian` (default): a multivariate normal per population and sex, conditioned on the
+  measurement set's additive identities, truncated at +/- k SD: see `GaussianModel`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from crowdface.errors import CrowdfaceError
+from crowdface.measurements import AXES, MeasurementSet, load_measurement_set
+from crowdface.populations import (Norm, Population, complete_norms, correlation_pairs, general_size_correlation,
+                                   nearest_correlation)
+
+SAMPLERS = ("gaussian", "thesis")
+DEMOGRAPHICS = 0x5EED_D3E0
+MEASURE_STREAM = 1
+ASYMMETRY_LIMIT = 0.05  # thesis 3.1.4.4: the percentage-of-asymmetry range stays inside +/- 5 %
+THESIS_RANGE_P = np.array([2 / 9, 5 / 9, 2 / 9])  # 22.222 % / 55.556 % / 22.222 %
+# E[a^2] of the asymmetry draw: PAR = [lo, hi], lo ~ U(-L, 0), hi ~ U(0, L), a ~ U(lo, hi):
+# E[a^2] = E[(lo^2 + lo hi + hi^2) / 3] = (L^2/3 + 0 + L^2/3) / 3 = 2 L^2 / 9.
+ASYMMETRY_SECOND_MOMENT = 2 * ASYMMETRY_LIMIT**2 / 9
+# How much a norm counts when identities force a compromise between norms that disagree.
+TRUST = {"data": 1.0, "transfer": 0.3, "rule": 0.1}
+
+
+def member_rng(seed: int, index: int, stream: int = MEASURE_STREAM) -> np.random.Generator:
+    return np.random.Generator(np.random.PCG64(np.random.SeedSequence([seed, index, stream])))
+
+
+# ---------------------------------------------------------------- demographics
+
+def largest_remainder(total: int, weights: list[float]) -> list[int]:
+    w = np.asarray(weights, dtype=float)
+    exact = total * w / w.sum()
+    counts = np.floor(exact).astype(int)
+    short = total - counts.sum()
+    order = np.argsort(-(exact - counts), kind="stable")
+    counts[order[:short]] += 1
+    return counts.tolist()
+
+
+def validate_request(size: int, female_percent: float, mix: dict[str, float], pops: dict[str, Population],
+                     max_size: int = 1_000_000) -> None:
+    if not isinstance(size, int) or size <= 0:
+        raise CrowdfaceError(f"crowd size must be a positive whole number, got {size}")
+    if size > max_size:
+        raise CrowdfaceError(f"crowd size {size} is absurd: the limit is {max_size:,}")
+    if not 0 <= female_percent <= 100:
+        raise CrowdfaceError(f"--female must be a percentage between 0 and 100, got {female_percent}")
+    if not mix:
+        raise CrowdfaceError("the population mix is empty: give --mix POP=PERCENT,...")
+    for pop_id, pct in mix.items():
+        if pop_id not in pops:
+            raise CrowdfaceError(f"unknown population '{pop_id}' (known: {', '.join(sorted(pops))})")
+        if pct < 0:
+            raise CrowdfaceError(f"population '{pop_id}' has a negative share ({pct} %)")
+    total = sum(mix.values())
+    if abs(total - 100) > 1e-6:
+        raise CrowdfaceError(f"the population mix sums to {total:g} %, not 100 %")
+    for pop_id, pct in mix.items():
+        for sex, share in (("female", female_percent), ("male", 100 - female_percent)):
+            if pct > 0 and share > 0 and sex not in pops[pop_id].sexes:
+                raise CrowdfaceError(f"population '{pop_id}' has no {sex} data; set its share or --female accordingly")
+
+
+def demographics(size: int, female_percent: float, mix: dict[str, float], seed: int) -> list[tuple[str, str]]:
+    """(sex, population) per member: exact counts on both margins, reproducibly shuffled.
+
+    Population totals and sex totals are each rounded by largest remainder; the women of
+    each population are then the cell expectations rounded by largest remainder to the
+    women's total, capped by the population's total, so both margins are exact.
+    """
+    pop_ids = list(mix)
+    pop_totals = largest_remainder(size, [mix[p] for p in pop_ids])
+    n_female = largest_remainder(size, [female_percent, 100 - female_percent])[0]
+    expected = np.array(pop_totals, dtype=float) * n_female / size
+    women = np.floor(expected).astype(int)
+    order = np.argsort(-(expected - women), kind="stable")
+    k = 0
+    while women.sum() < n_female:
+        p = order[k % len(order)]
+        if women[p] < pop_totals[p]:
+            women[p] += 1
+        k += 1
+    table = []
+    for p, total, f in zip(pop_ids, pop_totals, women):
+        table += [("female", p)] * int(f) + [("male", p)] * int(total - f)
+    rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence([seed, DEMOGRAPHICS])))
+    perm = rng.permutation(len(table))
+    return [table[i] for i in perm]
+
+
+# ---------------------------------------------------------------- the thesis's sampler
+
+def three_range(rng: np.random.Generator, low: float, high: float) -> float:
+    """Thesis 3.1.4.3.1: split [low, high] in three, pick one (2/9, 5/9, 2/9), uniform inside."""
+    third = (high - low) / 3
+    k = rng.choice(3, p=THESIS_RANGE_P)
+    return low + third * (k + rng.random())
+
+
+@dataclass
+class ThesisModel:
+    """The thesis's sampler for one population and sex.
+
+    Measures with data: mean +/- 1 SD, three ranges. Measures without data: the base
+    value x [RPDM, RPIM] of its region (average over the region's measures with data;
+    all measures with data where a region has none), three ranges. Then the asymmetry
+    adjustment: one random range per region inside +/- 5 % (min < 0 < max), a draw per
+    pair, its sign choosing the larger side, the other side set from it.
+    """
+
+    mset: MeasurementSet
+    low: np.ndarray
+    high: np.ndarray
+    derived: np.ndarray
+
+    @classmethod
+    def build(cls, pop: Population, sex: str, base_values: dict[str, float], mset: MeasurementSet) -> "ThesisModel":
+        measured = pop.measured(sex)
+        region_of = {m.id: m.region for m in mset.measurements}
+        pim = {i: (n.mean + n.sd) / n.mean for i, n in measured.items()}
+        pdm = {i: (n.mean - n.sd) / n.mean for i, n in measured.items()}
+        low, high, derived = [], [], []
+        for m in mset.measurements:
+            if m.id in measured:
+                n = measured[m.id]
+                low.append(n.mean - n.sd)
+                high.append(n.mean + n.sd)
+                derived.append(False)
+            else:
+                ids = [i for i in measured if region_of[i] == m.region] or list(measured)
+                low.append(base_values[m.id] * float(np.mean([pdm[i] for i in ids])))
+                high.append(base_values[m.id] * float(np.mean([pim[i] for i in ids])))
+                derived.append(True)
+        return cls(mset, np.array(low), np.array(high), np.array(derived))
+
+    def sample(self, rng: np.random.Generator) -> np.ndarray:
+        values = np.array([three_range(rng, lo, hi) for lo, hi in zip(self.low, self.high)])
+        par = {}
+        for k, m in enumerate(self.mset.measurements):
+            if m.side != "l":
+                continue
+            if m.region not in par:
+                par[m.region] = (-ASYMMETRY_LIMIT * rng.random(), ASYMMETRY_LIMIT * rng.random())
+            lo, hi = par[m.region]
+            a = rng.uniform(lo, hi)
+            right = self.mset.ids.index(m.pair)
+            if a >= 0:  # right side larger: the left is set from it
+                values[k] = values[right] * (1 - a)
+            else:
+                values[right] = values[k] * (1 + a)
+        return values
+
+
+# ---------------------------------------------------------------- the gaussian sampler
+
+def chain_structure(mset: MeasurementSet, variable_of: np.ndarray,
+                    n_vars: int) -> tuple[np.ndarray, list[int], list[int], list[int]]:
+    """Express every axis measure through a spanning tree of the landmark graph.
+
+    An axis measure is coordinate(A) - coordinate(B), so the measures along one axis are the
+    edges of a graph on landmarks, and each cycle is an identity (v-gn = v-n + n-gn along Y).
+    Returns H (n_vars, n_latent) and the latent variables: the variables off any cycle, and
+    for each graph component with cycles the edges of a spanning tree. Every variable is
+    H @ latent, so the identities hold exactly. Left and right measures share a variable,
+    so landmarks are taken without their side (a bilateral width joins two points).
+    Also returns the variables of components with cycles, and their latent columns.
+    """
+    def node(m, lid: str) -> str:
+        return lid.rsplit("_", 1)[0] if m.side else lid
+
+    in_cycle: set[int] = set()
+    tree_of: dict[int, list[tuple[int, float]]] = {}
+    for axis in AXES:
+        edges: dict[int, tuple[str, str]] = {}
+        for k, m in enumerate(mset.measurements):
+            if m.axis == axis:
+                edges[int(variable_of[k])] = (node(m, m.a), node(m, m.b))
+        adjacency: dict[str, list[tuple[str, int, float]]] = {}
+        for var, (a, b) in edges.items():
+            adjacency.setdefault(a, []).append((b, var, 1.0))
+            adjacency.setdefault(b, []).append((a, var, -1.0))
+        seen: set[str] = set()
+        for root in adjacency:
+            if root in seen:
+                continue
+            # Breadth-first spanning tree; path[n] = coordinate(root) - coordinate(n) in tree edges.
+            path = {root: {}}
+            component_edges, tree_edges = set(), set()
+            queue = [root]
+            seen.add(root)
+            while queue:
+                u = queue.pop(0)
+                for w, var, sign in adjacency[u]:
+                    component_edges.add(var)
+                    if w not in seen:
+                        seen.add(w)
+                        tree_edges.add(var)
+                        step = dict(path[u])
+                        step[var] = step.get(var, 0.0) + sign  # coord(u) - coord(w) = sign * var
+                        path[w] = step
+                        queue.append(w)
+            if len(component_edges) == len(tree_edges):
+                continue  # no cycle: its variables stay free
+            in_cycle.update(component_edges)
+            for var in component_edges:
+                a, b = edges[var]
+                combo: dict[int, float] = {}
+                for t, c in path[b].items():
+                    combo[t] = combo.get(t, 0.0) + c
+                for t, c in path[a].items():
+                    combo[t] = combo.get(t, 0.0) - c
+                tree_of[var] = [(t, c) for t, c in combo.items() if abs(c) > 1e-12]
+    tree_vars = {t for combo in tree_of.values() for t, _ in combo}
+    latent = [v for v in range(n_vars) if v not in in_cycle or v in tree_vars]
+    col = {v: j for j, v in enumerate(latent)}
+    H = np.zeros((n_vars, len(latent)))
+    for v in range(n_vars):
+        if v in tree_of:
+            for t, c in tree_of[v]:
+                H[v, col[t]] += c
+        else:
+            H[v, col[v]] = 1.0
+    return H, latent, sorted(in_cycle), [col[v] for v in sorted(tree_vars)]
+
+
+def fit_chain_covariance(H: np.ndarray, prior: np.ndarray, target_var: np.ndarray, weight: np.ndarray,
+                         prior_weight: float = 0.05) -> np.ndarray:
+    """Covariance K (PSD) of tree-edge variables whose implied variances diag(H K H') match.
+
+    K = L L' with L lower-triangular, fitted by weighted least squares on the relative
+    variance errors, lightly pulled toward the prior covariance off the diagonal. The
+    identities fix which variances are reachable; where the targets disagree (a published
+    sum that is not the sum of the published parts) the fit splits the difference by weight.
+    """
+    from scipy.optimize import least_squares
+
+    n = prior.shape[0]
+    il = np.tril_indices(n)
+    iu = np.triu_indices(n, 1)
+    scale = np.sqrt(np.outer(np.diag(prior), np.diag(prior)))
+    start = np.linalg.cholesky(prior + 1e-6 * np.diag(np.diag(prior)))[il]
+    rows_w = weight / target_var
+
+    def unpack(theta: np.ndarray) -> np.ndarray:
+        L = np.zeros((n, n))
+        L[il] = theta
+        return L
+
+    def residuals(theta: np.ndarray) -> np.ndarray:
+        L = unpack(theta)
+        K = L @ L.T
+        implied = np.einsum("ij,jk,ik->i", H, K, H)
+        return np.concatenate([weight * (implied / target_var - 1), prior_weight * ((K - prior) / scale)[iu]])
+
+    def jacobian(theta: np.ndarray) -> np.ndarray:
+        L = unpack(theta)
+        # d(h' L L' h)/dL = 2 (h h' L); d K_ij / d L_ab = delta_ia L_jb + delta_ja L_ib
+        HL = H @ L
+        J1 = 2 * (H[:, :, None] * HL[:, None, :]) * rows_w[:, None, None]
+        eye = np.eye(n)
+        dK = eye[:, None, :, None] * L[None, :, None, :] + eye[None, :, :, None] * L[:, None, None, :]
+        J2 = prior_weight * (dK / scale[:, :, None, None])[iu]
+        return np.concatenate([J1[:, il[0], il[1]], J2[:, il[0], il[1]]])
+
+    fit = least_squares(residuals, start, jac=jacobian, method="lm", ftol=1e-7, xtol=1e-7, max_nfev=400)
+    L = unpack(fit.x)
+    return L @ L.T
+
+
+@dataclass
+class GaussianModel:
+    mset: MeasurementSet
+    norms: dict[str, Norm]
+    variable_of: np.ndarray  # (M,) latent variable of each measurement (a left/right pair shares one)
+    offset: np.ndarray  # (M,) side mean minus the pair's mean, so each side keeps its own mean
+    side_sign: np.ndarray  # (M,) +1 left, -1 right, 0 unpaired
+    asym_group: np.ndarray  # (M,) which asymmetry draw a paired measure uses (-1: none)
+    n_asym_groups: int
+    H: np.ndarray  # (V, K): variables = H @ latent (identities hold by construction)
+    latent_mean: np.ndarray  # (K,)
+    factor: np.ndarray  # (K, K): latent covariance = factor @ factor.T
+    mean: np.ndarray  # (V,) model mean of each variable
+    sd: np.ndarray  # (V,) model SD of each variable, for truncation
+    cov: np.ndarray  # (V, V)
+    correlation_source: str
+
+    @classmethod
+    def build(cls, pop: Population, sex: str, base_values: dict[str, float], mset: MeasurementSet,
+              pops: dict[str, Population] | None = None) -> "GaussianModel":
+        norms = complete_norms(pop, sex, base_values, mset, pops)
+        var_ids: list[str] = []
+        variable_of = np.zeros(len(mset), dtype=int)
+        for k, m in enumerate(mset.measurements):
+            key = m.bilateral_id
+            if key not in var_ids:
+                var_ids.append(key)
+            variable_of[k] = var_ids.index(key)
+        n_vars = len(var_ids)
+        members = [[k for k in range(len(mset)) if variable_of[k] == v] for v in range(n_vars)]
+        mean = np.array([np.mean([norms[mset.ids[k]].mean for k in ks]) for ks in members])
+        sd = np.array([np.mean([norms[mset.ids[k]].sd for k in ks]) for ks in members])
+        offset = np.array([norms[m.id].mean - mean[variable_of[k]] for k, m in enumerate(mset.measurements)])
+        side_sign = np.array([{"l": 1.0, "r": -1.0}.get(m.side, 0.0) for m in mset.measurements])
+        paired = np.array([len(ks) > 1 for ks in members])
+        # The asymmetry factor adds variance (sd^2 + mean^2) E[a^2] / 4: take it out beforehand.
+        e = ASYMMETRY_SECOND_MOMENT / 4
+        sd = np.where(paired, np.sqrt(np.maximum(sd**2 - mean**2 * e, 0.25 * sd**2) / (1 + e)), sd)
+
+        pairs, source = correlation_pairs(pop, sex, pops)
+        rho0 = general_size_correlation()
+        corr = np.full((n_vars, n_vars), rho0)
+        np.fill_diagonal(corr, 1.0)
+        for (a, b), r in pairs.items():
+            va, vb = _var_of(a, var_ids), _var_of(b, var_ids)
+            if va is not None and vb is not None and va != vb:
+                corr[va, vb] = corr[vb, va] = r
+        corr = nearest_correlation(corr)
+        cov = corr * np.outer(sd, sd)
+
+        H, latent, cycle_vars, cycle_latent = chain_structure(mset, variable_of, n_vars)
+        # Means: the latent values whose implied means fit every target mean (in SD units),
+        # trusting measured norms over transferred ones over rule-derived ones.
+        trust = np.array([min(TRUST[_derivation(norms[mset.ids[k]])] for k in ks) for ks in members])
+        w = trust / sd
+        latent_mean = np.linalg.lstsq(H * w[:, None], mean * w, rcond=None)[0]
+        latent_cov = cov[np.ix_(latent, latent)].copy()
+        if cycle_latent:
+            K = fit_chain_covariance(H[np.ix_(cycle_vars, cycle_latent)],
+                                     latent_cov[np.ix_(cycle_latent, cycle_latent)], np.diag(cov)[cycle_vars],
+                                     trust[cycle_vars])
+            latent_cov[np.ix_(cycle_latent, cycle_latent)] = K
+        latent_cov = _nearest_psd(latent_cov)
+        w_, v_ = np.linalg.eigh(latent_cov)
+        factor = v_ * np.sqrt(np.clip(w_, 0, None))
+        var_cov = H @ latent_cov @ H.T
+        # Paired measures on one cycle share an asymmetry draw, so each side's chain still
+        # adds up (os-or = os-ps + ps-pi + pi-or on the left and on the right).
+        parent = list(range(n_vars))
+
+        def find(x: int) -> int:
+            while parent[x] != x:
+                parent[x] = parent[parent[x]]
+                x = parent[x]
+            return x
+        for j in cycle_latent:
+            nz = [int(i) for i in np.nonzero(np.abs(H[:, j]) > 1e-9)[0] if paired[i]]
+            for i in nz[1:]:
+                parent[find(i)] = find(nz[0])
+        roots = sorted({find(v) for v in range(n_vars) if paired[v]})
+        group_of_var = {v: roots.index(find(v)) for v in range(n_vars) if paired[v]}
+        asym_group = np.array([group_of_var.get(int(variable_of[k]), -1) for k in range(len(mset))])
+        return cls(mset, norms, variable_of, offset, side_sign, asym_group, len(roots), H, latent_mean, factor,
+                   H @ latent_mean, np.sqrt(np.clip(np.diag(var_cov), 0, None)), var_cov, source)
+
+    def model_mean(self) -> np.ndarray:
+        """Expected value (M,) of each measurement."""
+        return self.mean[self.variable_of] + self.offset
+
+    def model_sd(self) -> np.ndarray:
+        """Untruncated SD (M,) of each measurement, asymmetry included."""
+        mu = self.model_mean()
+        s = self.sd[self.variable_of]
+        e = np.where(self.side_sign != 0, ASYMMETRY_SECOND_MOMENT / 4, 0.0)
+        return np.sqrt(s**2 * (1 + e) + mu**2 * e)
+
+    def model_correlation(self) -> np.ndarray:
+        """Correlation (M, M) of the measurements before asymmetry."""
+        d = np.sqrt(np.clip(np.diag(self.cov), 1e-12, None))
+        c = self.cov / np.outer(d, d)
+        return c[np.ix_(self.variable_of, self.variable_of)]
+
+    def sample(self, rng: np.random.Generator, truncate_sd: float) -> np.ndarray:
+        n_latent = len(self.latent_mean)
+        for _attempt in range(1000):
+            z = rng.standard_normal(n_latent)
+            x = self.H @ (self.latent_mean + self.factor @ z)
+            if np.all(np.abs(x - self.mean) <= truncate_sd * self.sd + 1e-9):
+                break
+        else:
+            raise CrowdfaceError(f"could not draw a member within +/- {truncate_sd} SD; use a larger --truncate")
+        # Per region of asymmetry: PAR = [lo, hi] with lo < 0 < hi inside +/- 5 %, a draw inside it.
+        lo = -ASYMMETRY_LIMIT * rng.random(self.n_asym_groups)
+        hi = ASYMMETRY_LIMIT * rng.random(self.n_asym_groups)
+        a = lo + (hi - lo) * rng.random(self.n_asym_groups)
+        factor = np.ones(len(self.mset))
+        paired = self.asym_group >= 0
+        factor[paired] = 1 + self.side_sign[paired] * a[self.asym_group[paired]] / 2
+        return (x[self.variable_of] + self.offset) * factor
+
+
+def _nearest_psd(cov: np.ndarray, floor: float = 1e-9) -> np.ndarray:
+    w, v = np.linalg.eigh((cov + cov.T) / 2)
+    return (v * np.maximum(w, floor * max(w.max(), 1.0))) @ v.T
+
+
+def _var_of(measure_id: str, var_ids: list[str]) -> int | None:
+    key = measure_id[:-2] if measure_id.endswith(("_l", "_r")) else measure_id
+    return var_ids.index(key) if key in var_ids else None
+
+
+# ---------------------------------------------------------------- the crowd
+
+@dataclass
+class MemberDraw:
+    index: int
+    sex: str
+    population: str
+    values: np.ndarray  # (M,) mm, in measurement-set order
+    derived: np.ndarray  # (M,) bool
+
+
+class CrowdSampler:
+    """Samples members of one crowd request; models are built once per population and sex."""
+
+    def __init__(self, size: int, female_percent: float, mix: dict[str, float], seed: int,
+                 sampler: str, base_values: dict[str, float], pops: dict[str, Population],
+                 truncate_sd: float = 3.0, mset: MeasurementSet | None = None):
+        if sampler not in SAMPLERS:
+            raise CrowdfaceError(f"unknown sampler '{sampler}' (use {' or '.join(SAMPLERS)})")
+        if not truncate_sd > 0:
+            raise CrowdfaceError(f"--truncate must be a positive number of SDs, got {truncate_sd}")
+        validate_request(size, female_percent, mix, pops)
+        self.mset = mset or load_measurement_set()
+        missing = [m for m in self.mset.ids if m not in base_values]
+        if missing:
+            raise CrowdfaceError(f"base values lack {', '.join(missing[:5])}")
+        self.seed, self.sampler, self.truncate_sd = int(seed), sampler, float(truncate_sd)
+        self.table = demographics(size, female_percent, mix, self.seed)
+        self.base_values, self.pops = base_values, pops
+        self._models: dict[tuple[str, str], object] = {}
+
+    def model(self, pop_id: str, sex: str):
+        key = (pop_id, sex)
+        if key not in self._models:
+            pop = self.pops[pop_id]
+            if self.sampler == "thesis":
+                self._models[key] = ThesisModel.build(pop, sex, self.base_values, self.mset)
+            else:
+                self._models[key] = GaussianModel.build(pop, sex, self.base_values, self.mset, self.pops)
+        return self._models[key]
+
+    def member(self, index: int) -> MemberDraw:
+        sex, pop_id = self.table[index]
+        model = self.model(pop_id, sex)
+        rng = member_rng(self.seed, index)
+        if isinstance(model, ThesisModel):
+            values, derived = model.sample(rng), model.derived
+        else:
+            values = model.sample(rng, self.truncate_sd)
+            derived = np.array([model.norms[i].derived for i in self.mset.ids])
+        return MemberDraw(index, sex, pop_id, values, derived)
+
+    def members(self, indices=None) -> list[MemberDraw]:
+        indices = range(len(self.table)) if indices is None else indices
+        return [self.member(i) for i in indices]
+
+
+
+def _derivation(norm: Norm) -> str:
+    return norm.method if norm.derived else "data"
