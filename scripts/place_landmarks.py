@@ -216,9 +216,11 @@ def main() -> None:
     put("obs_l", obs, "upper end of the auricle's line of attachment to the head (front)")
     obi = pick(attach, -S[attach, 1] + 0.5 * S[attach, 2])
     put("obi_l", obi, "lower end of the auricle's line of attachment (earlobe to cheek)")
-    t_c = attach[np.abs(S[attach, 1] - ear_mid) < 6]
-    t = pick(t_c, -np.abs(S[t_c, 1] - ear_mid) * 0.3 + S[t_c, 0] * 0.3 + S[t_c, 2] * 0.1)
-    put("t_l", t, "tragion: the ear's front edge at mid-ear height, over the upper edge of the tragus")
+    # The tragus notch sits above the ear's middle: 15 % of the ear's length higher.
+    t_level = ear_mid + 0.15 * (S[sa, 1] - S[sba, 1])
+    t_c = attach[np.abs(S[attach, 1] - t_level) < 6]
+    t = pick(t_c, -np.abs(S[t_c, 1] - t_level) * 0.3 + S[t_c, 0] * 0.3 + S[t_c, 2] * 0.1)
+    put("t_l", t, "tragion: the ear's front edge at the upper edge of the tragus (15 % of ear length above mid-ear)")
 
     not_ear = np.setdiff1d(left, ear)
     vault = not_ear[(S[not_ear, 1] > S[sa, 1] + 10)]
@@ -275,10 +277,10 @@ def main() -> None:
     alae = np.intersect1d(strongly_moved(targets / "nose" / "nose-flaring-incr.target.gz", 0.1), left)
     al = pick(alae, S[alae, 0])
     put("al_l", al, "most lateral point of the ala (alar region from MakeHuman's nose-flaring target)")
-    nostril = np.intersect1d(strongly_moved(targets / "nose" / "nose-nostrils-width-incr.target.gz", 0.3), left)
-    crease = nostril[(S[nostril, 0] <= S[al, 0] + 0.5) & (np.abs(S[nostril, 1] - S[al, 1]) < 5)]
-    ac = pick(crease, -S[crease, 2])
-    put("ac_l", ac, "alar crease: most posterior point of the alar base where it meets the cheek")
+    near_al = outer[(np.linalg.norm(S[outer] - S[al], axis=1) < 5) & (S[outer, 2] < S[al, 2] - 1.5)
+                    & (S[outer, 0] > 0)]
+    ac = pick(near_al, -S[near_al, 2] - np.abs(S[near_al, 1] - S[al, 1]))
+    put("ac_l", ac, "alar curvature point: the alar-cheek junction just behind al (most posterior skin point within 5 mm)")
     base = alae[S[alae, 0] < S[al, 0] - 2]
     sbal = pick(base, -S[base, 1] - 0.3 * S[base, 2])
     put("sbal_l", sbal, "subalare: lowest point of the alar base, where it meets the upper lip")

@@ -32,6 +32,7 @@ class Measurement:
     centre: str | None = None
     pair: str | None = None  # the other side's measurement id
     side: str | None = None  # l or r
+    role: str = "measure"  # or "link": ties two landmark conventions (n-se)
 
     @property
     def landmarks(self) -> tuple[str, str]:
@@ -128,5 +129,5 @@ def load_measurement_set() -> MeasurementSet:
         if d["region"] not in REGIONS:
             raise CrowdfaceError(f"{DATA_FILE}: measurement {d['id']} has unknown region {d['region']}")
         measurements.append(Measurement(d["id"], d["name"], a, b, d["axis"], d["region"], d["thesis_moves"],
-                                        d.get("centre"), d.get("pair"), d.get("side")))
+                                        d.get("centre"), d.get("pair"), d.get("side"), d.get("role", "measure")))
     return MeasurementSet(measurements, landmarks)

@@ -31,6 +31,9 @@ THESIS_RANGE_P = np.array([2 / 9, 5 / 9, 2 / 9])  # 22.222 % / 55.556 % / 22.222
 ASYMMETRY_SECOND_MOMENT = 2 * ASYMMETRY_LIMIT**2 / 9
 # How much a norm counts when identities force a compromise between norms that disagree.
 TRUST = {"data": 1.0, "transfer": 0.3, "rule": 0.1}
+# A "link" measure (n-se) only ties two landmark conventions together; it holds firm, so the
+# sellion-based and nasion-based measures move together instead of pulling n and se apart.
+LINK_TRUST = 10.0
 
 
 def member_rng(seed: int, index: int, stream: int = MEASURE_STREAM) -> np.random.Generator:
@@ -332,7 +335,8 @@ class GaussianModel:
         H, latent, cycle_vars, cycle_latent = chain_structure(mset, variable_of, n_vars)
         # Means: the latent values whose implied means fit every target mean (in SD units),
         # trusting measured norms over transferred ones over rule-derived ones.
-        trust = np.array([min(TRUST[_derivation(norms[mset.ids[k]])] for k in ks) for ks in members])
+        trust = np.array([max(min(TRUST[_derivation(norms[mset.ids[k]])] for k in ks),
+                              LINK_TRUST if mset.measurements[ks[0]].role == "link" else 0.0) for ks in members])
         w = trust / sd
         latent_mean = np.linalg.lstsq(H * w[:, None], mean * w, rcond=None)[0]
         latent_cov = cov[np.ix_(latent, latent)].copy()
@@ -341,6 +345,7 @@ class GaussianModel:
                                      latent_cov[np.ix_(cycle_latent, cycle_latent)], np.diag(cov)[cycle_vars],
                                      trust[cycle_vars])
             latent_cov[np.ix_(cycle_latent, cycle_latent)] = K
+            latent_cov = _shrink_cross_covariance(latent_cov, cycle_latent)
         latent_cov = _nearest_psd(latent_cov)
         w_, v_ = np.linalg.eigh(latent_cov)
         factor = v_ * np.sqrt(np.clip(w_, 0, None))
@@ -398,6 +403,20 @@ class GaussianModel:
         paired = self.asym_group >= 0
         factor[paired] = 1 + self.side_sign[paired] * a[self.asym_group[paired]] / 2
         return (x[self.variable_of] + self.offset) * factor
+
+
+def _shrink_cross_covariance(cov: np.ndarray, block: list[int]) -> np.ndarray:
+    """Scale the covariances between `block` and the rest until the matrix is positive
+    semi-definite; the variances (and the block's own structure) are kept exactly."""
+    inside = np.zeros(len(cov), bool)
+    inside[block] = True
+    cross = np.outer(inside, ~inside) | np.outer(~inside, inside)
+    tolerance = -1e-9 * np.abs(np.diag(cov)).max()
+    for factor in np.linspace(1.0, 0.0, 21):
+        trial = np.where(cross, cov * factor, cov)
+        if np.linalg.eigvalsh(trial).min() >= tolerance:
+            return trial
+    return trial
 
 
 def _nearest_psd(cov: np.ndarray, floor: float = 1e-9) -> np.ndarray:

@@ -1,0 +1,199 @@
+"""Exports: OBJ (+ one shared MTL) per member, GLB per member, and one gallery GLB.
+
+Units: OBJ positions are millimetres (the header says so); glTF positions are metres,
+Y up, as the glTF 2.0 specification requires. Every member shares the base mesh's
+topology and UV layout, so the static parts (UVs, faces, glTF indices) are built once.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import struct
+from dataclasses import dataclass
+
+import numpy as np
+
+from crowdface.basemesh import BaseMesh
+
+MTL_NAME = "crowd.mtl"
+MATERIAL = "crowdface_skin"
+SKIN_RGBA = [0.80, 0.64, 0.55, 1.0]
+
+
+@dataclass
+class Topology:
+    """The static part of an export: which vertices, polygons and UVs it keeps."""
+
+    vertices: np.ndarray  # kept vertex ids (into the base mesh)
+    faces: list[np.ndarray]  # polygons over kept vertices (renumbered)
+    face_uvs: list[np.ndarray]
+    uvs: np.ndarray
+    triangles: np.ndarray  # (T, 3) over kept vertices
+    # glTF wants one UV per vertex: corners are split where a vertex has several UVs.
+    gl_source: np.ndarray  # (G,) kept-vertex index of each glTF vertex
+    gl_uv: np.ndarray  # (G, 2) glTF UVs (V flipped: glTF's origin is top-left)
+    gl_indices: np.ndarray  # (T*3,) uint32
+    obj_static: str  # the vt and f lines, identical for every member
+
+
+def build_topology(base: BaseMesh, keep: np.ndarray | None = None) -> Topology:
+    n_all = len(base.positions)
+    keep_mask = np.ones(n_all, bool) if keep is None else np.isin(np.arange(n_all), keep)
+    faces, face_uvs = [], []
+    for f, t in zip(base.faces, base.face_uvs):
+        if keep_mask[f].all():
+            faces.append(f)
+            face_uvs.append(t)
+    used = np.unique(np.concatenate(faces))
+    new_id = np.full(n_all, -1)
+    new_id[used] = np.arange(len(used))
+    faces = [new_id[f] for f in faces]
+    tris, tri_uv = [], []
+    for f, t in zip(faces, face_uvs):
+        for j in range(1, len(f) - 1):
+            tris.append((f[0], f[j], f[j + 1]))
+            tri_uv.append((t[0], t[j], t[j + 1]) if len(t) == len(f) else (-1, -1, -1))
+    tris = np.asarray(tris, dtype=np.int64)
+    tri_uv = np.asarray(tri_uv, dtype=np.int64)
+    pairs = np.stack([tris.ravel(), tri_uv.ravel()], axis=1)
+    unique, inverse = np.unique(pairs, axis=0, return_inverse=True)
+    uvs = base.uvs
+    gl_uv = np.where(unique[:, 1:2] >= 0, uvs[np.maximum(unique[:, 1], 0)], 0.0)
+    gl_uv = np.c_[gl_uv[:, 0], 1.0 - gl_uv[:, 1]]
+    lines = ["\n".join(f"vt {u:.6f} {v:.6f}" for u, v in uvs), f"usemtl {MATERIAL}", "s 1"]
+    lines.append("\n".join("f " + " ".join(f"{a + 1}/{b + 1}" for a, b in zip(f, t)) for f, t in zip(faces, face_uvs)))
+    return Topology(used, faces, face_uvs, uvs, tris, unique[:, 0], gl_uv.astype(np.float32),
+                    inverse.ravel().astype(np.uint32), "\n".join(lines) + "\n")
+
+
+def obj_text(topology: Topology, positions_mm: np.ndarray, name: str) -> str:
+    """OBJ of one member: positions (V, 3) in mm over the whole base mesh."""
+    p = positions_mm[topology.vertices]
+    header = (f"# crowdface member {name}\n# units: millimetres; Y up, Z forward, +X the subject's left\n"
+              f"mtllib {MTL_NAME}\no {name}\n")
+    verts = "\n".join(f"v {x:.4f} {y:.4f} {z:.4f}" for x, y, z in p.tolist())
+    return header + verts + "\n" + topology.obj_static
+
+
+def mtl_text() -> str:
+    r, g, b, _a = SKIN_RGBA
+    return (f"# crowdface shared material: every member uses the base mesh's UV layout\n"
+            f"newmtl {MATERIAL}\nKd {r:.3f} {g:.3f} {b:.3f}\nKa 0 0 0\nKs 0.05 0.05 0.05\nNs 20\nd 1\nillum 2\n")
+
+
+def vertex_normals(positions: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    a, b, c = positions[triangles[:, 0]], positions[triangles[:, 1]], positions[triangles[:, 2]]
+    fn = np.cross(b - a, c - a)
+    n = np.zeros_like(positions)
+    for k in range(3):
+        np.add.at(n, triangles[:, k], fn)
+    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+
+
+class _GlbBuilder:
+    def __init__(self):
+        self.blob = bytearray()
+        self.views: list[dict] = []
+        self.accessors: list[dict] = []
+
+    def add(self, array: np.ndarray, component: int, kind: str, target: int | None = None,
+            minmax: bool = False) -> int:
+        data = np.ascontiguousarray(array).tobytes()
+        while len(self.blob) % 4:
+            self.blob.append(0)
+        view = {"buffer": 0, "byteOffset": len(self.blob), "byteLength": len(data)}
+        if target:
+            view["target"] = target
+        self.blob.extend(data)
+        self.views.append(view)
+        count = array.shape[0]
+        acc = {"bufferView": len(self.views) - 1, "componentType": component, "count": int(count), "type": kind}
+        if minmax:
+            acc["min"] = [float(v) for v in array.min(axis=0)]
+            acc["max"] = [float(v) for v in array.max(axis=0)]
+        self.accessors.append(acc)
+        return len(self.accessors) - 1
+
+    def glb(self, gltf: dict) -> bytes:
+        while len(self.blob) % 4:
+            self.blob.append(0)
+        gltf["buffers"] = [{"byteLength": len(self.blob)}]
+        gltf["bufferViews"] = self.views
+        gltf["accessors"] = self.accessors
+        text = json.dumps(gltf, separators=(",", ":")).encode()
+        text += b" " * ((4 - len(text) % 4) % 4)
+        total = 12 + 8 + len(text) + 8 + len(self.blob)
+        return (struct.pack("<III", 0x46546C67, 2, total) + struct.pack("<II", len(text), 0x4E4F534A) + text
+                + struct.pack("<II", len(self.blob), 0x004E4942) + bytes(self.blob))
+
+
+FLOAT, UINT32 = 5126, 5125
+ARRAY_BUFFER, ELEMENT_ARRAY_BUFFER = 34962, 34963
+
+
+def _material() -> list[dict]:
+    return [{"name": MATERIAL, "pbrMetallicRoughness": {"baseColorFactor": SKIN_RGBA, "metallicFactor": 0.0,
+                                                          "roughnessFactor": 0.6}}]
+
+
+def _member_attributes(builder: _GlbBuilder, topology: Topology, positions_mm: np.ndarray,
+                       offset_m=(0.0, 0.0, 0.0)) -> dict:
+    kept = positions_mm[topology.vertices]
+    normals = vertex_normals(kept, topology.triangles)[topology.gl_source].astype(np.float32)
+    pos = (kept[topology.gl_source] / 1000.0).astype(np.float32)
+    return {"POSITION": builder.add(pos, FLOAT, "VEC3", ARRAY_BUFFER, minmax=True),
+            "NORMAL": builder.add(normals, FLOAT, "VEC3", ARRAY_BUFFER)}
+
+
+def member_glb(topology: Topology, positions_mm: np.ndarray, name: str) -> bytes:
+    b = _GlbBuilder()
+    attrs = _member_attributes(b, topology, positions_mm)
+    attrs["TEXCOORD_0"] = b.add(topology.gl_uv, FLOAT, "VEC2", ARRAY_BUFFER)
+    indices = b.add(topology.gl_indices, UINT32, "SCALAR", ELEMENT_ARRAY_BUFFER)
+    gltf = {"asset": {"version": "2.0", "generator": "crowdface"},
+            "extras": {"units": "metres", "up": "Y"},
+            "scene": 0, "scenes": [{"nodes": [0]}], "nodes": [{"name": name, "mesh": 0}],
+            "meshes": [{"name": name, "primitives": [{"attributes": attrs, "indices": indices, "material": 0}]}],
+            "materials": _material()}
+    return b.glb(gltf)
+
+
+def gallery_glb(topology: Topology, members: list[tuple[str, np.ndarray]], spacing_m: float = 0.35) -> bytes:
+    """Every member on a grid (rows of busts), sharing one index buffer and one UV buffer."""
+    b = _GlbBuilder()
+    uv = b.add(topology.gl_uv, FLOAT, "VEC2", ARRAY_BUFFER)
+    indices = b.add(topology.gl_indices, UINT32, "SCALAR", ELEMENT_ARRAY_BUFFER)
+    columns = max(1, math.ceil(math.sqrt(len(members))))
+    nodes, meshes = [], []
+    for k, (name, positions_mm) in enumerate(members):
+        attrs = _member_attributes(b, topology, positions_mm)
+        attrs["TEXCOORD_0"] = uv
+        meshes.append({"name": name, "primitives": [{"attributes": attrs, "indices": indices, "material": 0}]})
+        row, col = divmod(k, columns)
+        nodes.append({"name": name, "mesh": k, "translation": [col * spacing_m, 0.0, -row * spacing_m],
+                      "extras": {"member": name}})
+    gltf = {"asset": {"version": "2.0", "generator": "crowdface"}, "extras": {"units": "metres", "up": "Y"},
+            "scene": 0, "scenes": [{"nodes": list(range(len(nodes)))}], "nodes": nodes, "meshes": meshes,
+            "materials": _material()}
+    return b.glb(gltf)
+
+
+def read_glb(data: bytes) -> tuple[dict, bytes]:
+    """(glTF JSON, binary chunk) of a GLB; for tests and re-measuring exports."""
+    magic, version, total = struct.unpack_from("<III", data, 0)
+    if magic != 0x46546C67 or version != 2 or total != len(data):
+        raise ValueError("not a glTF 2.0 binary")
+    jlen, _ = struct.unpack_from("<II", data, 12)
+    gltf = json.loads(data[20:20 + jlen])
+    blen, _ = struct.unpack_from("<II", data, 20 + jlen)
+    return gltf, data[28 + jlen:28 + jlen + blen]
+
+
+def glb_accessor(gltf: dict, blob: bytes, index: int) -> np.ndarray:
+    acc = gltf["accessors"][index]
+    view = gltf["bufferViews"][acc["bufferView"]]
+    dtype = {FLOAT: np.float32, UINT32: np.uint32}[acc["componentType"]]
+    width = {"SCALAR": 1, "VEC2": 2, "VEC3": 3}[acc["type"]]
+    arr = np.frombuffer(blob, dtype=dtype, count=acc["count"] * width, offset=view["byteOffset"])
+    return arr.reshape(acc["count"], width) if width > 1 else arr

@@ -1,0 +1,275 @@
+"""Faces: requested measurements -> landmarks (solver) -> meshes (rig) -> files.
+
+Everything that is the same for every member (the rig operator, the solver's factorised
+system, the export topology) is built once per base mesh; members are processed in
+batches, so the per-member cost is a few small matrix products.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import scipy.sparse as sp
+
+from crowdface.atomic import atomic_write_bytes, atomic_write_text
+from crowdface.basemesh import LANDMARK_FORMAT, BaseMesh, load_base_mesh
+from crowdface.crowd import requested_matrix
+from crowdface.errors import CrowdfaceError
+from crowdface.export import MTL_NAME, Topology, build_topology, gallery_glb, member_glb, mtl_text, obj_text
+from crowdface.measurements import MeasurementSet, load_measurement_set
+from crowdface.populations import complete_norms, load_populations
+from crowdface.rig import Rig, load_rig, neck_levels
+from crowdface.solver import SOLVERS, JointSolver, solve_thesis
+
+MESH_DIR = "meshes"
+BATCH = 128
+
+
+@dataclass
+class FaceEngine:
+    """Solver, rig and export topologies of one base mesh, built once."""
+
+    base: BaseMesh
+    mset: MeasurementSet
+    rig: Rig
+    solver: JointSolver
+    base_landmarks: np.ndarray  # (L, 3) mm
+    head_vertices: np.ndarray  # vertices of the head-and-neck region (what the rig moves, and a bust)
+    skin_tris: np.ndarray  # (T, 3) skin triangles of the head, checked for folds
+    skin_normals: np.ndarray  # (T, 3) their base normals
+    neighbours: object  # sparse (V_skin, V_skin) adjacency of the skin
+    degree: np.ndarray  # (V_skin,) neighbour counts
+    pinned: np.ndarray  # (V_skin,) True for landmark vertices and vertices the rig keeps still
+
+    def solve(self, targets: np.ndarray, sd: np.ndarray, derived: np.ndarray | None = None,
+              mode: str = "joint") -> np.ndarray:
+        """Landmarks (N, L, 3) mm for requests (N, M) mm; sd and derived weight the joint solver."""
+        if mode not in SOLVERS:
+            raise CrowdfaceError(f"unknown solver '{mode}' (use {' or '.join(SOLVERS)})")
+        if mode == "thesis":
+            return np.array([solve_thesis(self.mset, self.base_landmarks, t) for t in np.atleast_2d(targets)])
+        return self.solver.solve(targets, sd, derived)
+
+    def deform(self, landmarks: np.ndarray) -> np.ndarray:
+        """Meshes (N, V, 3) mm for landmarks (N, L, 3) mm: the linear rig, then untangling."""
+        positions = self.rig.deform_batch(landmarks)
+        for k in range(len(positions)):
+            positions[k] = self.untangle(positions[k])
+        return positions
+
+    def flipped(self, positions: np.ndarray) -> np.ndarray:
+        """Skin triangles whose normal turned more than 90 degrees from the base mesh's."""
+        t = self.skin_tris
+        n = np.cross(positions[t[:, 1]] - positions[t[:, 0]], positions[t[:, 2]] - positions[t[:, 0]])
+        return np.einsum("tc,tc->t", n, self.skin_normals) <= 0
+
+    def untangle(self, positions: np.ndarray, rounds: int = 30) -> np.ndarray:
+        """Fold repair: where a far-out request folds a few triangles (two landmarks a few
+        mm apart pulled in different directions), relax the displacement of the folded
+        triangles' vertices toward their neighbours' until no triangle is flipped. Landmark
+        vertices never move, so the request is still met; a mesh without folds is untouched."""
+        bad = self.flipped(positions)
+        if not bad.any():
+            return positions
+        disp = positions - self.base.positions
+        for _ in range(rounds):
+            verts = np.unique(self.skin_tris[bad])
+            verts = verts[~self.pinned[verts]]
+            # Grow the relaxed patch by one ring each round it does not suffice.
+            patch = verts
+            for _ in range(2):
+                ring = np.unique(self.neighbours[patch].indices) if len(patch) else patch
+                patch = np.union1d(patch, ring[~self.pinned[ring]])
+            for _ in range(10):
+                disp[patch] = (self.neighbours[patch] @ disp[:self.neighbours.shape[1]]) / self.degree[patch, None]
+            positions = self.base.positions + disp
+            bad = self.flipped(positions)
+            if not bad.any():
+                break
+        return positions
+
+    def landmarks_on(self, positions: np.ndarray) -> np.ndarray:
+        """Landmark positions (N, L, 3) read off meshes (N, V, 3) through the landmark file."""
+        out = np.zeros((len(positions), len(self.mset.landmark_ids), 3))
+        for k, lid in enumerate(self.mset.landmark_ids):
+            lm = self.base.landmarks[lid]
+            out[:, k] = np.einsum("nvc,v->nc", positions[:, lm.vertices], lm.weights)
+        return out
+
+    def measure_meshes(self, positions: np.ndarray) -> np.ndarray:
+        return self.mset.measure(self.landmarks_on(positions))
+
+
+@lru_cache(maxsize=4)
+def _engine(mesh_key: str, landmark_key: str) -> FaceEngine:
+    base = load_base_mesh(Path(mesh_key) if mesh_key else None, Path(landmark_key) if landmark_key else None)
+    mset = load_measurement_set()
+    missing = [lid for lid in mset.landmark_ids if lid not in base.landmarks]
+    if missing:
+        raise CrowdfaceError(f"landmark file {base.landmark_file} lacks landmark(s) {', '.join(missing)}")
+    rig = load_rig(base, mset.landmark_ids)
+    lm = base.landmark_positions()
+    X0 = np.array([lm[lid] for lid in mset.landmark_ids])
+    fixed_y, _ = neck_levels(base, lm)
+    head = np.where(base.positions[:, 1] > fixed_y)[0]
+    n_skin = base.skin_vertex_count
+    tris = base.skin_triangles
+    tris = tris[(base.positions[tris][:, :, 1] > fixed_y).all(axis=1)]
+    P = base.positions
+    normals = np.cross(P[tris[:, 1]] - P[tris[:, 0]], P[tris[:, 2]] - P[tris[:, 0]])
+    edges = np.concatenate([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [2, 0]]])
+    adj = sp.coo_matrix((np.ones(2 * len(edges)), (np.r_[edges[:, 0], edges[:, 1]], np.r_[edges[:, 1], edges[:, 0]])),
+                        shape=(n_skin, n_skin)).tocsr()
+    adj.data[:] = 1.0
+    degree = np.maximum(np.asarray(adj.sum(axis=1)).ravel(), 1.0)
+    pinned = np.ones(n_skin, bool)
+    pinned[head[head < n_skin]] = False
+    for lid in mset.landmark_ids:
+        verts = base.landmarks[lid].vertices
+        pinned[verts[verts < n_skin]] = True
+    return FaceEngine(base, mset, rig, JointSolver.build(mset, X0), X0, head, tris, normals, adj, degree, pinned)
+
+
+def face_engine(mesh_path: Path | None = None, landmark_path: Path | None = None) -> FaceEngine:
+    return _engine(str(mesh_path or ""), str(landmark_path or ""))
+
+
+def member_weights(doc: dict, mset: MeasurementSet) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Per member, the SD (mm) of each measurement's norm and whether it is derived."""
+    pops = load_populations()
+    base_values = doc["base_mesh"]["base_values_mm"]
+    cache: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]] = {}
+    out = []
+    for m in doc["members"]:
+        key = (m["population"], m["sex"])
+        if key not in cache:
+            if key[0] not in pops:
+                raise CrowdfaceError(f"crowd uses population '{key[0]}', which is not installed here")
+            norms = complete_norms(pops[key[0]], key[1], base_values, mset, pops)
+            cache[key] = (np.array([norms[mid].sd for mid in mset.ids]),
+                          np.array([norms[mid].derived for mid in mset.ids]))
+        out.append(cache[key])
+    return out
+
+
+def solve_members(engine: FaceEngine, targets: np.ndarray, weights: list[tuple[np.ndarray, np.ndarray]],
+                  mode: str) -> np.ndarray:
+    """Landmarks for every member; members sharing a population and sex share one solve."""
+    landmarks = np.zeros((len(targets), len(engine.mset.landmark_ids), 3))
+    groups: dict[bytes, list[int]] = {}
+    for i, (sd, derived) in enumerate(weights):
+        groups.setdefault(sd.tobytes() + derived.tobytes(), []).append(i)
+    for idx in groups.values():
+        sd, derived = weights[idx[0]]
+        for start in range(0, len(idx), BATCH):
+            chunk = idx[start:start + BATCH]
+            landmarks[chunk] = engine.solve(targets[chunk], sd, derived, mode)
+    return landmarks
+
+
+def export_landmark_file(engine: FaceEngine, topology: Topology, unit_mm: float, mesh_name: str) -> dict:
+    """The landmark file for exported meshes, in the export's own vertex numbering."""
+    new_id = np.full(len(engine.base.positions), -1)
+    new_id[topology.vertices] = np.arange(len(topology.vertices))
+    landmarks = {}
+    for lid, lm in engine.base.landmarks.items():
+        ids = new_id[lm.vertices]
+        if (ids < 0).any():
+            continue
+        landmarks[lid] = ({"vertex": int(ids[0])} if len(ids) == 1 else
+                          {"vertices": [int(i) for i in ids], "weights": [float(w) for w in lm.weights]})
+    return {"format": LANDMARK_FORMAT, "name": f"crowdface export of {engine.base.name}", "mesh": mesh_name,
+            "mesh_unit_mm": unit_mm, "axes": "Y up, Z forward (out of the face), +X toward the subject's left",
+            "vertex_numbering": "0-based indices into the exported mesh's vertex list", "skin_group": None,
+            "landmarks": landmarks}
+
+
+def build_meshes(doc: dict, out_dir: Path, *, formats: list[str], solver: str = "joint", gallery: bool = True,
+                 contact_sheet: bool = True, head_only: bool = False, mesh_path: Path | None = None,
+                 landmark_path: Path | None = None, progress: Callable[[str], None] | None = None) -> list[Path]:
+    """Solve, deform and export every member of `doc`; record achieved values in `doc`."""
+    progress = progress or (lambda _msg: None)
+    out_dir = Path(out_dir)
+    started = time.perf_counter()
+    engine = face_engine(mesh_path, landmark_path)
+    mset = engine.mset
+    progress(f"base mesh and rig ready in {time.perf_counter() - started:.2f} s")
+    targets = requested_matrix(doc, mset)
+    landmarks = solve_members(engine, targets, member_weights(doc, mset), solver)
+    full = build_topology(engine.base)
+    topology = build_topology(engine.base, engine.head_vertices) if head_only else full
+    bust = build_topology(engine.base, engine.head_vertices)
+    mesh_dir = out_dir / MESH_DIR
+    written: list[Path] = []
+    gallery_members: list[tuple[str, np.ndarray]] = []
+    sheet_members: list[tuple[str, np.ndarray]] = []
+    n = len(doc["members"])
+    achieved = np.zeros_like(targets)
+    t0 = time.perf_counter()
+    for start in range(0, n, BATCH):
+        positions = engine.deform(landmarks[start:start + BATCH])
+        achieved[start:start + BATCH] = engine.measure_meshes(positions)
+        for k, pos in enumerate(positions):
+            member = doc["members"][start + k]
+            name = member["id"]
+            if "obj" in formats:
+                path = mesh_dir / f"{name}.obj"
+                atomic_write_text(path, obj_text(topology, pos, name))
+                written.append(path)
+            if "glb" in formats:
+                path = mesh_dir / f"{name}.glb"
+                atomic_write_bytes(path, member_glb(topology, pos, name))
+                written.append(path)
+            if gallery:
+                gallery_members.append((name, pos))
+            if contact_sheet and len(sheet_members) < CONTACT_SHEET_MEMBERS:
+                sheet_members.append((name, pos))
+        done = min(start + BATCH, n)
+        elapsed = time.perf_counter() - t0
+        progress(f"faces {done}/{n} ({elapsed / done * 1000:.1f} ms per member, exports included)")
+    for member, row in zip(doc["members"], achieved):
+        for mid, value in zip(mset.ids, row):
+            member["measurements"][mid]["achieved"] = round(float(value), 4)
+    if "obj" in formats:
+        atomic_write_text(mesh_dir / MTL_NAME, mtl_text())
+    unit_files = {}
+    for fmt, unit in (("obj", 1.0), ("glb", 1000.0)):
+        if fmt in formats:
+            path = mesh_dir / f"landmarks_{fmt}.json"
+            atomic_write_text(path, json.dumps(export_landmark_file(engine, topology, unit, f"{MESH_DIR}/<member>.{fmt}"),
+                                               indent=1) + "\n")
+            unit_files[fmt] = {"unit": "millimetres" if fmt == "obj" else "metres", "mesh_unit_mm": unit,
+                               "landmark_file": str(path.relative_to(out_dir))}
+    if gallery:
+        path = out_dir / "gallery.glb"
+        atomic_write_bytes(path, gallery_glb(bust, gallery_members))
+        written.append(path)
+        path = out_dir / "gallery_landmarks.json"
+        atomic_write_text(path, json.dumps(export_landmark_file(engine, bust, 1000.0, "gallery.glb (each mesh)"),
+                                           indent=1) + "\n")
+        unit_files["gallery"] = {"unit": "metres", "mesh_unit_mm": 1000.0,
+                                 "landmark_file": "gallery_landmarks.json", "layout": "grid of busts"}
+    if contact_sheet and sheet_members:
+        from crowdface.preview import render_contact_sheet
+
+        path = out_dir / "contact_sheet.png"
+        render_contact_sheet(engine, sheet_members, path)
+        written.append(path)
+    residual = np.abs(achieved - targets)
+    doc["faces"] = {
+        "solver": solver, "region": "head only" if head_only else "full body, new head",
+        "files": unit_files, "mesh_dir": MESH_DIR, "formats": formats,
+        "accuracy_mm": {"mean_abs": round(float(residual.mean()), 4), "max_abs": round(float(residual.max()), 4)},
+    }
+    progress(f"meshes done in {time.perf_counter() - started:.1f} s; |achieved - requested| mean "
+             f"{residual.mean():.3f} mm, max {residual.max():.2f} mm")
+    return written
+
+
+CONTACT_SHEET_MEMBERS = 16
