@@ -138,36 +138,39 @@ def _material() -> list[dict]:
 
 
 def _member_attributes(builder: _GlbBuilder, topology: Topology, positions_mm: np.ndarray,
-                       offset_m=(0.0, 0.0, 0.0)) -> dict:
+                       ground_mm: float) -> dict:
     kept = positions_mm[topology.vertices]
     normals = vertex_normals(kept, topology.triangles)[topology.gl_source].astype(np.float32)
-    pos = (kept[topology.gl_source] / 1000.0).astype(np.float32)
+    pos = ((kept[topology.gl_source] - np.array([0.0, ground_mm, 0.0])) / 1000.0).astype(np.float32)
     return {"POSITION": builder.add(pos, FLOAT, "VEC3", ARRAY_BUFFER, minmax=True),
             "NORMAL": builder.add(normals, FLOAT, "VEC3", ARRAY_BUFFER)}
 
 
-def member_glb(topology: Topology, positions_mm: np.ndarray, name: str) -> bytes:
+def member_glb(topology: Topology, positions_mm: np.ndarray, name: str, ground_mm: float) -> bytes:
+    """One member; the base mesh's floor (its lowest point, `ground_mm`) lands on y = 0."""
     b = _GlbBuilder()
-    attrs = _member_attributes(b, topology, positions_mm)
+    attrs = _member_attributes(b, topology, positions_mm, ground_mm)
     attrs["TEXCOORD_0"] = b.add(topology.gl_uv, FLOAT, "VEC2", ARRAY_BUFFER)
     indices = b.add(topology.gl_indices, UINT32, "SCALAR", ELEMENT_ARRAY_BUFFER)
     gltf = {"asset": {"version": "2.0", "generator": "crowdface"},
-            "extras": {"units": "metres", "up": "Y"},
+            "extras": {"units": "metres", "up": "Y", "ground": "y = 0 is the base mesh's floor"},
             "scene": 0, "scenes": [{"nodes": [0]}], "nodes": [{"name": name, "mesh": 0}],
             "meshes": [{"name": name, "primitives": [{"attributes": attrs, "indices": indices, "material": 0}]}],
             "materials": _material()}
     return b.glb(gltf)
 
 
-def gallery_glb(topology: Topology, members: list[tuple[str, np.ndarray]], spacing_m: float = 0.35) -> bytes:
-    """Every member on a grid (rows of busts), sharing one index buffer and one UV buffer."""
+def gallery_glb(topology: Topology, members: list[tuple[str, np.ndarray]], ground_mm: float,
+                spacing_m: float = 0.35) -> bytes:
+    """Every member on a grid (rows of busts at their standing height), sharing one index
+    buffer and one UV buffer."""
     b = _GlbBuilder()
     uv = b.add(topology.gl_uv, FLOAT, "VEC2", ARRAY_BUFFER)
     indices = b.add(topology.gl_indices, UINT32, "SCALAR", ELEMENT_ARRAY_BUFFER)
     columns = max(1, math.ceil(math.sqrt(len(members))))
     nodes, meshes = [], []
     for k, (name, positions_mm) in enumerate(members):
-        attrs = _member_attributes(b, topology, positions_mm)
+        attrs = _member_attributes(b, topology, positions_mm, ground_mm)
         attrs["TEXCOORD_0"] = uv
         meshes.append({"name": name, "primitives": [{"attributes": attrs, "indices": indices, "material": 0}]})
         row, col = divmod(k, columns)

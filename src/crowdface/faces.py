@@ -206,6 +206,7 @@ def build_meshes(doc: dict, out_dir: Path, *, formats: list[str], solver: str = 
     topology = build_topology(engine.base, engine.head_vertices) if head_only else full
     bust = build_topology(engine.base, engine.head_vertices)
     mesh_dir = out_dir / MESH_DIR
+    ground_mm = float(engine.base.positions[:, 1].min())
     written: list[Path] = []
     gallery_members: list[tuple[str, np.ndarray]] = []
     sheet_members: list[tuple[str, np.ndarray]] = []
@@ -224,7 +225,7 @@ def build_meshes(doc: dict, out_dir: Path, *, formats: list[str], solver: str = 
                 written.append(path)
             if "glb" in formats:
                 path = mesh_dir / f"{name}.glb"
-                atomic_write_bytes(path, member_glb(topology, pos, name))
+                atomic_write_bytes(path, member_glb(topology, pos, name, ground_mm))
                 written.append(path)
             if gallery:
                 gallery_members.append((name, pos))
@@ -245,10 +246,11 @@ def build_meshes(doc: dict, out_dir: Path, *, formats: list[str], solver: str = 
             atomic_write_text(path, json.dumps(export_landmark_file(engine, topology, unit, f"{MESH_DIR}/<member>.{fmt}"),
                                                indent=1) + "\n")
             unit_files[fmt] = {"unit": "millimetres" if fmt == "obj" else "metres", "mesh_unit_mm": unit,
-                               "landmark_file": str(path.relative_to(out_dir))}
+                               "landmark_file": str(path.relative_to(out_dir)),
+                               "vertical_offset_mm": 0.0 if fmt == "obj" else -ground_mm}
     if gallery:
         path = out_dir / "gallery.glb"
-        atomic_write_bytes(path, gallery_glb(bust, gallery_members))
+        atomic_write_bytes(path, gallery_glb(bust, gallery_members, ground_mm))
         written.append(path)
         path = out_dir / "gallery_landmarks.json"
         atomic_write_text(path, json.dumps(export_landmark_file(engine, bust, 1000.0, "gallery.glb (each mesh)"),

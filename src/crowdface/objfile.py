@@ -79,27 +79,3 @@ def read_obj(path: Path) -> ObjMesh:
         names[gid] = name
     return ObjMesh(pos, np.asarray(uvs, dtype=np.float64).reshape(-1, 2), faces, face_uvs,
                    np.asarray(face_groups, dtype=np.int64), names)
-
-
-def format_obj(positions: np.ndarray, uvs: np.ndarray, faces: list[np.ndarray],
-               face_uvs: list[np.ndarray], header: str = "", mtl_file: str | None = None,
-               material: str | None = None) -> str:
-    """OBJ text for one mesh; positions are written in whatever unit they carry."""
-    out = []
-    if header:
-        out.extend("# " + line for line in header.splitlines())
-    if mtl_file:
-        out.append(f"mtllib {mtl_file}")
-    out.append("\n".join(f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in positions))
-    if len(uvs):
-        out.append("\n".join(f"vt {u:.6f} {v:.6f}" for u, v in uvs))
-    if material:
-        out.append(f"usemtl {material}")
-    lines = []
-    for f, t in zip(faces, face_uvs):
-        if len(t) == len(f):
-            lines.append("f " + " ".join(f"{a + 1}/{b + 1}" for a, b in zip(f, t)))
-        else:
-            lines.append("f " + " ".join(str(a + 1) for a in f))
-    out.append("\n".join(lines))
-    return "\n".join(out) + "\n"

@@ -288,6 +288,7 @@ class GaussianModel:
     norms: dict[str, Norm]
     variable_of: np.ndarray  # (M,) latent variable of each measurement (a left/right pair shares one)
     offset: np.ndarray  # (M,) side mean minus the pair's mean, so each side keeps its own mean
+    spread: np.ndarray  # (M,) side SD over the pair's SD, so each side keeps its own SD
     side_sign: np.ndarray  # (M,) +1 left, -1 right, 0 unpaired
     asym_group: np.ndarray  # (M,) which asymmetry draw a paired measure uses (-1: none)
     n_asym_groups: int
@@ -315,6 +316,7 @@ class GaussianModel:
         mean = np.array([np.mean([norms[mset.ids[k]].mean for k in ks]) for ks in members])
         sd = np.array([np.mean([norms[mset.ids[k]].sd for k in ks]) for ks in members])
         offset = np.array([norms[m.id].mean - mean[variable_of[k]] for k, m in enumerate(mset.measurements)])
+        spread = np.array([norms[m.id].sd / sd[variable_of[k]] for k, m in enumerate(mset.measurements)])
         side_sign = np.array([{"l": 1.0, "r": -1.0}.get(m.side, 0.0) for m in mset.measurements])
         paired = np.array([len(ks) > 1 for ks in members])
         # The asymmetry factor adds variance (sd^2 + mean^2) E[a^2] / 4: take it out beforehand.
@@ -366,8 +368,18 @@ class GaussianModel:
         roots = sorted({find(v) for v in range(n_vars) if paired[v]})
         group_of_var = {v: roots.index(find(v)) for v in range(n_vars) if paired[v]}
         asym_group = np.array([group_of_var.get(int(variable_of[k]), -1) for k in range(len(mset))])
-        return cls(mset, norms, variable_of, offset, side_sign, asym_group, len(roots), H, latent_mean, factor,
+        # A side may scale its deviation only off the identities, which must add up per side.
+        spread[np.isin(variable_of, cycle_vars)] = 1.0
+        return cls(mset, norms, variable_of, offset, spread, side_sign, asym_group, len(roots), H, latent_mean, factor,
                    H @ latent_mean, np.sqrt(np.clip(np.diag(var_cov), 0, None)), var_cov, source)
+
+    @property
+    def left_index(self) -> np.ndarray:
+        return np.array([k for k, m in enumerate(self.mset.measurements) if m.side == "l"], dtype=int)
+
+    @property
+    def right_index(self) -> np.ndarray:
+        return np.array([self.mset.ids.index(self.mset.measurements[k].pair) for k in self.left_index], dtype=int)
 
     def model_mean(self) -> np.ndarray:
         """Expected value (M,) of each measurement."""
@@ -376,7 +388,7 @@ class GaussianModel:
     def model_sd(self) -> np.ndarray:
         """Untruncated SD (M,) of each measurement, asymmetry included."""
         mu = self.model_mean()
-        s = self.sd[self.variable_of]
+        s = self.sd[self.variable_of] * self.spread
         e = np.where(self.side_sign != 0, ASYMMETRY_SECOND_MOMENT / 4, 0.0)
         return np.sqrt(s**2 * (1 + e) + mu**2 * e)
 
@@ -387,14 +399,20 @@ class GaussianModel:
         return c[np.ix_(self.variable_of, self.variable_of)]
 
     def sample(self, rng: np.random.Generator, truncate_sd: float) -> np.ndarray:
-        n_latent = len(self.latent_mean)
+        # Truncation at +/- k SD along every principal axis of the distribution: each
+        # independent normal is redrawn until it lies within k. Unlike rejecting whole
+        # members when any one measure strays (which trims large heads and so every
+        # correlated measure with them), this leaves correlations intact and narrows
+        # every SD by the same factor (1.3 % at k = 3).
+        z = rng.standard_normal(len(self.latent_mean))
         for _attempt in range(1000):
-            z = rng.standard_normal(n_latent)
-            x = self.H @ (self.latent_mean + self.factor @ z)
-            if np.all(np.abs(x - self.mean) <= truncate_sd * self.sd + 1e-9):
+            out = np.abs(z) > truncate_sd
+            if not out.any():
                 break
+            z[out] = rng.standard_normal(int(out.sum()))
         else:
             raise CrowdfaceError(f"could not draw a member within +/- {truncate_sd} SD; use a larger --truncate")
+        x = self.H @ (self.latent_mean + self.factor @ z)
         # Per region of asymmetry: PAR = [lo, hi] with lo < 0 < hi inside +/- 5 %, a draw inside it.
         lo = -ASYMMETRY_LIMIT * rng.random(self.n_asym_groups)
         hi = ASYMMETRY_LIMIT * rng.random(self.n_asym_groups)
@@ -402,7 +420,24 @@ class GaussianModel:
         factor = np.ones(len(self.mset))
         paired = self.asym_group >= 0
         factor[paired] = 1 + self.side_sign[paired] * a[self.asym_group[paired]] / 2
-        return (x[self.variable_of] + self.offset) * factor
+        centre = self.mean[self.variable_of]
+        values = (centre + self.offset + self.spread * (x[self.variable_of] - centre)) * factor
+        return bound_asymmetry(values, self.left_index, self.right_index)
+
+
+def bound_asymmetry(values: np.ndarray, left: np.ndarray, right: np.ndarray,
+                    limit: float = ASYMMETRY_LIMIT) -> np.ndarray:
+    """Where a pair's own left/right difference (published side means) plus the drawn
+    asymmetry exceeds the limit, pull both sides to the limit around their mean."""
+    L, R = values[left], values[right]
+    excess = np.abs(L - R) / np.maximum(L, R) > limit
+    if excess.any():
+        m = (L[excess] + R[excess]) / 2
+        h = limit / (2 - limit) * np.sign(L[excess] - R[excess])
+        values = values.copy()
+        values[left[excess]] = m * (1 + h)
+        values[right[excess]] = m * (1 - h)
+    return values
 
 
 def _shrink_cross_covariance(cov: np.ndarray, block: list[int]) -> np.ndarray:

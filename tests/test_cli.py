@@ -1,0 +1,104 @@
+import json
+
+import pytest
+from typer.testing import CliRunner
+
+from crowdface.cli import app
+
+runner = CliRunner()
+
+
+def run(*args):
+    return runner.invoke(app, list(args))
+
+
+def test_measurements_json_lists_the_set():
+    result = run("measurements", "--json")
+    assert result.exit_code == 0
+    items = json.loads(result.stdout)
+    assert {"id", "name", "landmarks", "axis", "region"} <= set(items[0])
+    assert any(i["id"] == "en-en" and i["landmarks"] == ["en_l", "en_r"] and i["axis"] == "x" for i in items)
+
+
+def test_populations_json_has_norms_with_sources():
+    result = run("populations", "--json")
+    assert result.exit_code == 0
+    pops = {p["id"]: p for p in json.loads(result.stdout)}
+    norm = pops["3dfn-eur"]["female"]["en-en"]
+    assert norm["derived"] is False and norm["mean"] > 0 and norm["sd"] > 0 and "3DFN" in norm["source"]
+    assert pops["ansur2-white"]["male"]["en-en"]["derived"] is True
+
+
+def test_generate_without_meshes_writes_crowd_and_csv(tmp_path):
+    out = tmp_path / "plaza"
+    result = run("generate", "--out", str(out), "--name", "plaza", "--size", "30", "--female", "60",
+                 "--mix", "3dfn-eur=40,ansur2-black=35,niosh2003-hispanic=25", "--seed", "7", "--no-meshes")
+    assert result.exit_code == 0, result.output
+    doc = json.loads((out / "crowd.json").read_text())
+    assert doc["format"] == "crowdface-crowd/1" and doc["spec"]["seed"] == 7
+    assert doc["members"][0]["id"] == "crowd_0001" and len(doc["members"]) == 30
+    assert sum(m["sex"] == "female" for m in doc["members"]) == 18
+    assert set(doc["populations"]) == {"3dfn-eur", "ansur2-black", "niosh2003-hispanic"}
+    assert all(p["version"] for p in doc["populations"].values())
+    m = doc["members"][0]["measurements"]["en-en"]
+    assert {"sampled", "requested", "derived"} <= set(m)
+    rows = (out / "measurements.csv").read_text().splitlines()
+    assert len(rows) == 31 and rows[0].startswith("id,sex,population,")
+
+
+def test_thesis_sampler_from_the_cli(tmp_path):
+    result = run("generate", "--out", str(tmp_path / "t"), "--size", "5", "--sampler", "thesis", "--no-meshes")
+    assert result.exit_code == 0, result.output
+    assert json.loads((tmp_path / "t" / "crowd.json").read_text())["spec"]["sampler"] == "thesis"
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--mix", "atlantis=100"], "unknown population 'atlantis'"),
+    (["--mix", "3dfn-eur=60,ansur2-white=30"], "sums to 90 %"),
+    (["--size", "-4"], "positive whole number"),
+    (["--size", "0"], "positive whole number"),
+    (["--size", "50000000"], "absurd"),
+    (["--female", "140"], "between 0 and 100"),
+    (["--mix", "3dfn-eur"], "POPULATION=PERCENT"),
+    (["--sampler", "magic"], "unknown sampler"),
+    (["--formats", "fbx"], "unknown format"),
+    (["--truncate", "0"], "--truncate"),
+])
+def test_bad_input_gets_one_clear_line(tmp_path, args, message):
+    base = ["generate", "--out", str(tmp_path / "c"), "--size", "10", "--no-meshes"]
+    result = run(*(base + args))
+    assert result.exit_code == 2
+    lines = [line for line in result.output.splitlines() if line.strip()]
+    assert len(lines) == 1 and message in lines[0], result.output
+    assert not (tmp_path / "c" / "crowd.json").exists()
+
+
+def test_existing_crowd_is_never_overwritten_without_force(tmp_path):
+    out = tmp_path / "c"
+    assert run("generate", "--out", str(out), "--size", "5", "--seed", "1", "--no-meshes").exit_code == 0
+    before = (out / "crowd.json").read_bytes()
+    result = run("generate", "--out", str(out), "--size", "8", "--seed", "2", "--no-meshes")
+    assert result.exit_code == 2 and "--force" in result.output
+    assert (out / "crowd.json").read_bytes() == before
+    assert run("generate", "--out", str(out), "--size", "8", "--seed", "2", "--no-meshes", "--force").exit_code == 0
+    assert (out / "crowd.json").read_bytes() != before
+
+
+def test_unwritable_output_is_reported(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a directory")
+    result = run("generate", "--out", str(blocker), "--size", "5", "--no-meshes")
+    assert result.exit_code == 2 and "not a directory" in result.output
+    result = run("generate", "--out", str(blocker / "sub"), "--size", "5", "--no-meshes")
+    assert result.exit_code == 2 and "cannot write" in result.output
+
+
+def test_import_command(tmp_path):
+    table = tmp_path / "t.csv"
+    table.write_text("group,sex,measure,mean,sd,source\nTestland,female,en-en,31,2,Table 1\n")
+    result = run("populations", "import", str(table), "--into", str(tmp_path / "pops"))
+    assert result.exit_code == 0 and "farkas2005-testland" in result.output
+    bad = tmp_path / "bad.csv"
+    bad.write_text("group;sex\n")
+    result = run("populations", "import", str(bad), "--into", str(tmp_path / "pops"))
+    assert result.exit_code == 2 and "missing column" in result.output

@@ -1,0 +1,201 @@
+import json
+
+import numpy as np
+import pytest
+
+from crowdface.basemesh import load_base_mesh
+from crowdface.errors import CrowdfaceError
+from crowdface.export import glb_accessor, read_glb
+from crowdface.faces import face_engine
+from crowdface.measurements import load_measurement_set
+from crowdface.objfile import read_obj
+
+MSET = load_measurement_set()
+
+
+@pytest.fixture(scope="module")
+def engine():
+    return face_engine()
+
+
+def plausible_faces(engine, n, seed):
+    """Landmark sets of real-looking faces: the base scaled per axis plus smooth bumps (mm)."""
+    rng = np.random.default_rng(seed)
+    X0 = engine.base_landmarks
+    centre = X0.mean(0)
+    X = centre + (X0 - centre) * (1 + 0.05 * rng.standard_normal((n, 1, 3)))
+    for _ in range(4):
+        at = X0[rng.integers(len(X0), size=n)]
+        weight = np.exp(-np.linalg.norm(X0[None] - at[:, None], axis=-1) ** 2 / (2 * 25.0**2))[..., None]
+        X = X + rng.normal(0, 2.0, (n, 1, 3)) * weight
+    X[:, MSET.midline, 0] = 0.0
+    return X
+
+
+def test_rig_is_identity_on_the_base(engine):
+    V = engine.deform(engine.base_landmarks[None])[0]
+    assert np.abs(V - engine.base.positions).max() < 1e-9
+
+
+def test_joint_solver_meets_a_self_consistent_request(engine):
+    truth = plausible_faces(engine, 60, seed=3)
+    request = MSET.measure(truth)
+    sd = 0.05 * MSET.measure(engine.base_landmarks)
+    X = engine.solve(request, sd)
+    V = engine.deform(X)
+    achieved = engine.measure_meshes(V)  # re-measured on the meshes through the landmark file
+    err = np.abs(achieved - request)
+    assert err.mean() < 0.1 and err.max() < 0.5
+    assert np.abs(X[:, MSET.midline, 0]).max() == 0.0  # midline landmarks stay on the plane of symmetry
+
+
+def test_landmarks_land_exactly_and_stay_on_the_surface(engine):
+    X = plausible_faces(engine, 8, seed=4)
+    V = engine.deform(X)
+    assert np.abs(engine.landmarks_on(V) - X).max() < 1e-6
+
+
+def test_thesis_solver_runs_its_rules_and_reports_its_error(engine):
+    truth = plausible_faces(engine, 10, seed=5)
+    request = MSET.measure(truth)
+    X = engine.solve(request, np.ones(len(MSET)), mode="thesis")
+    err = np.abs(MSET.measure(X) - request)
+    assert np.isfinite(err).all()
+    assert err.mean() > 1e-3  # later rules override earlier ones: the thesis mode is not exact
+    assert np.abs(X[:, MSET.midline, 0]).max() < 1e-9
+
+
+def test_body_below_the_neck_is_unchanged_and_eyes_move_rigidly(engine):
+    X = plausible_faces(engine, 6, seed=6)
+    V = engine.deform(X)
+    base = engine.base
+    below = base.positions[:, 1] < engine.rig.base_positions[engine.head_vertices, 1].min()
+    assert below.sum() > 5000
+    assert np.abs(V[:, below] - base.positions[below]).max() == 0.0
+    for part, verts in base.rigid_parts.items():
+        shift = V[:, verts] - base.positions[verts]
+        assert np.abs(shift - shift[:, :1]).max() < 1e-9  # a pure translation
+        pupil = "p_l" if "-l-" in part else "p_r"
+        k = MSET.landmark_index[pupil]
+        np.testing.assert_allclose(shift[:, 0], X[:, k] - engine.base_landmarks[k], atol=1e-9)
+
+
+def test_eyes_stay_inside_their_lids(small_crowd, engine):
+    out, doc = small_crowd
+    for member in doc["members"]:
+        V = read_obj(out / "meshes" / f"{member['id']}.obj").positions
+        lm = engine.landmarks_on(V[None])[0]
+        at = MSET.landmark_index
+        for s in "lr":
+            p, en, ex = lm[at[f"p_{s}"]], lm[at[f"en_{s}"]], lm[at[f"ex_{s}"]]
+            ps, pi = lm[at[f"ps_{s}"]], lm[at[f"pi_{s}"]]
+            assert min(en[0], ex[0]) < p[0] < max(en[0], ex[0])
+            assert pi[1] < p[1] < ps[1]
+
+
+def test_exports_share_topology_and_remeasure(small_crowd, engine):
+    out, doc = small_crowd
+    base = engine.base
+    first = None
+    for member in doc["members"]:
+        obj = read_obj(out / "meshes" / f"{member['id']}.obj")
+        assert not np.isnan(obj.positions).any()
+        assert len(obj.faces) == len(base.faces)
+        if first is None:
+            first = obj
+        else:
+            assert all(np.array_equal(a, b) for a, b in zip(obj.faces, first.faces))
+            assert np.array_equal(obj.uvs, first.uvs)
+        # Re-measure the exported OBJ (mm) with the exported landmark file: equals crowd.json.
+        landmarks = json.loads((out / doc["faces"]["files"]["obj"]["landmark_file"]).read_text())["landmarks"]
+        pos = np.array([obj.positions[landmarks[lid]["vertex"]] if "vertex" in landmarks[lid] else
+                        (obj.positions[landmarks[lid]["vertices"]] * np.array(landmarks[lid]["weights"])[:, None]).sum(0)
+                        for lid in MSET.landmark_ids])
+        achieved = np.array([member["measurements"][mid]["achieved"] for mid in MSET.ids])
+        assert np.abs(MSET.measure(pos) - achieved).max() < 1e-3
+    assert np.array_equal(first.uvs, base.uvs)
+
+
+def test_glb_is_metres_and_gallery_shares_buffers(small_crowd):
+    out, doc = small_crowd
+    gltf, blob = read_glb((out / "meshes" / f"{doc['members'][0]['id']}.glb").read_bytes())
+    pos = glb_accessor(gltf, blob, gltf["meshes"][0]["primitives"][0]["attributes"]["POSITION"])
+    assert pos[:, 1].min() == pytest.approx(0.0, abs=1e-6)  # feet on the ground, Y up
+    assert 1.55 < pos[:, 1].max() < 1.8  # a 1.67 m body, in metres
+    gallery, gblob = read_glb((out / "gallery.glb").read_bytes())
+    prims = [m["primitives"][0] for m in gallery["meshes"]]
+    assert len(prims) == len(doc["members"])
+    assert len({p["indices"] for p in prims}) == 1
+    assert len({p["attributes"]["TEXCOORD_0"] for p in prims}) == 1
+    assert len({p["attributes"]["POSITION"] for p in prims}) == len(prims)
+
+
+def test_crowd_records_accuracy_units_and_landmark_files(small_crowd):
+    out, doc = small_crowd
+    assert doc["faces"]["files"]["glb"]["unit"] == "metres"
+    assert doc["faces"]["files"]["obj"]["unit"] == "millimetres"
+    assert (out / "contact_sheet.png").stat().st_size > 10000
+    rows = (out / "measurements.csv").read_text().splitlines()
+    assert "en-en_achieved_mm" in rows[0]
+    errors = [abs(m["achieved"] - m["requested"]) for mem in doc["members"] for m in mem["measurements"].values()]
+    assert np.mean(errors) < 1.5  # sampled requests conflict a little; see the README
+
+
+def test_same_seed_gives_identical_meshes(tmp_path):
+    from crowdface.crowd import CrowdSpec
+    from crowdface.pipeline import generate_crowd
+
+    for name in ("a", "b"):
+        generate_crowd(CrowdSpec(name=name, size=3, female_percent=50, mix={"3dfn-eur": 100}, seed=21),
+                       tmp_path / name, formats=["glb"], gallery=False, contact_sheet=False)
+    for k in range(1, 4):
+        assert (tmp_path / "a" / "meshes" / f"crowd_000{k}.glb").read_bytes() == \
+            (tmp_path / "b" / "meshes" / f"crowd_000{k}.glb").read_bytes()
+
+
+def write_obj_with_groups(path, obj, positions):
+    lines = [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in positions]
+    lines += [f"vt {u:.6f} {v:.6f}" for u, v in obj.uvs]
+    current = None
+    for f, t, g in zip(obj.faces, obj.face_uvs, obj.face_groups):
+        if g != current:
+            lines.append(f"g {obj.group_names[g]}")
+            current = g
+        lines.append("f " + " ".join(f"{a + 1}/{b + 1}" for a, b in zip(f, t)))
+    path.write_text("\n".join(lines) + "\n")
+
+
+def test_a_custom_base_mesh_works_and_a_broken_pair_is_refused(tmp_path, engine):
+    from crowdface.crowd import CrowdSpec
+    from crowdface.pipeline import generate_crowd
+
+    base = engine.base
+    # A user's own pair: the default mesh in centimetres, moved up 5 cm; its landmark file says so.
+    obj = read_obj(base.mesh_file)
+    mesh = tmp_path / "my_head.obj"
+    write_obj_with_groups(mesh, obj, obj.positions * 10.0 + np.array([0.0, 5.0, 0.0]))
+    doc = json.loads(base.landmark_file.read_text())
+    doc["mesh_unit_mm"] = 10.0
+    doc.pop("base_measurements_mm")
+    landmarks = tmp_path / "my_head_landmarks.json"
+    landmarks.write_text(json.dumps(doc))
+    generate_crowd(CrowdSpec(name="c", size=2, female_percent=50, mix={"3dfn-eur": 100}, seed=1), tmp_path / "c",
+                   formats=["obj"], gallery=False, contact_sheet=False, mesh_path=mesh, landmark_path=landmarks)
+    custom = json.loads((tmp_path / "c" / "crowd.json").read_text())
+    assert custom["base_mesh"]["landmark_file"] == str(landmarks)
+    assert custom["faces"]["accuracy_mm"]["mean_abs"] < 1.5
+    default = face_engine().base.positions
+    assert np.abs(load_base_mesh(mesh, landmarks).positions - (default + [0.0, 50.0, 0.0])).max() < 1e-3
+    broken = dict(doc)
+    broken["landmarks"] = dict(doc["landmarks"])
+    broken["landmarks"]["en_l"] = {"vertex": 10 ** 7}
+    bad = tmp_path / "broken.json"
+    bad.write_text(json.dumps(broken))
+    with pytest.raises(CrowdfaceError, match="en_l"):
+        load_base_mesh(mesh, bad)
+    bad.write_text("{}")
+    with pytest.raises(CrowdfaceError, match="format"):
+        load_base_mesh(mesh, bad)
+    (tmp_path / "junk.obj").write_text("v 1 2\n")
+    with pytest.raises(CrowdfaceError, match="junk.obj"):
+        load_base_mesh(tmp_path / "junk.obj", landmarks)

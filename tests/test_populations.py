@@ -1,0 +1,119 @@
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from crowdface.errors import CrowdfaceError
+from crowdface.measurements import load_measurement_set
+from crowdface.pipeline import base_values_for
+from crowdface.populations import (PACKAGED_DIR, complete_norms, import_table, load_populations,
+                                   read_population)
+
+from conftest import SHARED_DATA
+
+
+def test_shipped_populations_cover_every_source_group():
+    pops = load_populations()
+    assert "3dfn-eur" in pops
+    assert {"ansur2-white", "ansur2-black", "ansur2-hispanic", "niosh2003-white", "niosh2003-african-american",
+            "niosh2003-hispanic", "niosh2003-other"} <= set(pops)
+    for pop in pops.values():
+        assert set(pop.sexes) == {"female", "male"}
+        assert pop.citation and pop.age_range
+
+
+def test_every_number_has_a_source_or_a_rule():
+    pops = load_populations()
+    base = base_values_for(None, None)
+    mset = load_measurement_set()
+    for pop in pops.values():
+        for sex in pop.sexes:
+            norms = complete_norms(pop, sex, base, mset, pops)
+            assert set(norms) == set(mset.ids)
+            for mid, n in norms.items():
+                assert n.mean > 0 and 0 < n.sd < n.mean
+                assert n.source
+                if n.derived:
+                    assert n.method in ("transfer", "rule") and "derived" in n.source
+                else:
+                    assert mid in pop.sexes[sex]["stats"]
+                    assert n.technique and n.method
+
+
+def test_3dfn_pooling_matches_the_independent_derivation():
+    path = SHARED_DATA / "norms" / "norms_adult_derived.csv"
+    if not path.exists():
+        pytest.skip("shared data not present")
+    rows = [r for r in csv.DictReader(path.open()) if r["source_study"].startswith("3D Facial Norms")]
+    pop = read_population(PACKAGED_DIR / "3dfn-eur.json")
+    pair_to_id = {"eu-eu": "eu-eu", "ft-ft": "ft-ft", "zy-zy": "zy-zy", "go-go": "go-go", "g-op": "g-op",
+                  "n-gn": "n-gn", "en-en": "en-en", "al-al": "al-al", "ch-ch": "ch-ch", "n-sn": "n-sn"}
+    checked = 0
+    for r in rows:
+        mid = pair_to_id.get(r["landmarks"])
+        if not mid:
+            continue
+        stat = pop.sexes[r["sex"]]["stats"][mid]
+        assert stat["mean"] == pytest.approx(float(r["mean_mm"]), abs=0.006)
+        assert stat["sd"] == pytest.approx(float(r["sd_mm"]), abs=0.006)
+        assert stat["n"] == int(r["n"])
+        checked += 1
+    assert checked >= 15
+
+
+def test_sellion_measures_are_kept_apart_from_nasion_ones():
+    pops = load_populations()
+    niosh = pops["niosh2003-white"].sexes["male"]["stats"]
+    assert "se-gn" in niosh and "n-gn" not in niosh  # menton-sellion is not relabelled as n-gn
+    assert "15 mm" in niosh["go-go"]["technique"]
+
+
+def test_correlations_from_individual_records_are_valid():
+    for pid in ("ansur2-white", "niosh2003-white"):
+        pop = load_populations()[pid]
+        for block in pop.sexes.values():
+            m = np.array(block["correlation"]["matrix"])
+            assert np.allclose(m, m.T) and np.allclose(np.diag(m), 1)
+            assert np.linalg.eigvalsh(m).min() > -1e-6
+
+
+def test_import_of_a_farkas_shaped_table(tmp_path):
+    table = tmp_path / "farkas.csv"
+    table.write_text("group,sex,measure,mean,sd,source\n"
+                     "Testland,male,en-en,33.1,2.4,Farkas 2005 Table 2\n"
+                     "Testland,female,en-en,31.0,2.1,Farkas 2005 Table 2\n"
+                     "Testland,male,ch-ch,51.0,3.1,Farkas 2005 Table 5\n")
+    written = import_table(table, tmp_path / "pops")
+    assert len(written) == 1
+    pop = read_population(written[0])
+    assert pop.id == "farkas2005-testland"
+    assert pop.sexes["male"]["stats"]["en-en"]["mean"] == 33.1
+
+
+@pytest.mark.parametrize("body, message", [
+    ("group,sex,measure,mean\nA,male,en-en,33\n", "missing column"),
+    ("group,sex,measure,mean,sd,source\nA,robot,en-en,33,2,x\n", "not female/male"),
+    ("group,sex,measure,mean,sd,source\nA,male,nose-size,33,2,x\n", "unknown measurement"),
+    ("group,sex,measure,mean,sd,source\nA,male,en-en,big,2,x\n", "must be numbers"),
+    ("group,sex,measure,mean,sd,source\nA,male,en-en,-3,2,x\n", "positive"),
+    ("group,sex,measure,mean,sd,source\nA,male,en-en,33,2,\n", "needs a source"),
+    ("group,sex,measure,mean,sd,source\n", "no rows"),
+])
+def test_malformed_import_tables_are_refused(tmp_path, body, message):
+    table = tmp_path / "bad.csv"
+    table.write_text(body)
+    with pytest.raises(CrowdfaceError, match=message):
+        import_table(table, tmp_path / "pops")
+    assert not (tmp_path / "pops").exists() or not list((tmp_path / "pops").iterdir())
+
+
+def test_corrupt_population_file_is_named(tmp_path):
+    bad = tmp_path / "broken.json"
+    bad.write_text("{not json")
+    with pytest.raises(CrowdfaceError, match="broken.json"):
+        read_population(bad)
+    bad.write_text(json.dumps({"format": "crowdface-population/1", "id": "x", "label": "x",
+                               "sexes": {"male": {"stats": {"en-en": {"mean": -1, "sd": 2}}}}}))
+    with pytest.raises(CrowdfaceError, match="positive mean"):
+        read_population(bad)
