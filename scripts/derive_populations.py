@@ -150,6 +150,7 @@ def derive_3dfn(data: Path) -> dict:
             stats[mid] = stat(mean, np.sqrt(var), big_n, technique, f"3DFN field {field}, ages 18-25",
                               "pooled from the eight one-year bins (within-bin variance plus spread of bin means)")
         sexes[sex] = {"n": int(max(v["n"] for v in stats.values())), "stats": stats}
+    add_gonion_convention(data, sexes)
     return {
         "id": "3dfn-eur",
         "label": "3D Facial Norms: US European ancestry",
@@ -163,6 +164,28 @@ def derive_3dfn(data: Path) -> dict:
                             "measures NIOSH covers, by landmark pair, and the general-size rule elsewhere).",
         "borrow_correlation_from": "niosh2003-white",
     }
+
+
+def add_gonion_convention(data: Path, sexes: dict) -> None:
+    """3DFN presses the caliper through the masseter onto bone at gonion; crowdface's gonion
+    is a skin landmark. The offset between the two conventions is measured on comparable
+    people: NIOSH 2003 White respirator users aged 18-29 (skin caliper, BIGONLBR) minus 3DFN
+    18-25 (bone, mandwidth), same sex. It is recorded beside the published number, which
+    stays as published; crowdface applies it when it builds a skin-convention norm."""
+    path = data / "niosh2003" / "RespiratorUsersData-all-subjects.csv"
+    with path.open(newline="") as handle:
+        rows = [r for r in csv.DictReader(handle) if r["SUBNO"].strip()]
+    for sex_code, sex in (("1", "male"), ("2", "female")):
+        values = np.array([float(r["BIGONLBR"].replace(",", "")) for r in rows
+                           if r["SEX"] == sex_code and r["RACEGRP"] == "1" and r["AGEGRP"] == "1"])
+        values = values[values > 0]
+        stat_ = sexes[sex]["stats"]["go-go"]
+        stat_["convention"] = "bone (caliper pressed through the masseter)"
+        stat_["to_skin_convention_mm"] = {
+            "offset": round(float(values.mean() - stat_["mean"]), 3),
+            "method": f"NIOSH 2003 White, ages 18-29, {sex}: mean BIGONLBR {values.mean():.2f} mm (n={len(values)}) "
+                      f"minus 3DFN mandwidth {stat_['mean']:.2f} mm",
+        }
 
 
 def read_ansur(data: Path) -> dict[str, list[dict]]:

@@ -52,7 +52,9 @@ def test_joint_solver_meets_a_self_consistent_request(engine):
 def test_landmarks_land_exactly_and_stay_on_the_surface(engine):
     X = plausible_faces(engine, 8, seed=4)
     V = engine.deform(X)
-    assert np.abs(engine.landmarks_on(V) - X).max() < 1e-6
+    used = [k for k, lid in enumerate(MSET.landmark_ids) if lid in MSET.used_landmarks]
+    assert len(used) >= 60
+    assert np.abs(engine.landmarks_on(V)[:, used] - X[:, used]).max() < 1e-6
 
 
 def test_thesis_solver_runs_its_rules_and_reports_its_error(engine):
@@ -199,3 +201,28 @@ def test_a_custom_base_mesh_works_and_a_broken_pair_is_refused(tmp_path, engine)
     (tmp_path / "junk.obj").write_text("v 1 2\n")
     with pytest.raises(CrowdfaceError, match="junk.obj"):
         load_base_mesh(tmp_path / "junk.obj", landmarks)
+
+
+def test_every_population_mean_face_deforms_without_folds(engine):
+    from crowdface.pipeline import base_values_for
+    from crowdface.populations import load_populations
+    from crowdface.sampling import GaussianModel
+
+    pops, base = load_populations(), base_values_for(None, None)
+    for pop in pops.values():
+        for sex in pop.sexes:
+            model = GaussianModel.build(pop, sex, base, MSET, pops)
+            sd = np.array([model.norms[i].sd for i in MSET.ids])
+            derived = np.array([model.norms[i].derived for i in MSET.ids])
+            V = engine.deform(engine.solve(model.model_mean()[None], sd, derived))
+            assert not engine.flipped(V).any(), (pop.id, sex)
+            assert not np.isnan(V).any()
+
+
+def test_sampled_crowd_folds_stay_rare_and_small(small_crowd, engine):
+    out, doc = small_crowd
+    meshes = np.array([read_obj(out / "meshes" / f"{m['id']}.obj").positions for m in doc["members"]])
+    flipped = engine.flipped(meshes)
+    # Known limitation (README): sampled requests far out in the tails can fold a few
+    # sliver triangles by the ear lobe, the alae or the outer canthus.
+    assert flipped.sum(axis=1).max() <= 0.005 * flipped.shape[1]

@@ -35,8 +35,8 @@ def test_every_number_has_a_source_or_a_rule():
                 assert n.mean > 0 and 0 < n.sd < n.mean
                 assert n.source
                 if n.derived:
-                    assert n.method in ("transfer", "rule") and "derived" in n.source
-                else:
+                    assert n.method in ("transfer", "rule", "convention") and "derived" in n.source
+                if not n.derived or n.method == "convention":
                     assert mid in pop.sexes[sex]["stats"]
                     assert n.technique and n.method
 
@@ -60,6 +60,15 @@ def test_3dfn_pooling_matches_the_independent_derivation():
         assert stat["n"] == int(r["n"])
         checked += 1
     assert checked >= 15
+
+
+def test_bone_pressed_gonion_is_converted_to_the_skin_convention():
+    pop = load_populations()["3dfn-eur"]
+    published = pop.sexes["male"]["stats"]["go-go"]
+    norm = pop.measured("male")["go-go"]
+    offset = published["to_skin_convention_mm"]["offset"]
+    assert 10 < offset < 20  # NIOSH reads about 15 mm wider at the skin
+    assert norm.mean == pytest.approx(published["mean"] + offset) and norm.derived and norm.method == "convention"
 
 
 def test_sellion_measures_are_kept_apart_from_nasion_ones():

@@ -15,7 +15,6 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
-import scipy.sparse as sp
 
 from crowdface.atomic import atomic_write_bytes, atomic_write_text
 from crowdface.basemesh import LANDMARK_FORMAT, BaseMesh, load_base_mesh
@@ -43,9 +42,6 @@ class FaceEngine:
     head_vertices: np.ndarray  # vertices of the head-and-neck region (what the rig moves, and a bust)
     skin_tris: np.ndarray  # (T, 3) skin triangles of the head, checked for folds
     skin_normals: np.ndarray  # (T, 3) their base normals
-    neighbours: object  # sparse (V_skin, V_skin) adjacency of the skin
-    degree: np.ndarray  # (V_skin,) neighbour counts
-    pinned: np.ndarray  # (V_skin,) True for landmark vertices and vertices the rig keeps still
 
     def solve(self, targets: np.ndarray, sd: np.ndarray, derived: np.ndarray | None = None,
               mode: str = "joint") -> np.ndarray:
@@ -57,42 +53,15 @@ class FaceEngine:
         return self.solver.solve(targets, sd, derived)
 
     def deform(self, landmarks: np.ndarray) -> np.ndarray:
-        """Meshes (N, V, 3) mm for landmarks (N, L, 3) mm: the linear rig, then untangling."""
-        positions = self.rig.deform_batch(landmarks)
-        for k in range(len(positions)):
-            positions[k] = self.untangle(positions[k])
-        return positions
+        """Meshes (N, V, 3) mm for landmarks (N, L, 3) mm."""
+        return self.rig.deform_batch(landmarks)
 
     def flipped(self, positions: np.ndarray) -> np.ndarray:
-        """Skin triangles whose normal turned more than 90 degrees from the base mesh's."""
+        """Skin triangles (..., T) whose normal turned more than 90 degrees from the base mesh's."""
         t = self.skin_tris
-        n = np.cross(positions[t[:, 1]] - positions[t[:, 0]], positions[t[:, 2]] - positions[t[:, 0]])
-        return np.einsum("tc,tc->t", n, self.skin_normals) <= 0
-
-    def untangle(self, positions: np.ndarray, rounds: int = 30) -> np.ndarray:
-        """Fold repair: where a far-out request folds a few triangles (two landmarks a few
-        mm apart pulled in different directions), relax the displacement of the folded
-        triangles' vertices toward their neighbours' until no triangle is flipped. Landmark
-        vertices never move, so the request is still met; a mesh without folds is untouched."""
-        bad = self.flipped(positions)
-        if not bad.any():
-            return positions
-        disp = positions - self.base.positions
-        for _ in range(rounds):
-            verts = np.unique(self.skin_tris[bad])
-            verts = verts[~self.pinned[verts]]
-            # Grow the relaxed patch by one ring each round it does not suffice.
-            patch = verts
-            for _ in range(2):
-                ring = np.unique(self.neighbours[patch].indices) if len(patch) else patch
-                patch = np.union1d(patch, ring[~self.pinned[ring]])
-            for _ in range(10):
-                disp[patch] = (self.neighbours[patch] @ disp[:self.neighbours.shape[1]]) / self.degree[patch, None]
-            positions = self.base.positions + disp
-            bad = self.flipped(positions)
-            if not bad.any():
-                break
-        return positions
+        p0 = positions[..., t[:, 0], :]
+        n = np.cross(positions[..., t[:, 1], :] - p0, positions[..., t[:, 2], :] - p0)
+        return np.einsum("...tc,tc->...t", n, self.skin_normals) <= 0
 
     def landmarks_on(self, positions: np.ndarray) -> np.ndarray:
         """Landmark positions (N, L, 3) read off meshes (N, V, 3) through the landmark file."""
@@ -113,27 +82,16 @@ def _engine(mesh_key: str, landmark_key: str) -> FaceEngine:
     missing = [lid for lid in mset.landmark_ids if lid not in base.landmarks]
     if missing:
         raise CrowdfaceError(f"landmark file {base.landmark_file} lacks landmark(s) {', '.join(missing)}")
-    rig = load_rig(base, mset.landmark_ids)
+    rig = load_rig(base, mset.landmark_ids, mset.used_landmarks)
     lm = base.landmark_positions()
     X0 = np.array([lm[lid] for lid in mset.landmark_ids])
     fixed_y, _ = neck_levels(base, lm)
     head = np.where(base.positions[:, 1] > fixed_y)[0]
-    n_skin = base.skin_vertex_count
     tris = base.skin_triangles
     tris = tris[(base.positions[tris][:, :, 1] > fixed_y).all(axis=1)]
     P = base.positions
     normals = np.cross(P[tris[:, 1]] - P[tris[:, 0]], P[tris[:, 2]] - P[tris[:, 0]])
-    edges = np.concatenate([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [2, 0]]])
-    adj = sp.coo_matrix((np.ones(2 * len(edges)), (np.r_[edges[:, 0], edges[:, 1]], np.r_[edges[:, 1], edges[:, 0]])),
-                        shape=(n_skin, n_skin)).tocsr()
-    adj.data[:] = 1.0
-    degree = np.maximum(np.asarray(adj.sum(axis=1)).ravel(), 1.0)
-    pinned = np.ones(n_skin, bool)
-    pinned[head[head < n_skin]] = False
-    for lid in mset.landmark_ids:
-        verts = base.landmarks[lid].vertices
-        pinned[verts[verts < n_skin]] = True
-    return FaceEngine(base, mset, rig, JointSolver.build(mset, X0), X0, head, tris, normals, adj, degree, pinned)
+    return FaceEngine(base, mset, rig, JointSolver.build(mset, X0), X0, head, tris, normals)
 
 
 def face_engine(mesh_path: Path | None = None, landmark_path: Path | None = None) -> FaceEngine:

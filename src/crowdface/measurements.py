@@ -103,6 +103,11 @@ class MeasurementSet:
                 J[k, 3 * b:3 * b + 3] -= u
         return J
 
+    @property
+    def used_landmarks(self) -> set[str]:
+        """Landmarks some measurement names (as an end point or a centre)."""
+        return {lid for m in self.measurements for lid in (m.a, m.b, m.centre) if lid}
+
     def as_json(self) -> list[dict]:
         out = []
         for m in self.measurements:

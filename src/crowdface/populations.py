@@ -99,10 +99,23 @@ class Population:
     doc: dict = field(repr=False, default_factory=dict)
 
     def measured(self, sex: str) -> dict[str, Norm]:
+        """Norms taken from data, in crowdface's conventions (skin landmarks).
+
+        A published number in another convention (3DFN's bone-pressed gonion) carries its
+        measured offset to the skin convention; the converted norm is marked derived."""
         block = self.sex_block(sex)
-        return {mid: Norm(float(s["mean"]), float(s["sd"]), False, s.get("source", self.citation),
-                          s.get("technique", ""), s.get("n"), s.get("method", ""))
-                for mid, s in block["stats"].items()}
+        out = {}
+        for mid, s in block["stats"].items():
+            norm = Norm(float(s["mean"]), float(s["sd"]), False, s.get("source", self.citation),
+                        s.get("technique", ""), s.get("n"), s.get("method", ""))
+            convert = s.get("to_skin_convention_mm")
+            if convert:
+                norm = Norm(norm.mean + float(convert["offset"]), norm.sd, True,
+                            f"derived: {norm.source} ({s.get('convention', '')}) {norm.mean:.2f} mm + "
+                            f"{float(convert['offset']):.2f} mm to the skin convention ({convert['method']})",
+                            norm.technique, norm.n, "convention")
+            out[mid] = norm
+        return out
 
     def sex_block(self, sex: str) -> dict:
         if sex not in self.sexes:

@@ -67,15 +67,16 @@ class Rig:
 
     def deform_batch(self, landmarks: np.ndarray) -> np.ndarray:
         """(N, L, 3) landmark positions -> (N, V, 3) vertex positions, mm."""
+        n, L = landmarks.shape[:2]
         disp = landmarks - self.base_landmarks[None]
-        B = np.einsum("kl,nlc->nkc", self.affine_fit, disp)  # (N, 4, 3)
-        aug = np.c_[self.base_landmarks, np.ones(len(self.base_landmarks))]
-        residual = disp - np.einsum("lk,nkc->nlc", aug, B)
+        flat = disp.transpose(1, 0, 2).reshape(L, n * 3)  # (L, N*3): one matrix product per term
+        B = self.affine_fit @ flat  # (4, N*3) affine coefficients of every member
+        aug = np.c_[self.base_landmarks, np.ones(L)]
+        residual = flat - aug @ B
         moved = np.c_[self.anchor, np.ones(len(self.anchor))]
-        local = np.einsum("vl,nlc->nvc", self.weights, residual)
-        global_part = self.fade[None, :, None] * np.einsum("vk,nkc->nvc", moved, B)
-        out = np.repeat(self.base_positions[None], len(landmarks), axis=0)
-        out[:, self.moving] += global_part + local
+        change = self.weights @ residual + self.fade[:, None] * (moved @ B)  # (K, N*3)
+        out = np.repeat(self.base_positions[None], n, axis=0)
+        out[:, self.moving] += change.reshape(len(self.moving), n, 3).transpose(1, 0, 2)
         return out
 
 
@@ -116,7 +117,12 @@ def smoothstep(t: np.ndarray) -> np.ndarray:
     return t * t * (3 - 2 * t)
 
 
-def build_rig(base: BaseMesh, landmark_ids: list[str]) -> Rig:
+def build_rig(base: BaseMesh, landmark_ids: list[str], handles: set[str] | None = None) -> Rig:
+    """The rig for `landmark_ids`; only landmarks in `handles` (default: all) pin the skin.
+
+    A landmark no measurement uses (cdl, pg) would pin the skin where the solver's prior
+    happens to leave it, a few mm from landmarks that do move (cdl sits by tragion), and fold
+    the skin between them; it is carried along with the skin instead."""
     positions = base.positions
     lm = base.landmark_positions()
     missing = [lid for lid in landmark_ids if lid not in lm]
@@ -147,7 +153,8 @@ def build_rig(base: BaseMesh, landmark_ids: list[str]) -> Rig:
     rigid_landmark = {}
     for part, lid in _rigid_landmarks(base).items():
         rigid_landmark[lid] = part
-    skin_landmarks = [k for k, lid in enumerate(landmark_ids) if lid not in rigid_landmark]
+    handles = set(landmark_ids) if handles is None else set(handles)
+    skin_landmarks = [k for k, lid in enumerate(landmark_ids) if lid not in rigid_landmark and lid in handles]
     C = np.zeros((len(skin_landmarks), n))
     for row, k in enumerate(skin_landmarks):
         spec = base.landmarks[landmark_ids[k]]
@@ -208,9 +215,11 @@ def _rigid_landmarks(base: BaseMesh) -> dict[str, str]:
     return doc.get("rigid_landmarks", {})
 
 
-def load_rig(base: BaseMesh, landmark_ids: list[str]) -> Rig:
+def load_rig(base: BaseMesh, landmark_ids: list[str], handles: set[str] | None = None) -> Rig:
     """The rig for this base mesh, from the disk cache when it was built before."""
-    key = hashlib.sha256((RIG_VERSION + base.fingerprint + ",".join(landmark_ids)).encode()).hexdigest()[:20]
+    handle_key = ",".join(sorted(handles)) if handles is not None else "*"
+    key = hashlib.sha256((RIG_VERSION + base.fingerprint + ",".join(landmark_ids) + "|" + handle_key).encode()
+                         ).hexdigest()[:20]
     path = cache_dir() / f"rig-{key}.npz"
     if path.exists():
         try:
@@ -220,7 +229,7 @@ def load_rig(base: BaseMesh, landmark_ids: list[str]) -> Rig:
                            z["anchor"], z["affine_fit"], z["base_positions"])
         except (OSError, ValueError, KeyError):
             pass  # a damaged cache entry is rebuilt below
-    rig = build_rig(base, landmark_ids)
+    rig = build_rig(base, landmark_ids, handles)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(".tmp.npz")

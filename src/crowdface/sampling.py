@@ -13,6 +13,7 @@ Samplers (values in mm):
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -30,7 +31,7 @@ THESIS_RANGE_P = np.array([2 / 9, 5 / 9, 2 / 9])  # 22.222 % / 55.556 % / 22.222
 # E[a^2] = E[(lo^2 + lo hi + hi^2) / 3] = (L^2/3 + 0 + L^2/3) / 3 = 2 L^2 / 9.
 ASYMMETRY_SECOND_MOMENT = 2 * ASYMMETRY_LIMIT**2 / 9
 # How much a norm counts when identities force a compromise between norms that disagree.
-TRUST = {"data": 1.0, "transfer": 0.3, "rule": 0.1}
+TRUST = {"data": 1.0, "convention": 0.8, "transfer": 0.3, "rule": 0.1}
 # A "link" measure (n-se) only ties two landmark conventions together; it holds firm, so the
 # sellion-based and nasion-based measures move together instead of pulling n and se apart.
 LINK_TRUST = 10.0
@@ -105,13 +106,6 @@ def demographics(size: int, female_percent: float, mix: dict[str, float], seed: 
 
 # ---------------------------------------------------------------- the thesis's sampler
 
-def three_range(rng: np.random.Generator, low: float, high: float) -> float:
-    """Thesis 3.1.4.3.1: split [low, high] in three, pick one (2/9, 5/9, 2/9), uniform inside."""
-    third = (high - low) / 3
-    k = rng.choice(3, p=THESIS_RANGE_P)
-    return low + third * (k + rng.random())
-
-
 @dataclass
 class ThesisModel:
     """The thesis's sampler for one population and sex.
@@ -149,21 +143,35 @@ class ThesisModel:
         return cls(mset, np.array(low), np.array(high), np.array(derived))
 
     def sample(self, rng: np.random.Generator) -> np.ndarray:
-        values = np.array([three_range(rng, lo, hi) for lo, hi in zip(self.low, self.high)])
-        par = {}
-        for k, m in enumerate(self.mset.measurements):
-            if m.side != "l":
-                continue
-            if m.region not in par:
-                par[m.region] = (-ASYMMETRY_LIMIT * rng.random(), ASYMMETRY_LIMIT * rng.random())
-            lo, hi = par[m.region]
-            a = rng.uniform(lo, hi)
-            right = self.mset.ids.index(m.pair)
-            if a >= 0:  # right side larger: the left is set from it
-                values[k] = values[right] * (1 - a)
-            else:
-                values[right] = values[k] * (1 + a)
+        # Thesis 3.1.4.3.1: split each range in three, pick one (2/9, 5/9, 2/9), uniform inside.
+        band = rng.choice(3, size=len(self.low), p=THESIS_RANGE_P)
+        values = self.low + (self.high - self.low) / 3 * (band + rng.random(len(self.low)))
+        # Thesis 3.1.4.4: per region a percentage-of-asymmetry range [lo, hi], lo < 0 < hi,
+        # inside +/- 5 %; per pair a draw from it; its sign picks the larger side, and the
+        # other side is set to the larger one reduced by that percentage.
+        lo = -ASYMMETRY_LIMIT * rng.random(len(self.regions))
+        hi = ASYMMETRY_LIMIT * rng.random(len(self.regions))
+        a = rng.uniform(lo[self.pair_region], hi[self.pair_region])
+        left, right = values[self.left], values[self.right]
+        values[self.left] = np.where(a >= 0, right * (1 - a), left)
+        values[self.right] = np.where(a >= 0, right, left * (1 + a))
         return values
+
+    @cached_property
+    def left(self) -> np.ndarray:
+        return np.array([k for k, m in enumerate(self.mset.measurements) if m.side == "l"], dtype=int)
+
+    @cached_property
+    def right(self) -> np.ndarray:
+        return np.array([self.mset.ids.index(self.mset.measurements[k].pair) for k in self.left], dtype=int)
+
+    @cached_property
+    def regions(self) -> list[str]:
+        return sorted({self.mset.measurements[k].region for k in self.left})
+
+    @cached_property
+    def pair_region(self) -> np.ndarray:
+        return np.array([self.regions.index(self.mset.measurements[k].region) for k in self.left], dtype=int)
 
 
 # ---------------------------------------------------------------- the gaussian sampler
@@ -373,11 +381,11 @@ class GaussianModel:
         return cls(mset, norms, variable_of, offset, spread, side_sign, asym_group, len(roots), H, latent_mean, factor,
                    H @ latent_mean, np.sqrt(np.clip(np.diag(var_cov), 0, None)), var_cov, source)
 
-    @property
+    @cached_property
     def left_index(self) -> np.ndarray:
         return np.array([k for k, m in enumerate(self.mset.measurements) if m.side == "l"], dtype=int)
 
-    @property
+    @cached_property
     def right_index(self) -> np.ndarray:
         return np.array([self.mset.ids.index(self.mset.measurements[k].pair) for k in self.left_index], dtype=int)
 
