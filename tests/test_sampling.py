@@ -149,3 +149,14 @@ def test_model_is_positive_definite_for_every_population(pops, base):
         for sex in pop.sexes:
             m = GaussianModel.build(pop, sex, base, MSET, pops)
             assert np.all(m.model_sd() > 0) and np.all(m.model_mean() > 0)
+
+
+def test_model_cache_returns_the_same_model(pops, base):
+    first = GaussianModel.cached(pops["ansur2-white"], "female", base, MSET, pops)
+    again = GaussianModel.cached(pops["ansur2-white"], "female", base, MSET, pops)
+    built = GaussianModel.build(pops["ansur2-white"], "female", base, MSET, pops)
+    for name in GaussianModel.ARRAYS:
+        assert np.array_equal(getattr(first, name), getattr(again, name))
+        assert np.allclose(getattr(first, name), getattr(built, name))
+    rng_a, rng_b = np.random.default_rng(1), np.random.default_rng(1)
+    assert np.array_equal(again.sample(rng_a, 3.0), built.sample(rng_b, 3.0))

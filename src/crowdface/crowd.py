@@ -137,7 +137,8 @@ def write_crowd(out_dir: Path, doc: dict) -> None:
     """measurements.csv first, crowd.json last: crowd.json is the source of truth."""
     out_dir = Path(out_dir)
     atomic_write_text(out_dir / CSV_FILE, measurements_csv(doc))
-    atomic_write_text(out_dir / CROWD_FILE, json.dumps(doc, indent=1) + "\n")
+    # Compact JSON: a 10,000-member crowd is tens of MB, and the C encoder writes it in a blink.
+    atomic_write_text(out_dir / CROWD_FILE, json.dumps(doc, separators=(",", ":")) + "\n")
 
 
 def read_crowd(path: Path) -> dict:

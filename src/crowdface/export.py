@@ -13,6 +13,7 @@ import struct
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse as sp
 
 from crowdface.basemesh import BaseMesh
 
@@ -35,6 +36,7 @@ class Topology:
     gl_uv: np.ndarray  # (G, 2) glTF UVs (V flipped: glTF's origin is top-left)
     gl_indices: np.ndarray  # (T*3,) uint32
     obj_static: str  # the vt and f lines, identical for every member
+    corner_sum: object  # sparse (V_kept, T): sums triangle normals into vertex normals
 
 
 def build_topology(base: BaseMesh, keep: np.ndarray | None = None) -> Topology:
@@ -63,8 +65,10 @@ def build_topology(base: BaseMesh, keep: np.ndarray | None = None) -> Topology:
     gl_uv = np.c_[gl_uv[:, 0], 1.0 - gl_uv[:, 1]]
     lines = ["\n".join(f"vt {u:.6f} {v:.6f}" for u, v in uvs), f"usemtl {MATERIAL}", "s 1"]
     lines.append("\n".join("f " + " ".join(f"{a + 1}/{b + 1}" for a, b in zip(f, t)) for f, t in zip(faces, face_uvs)))
+    corner_sum = sp.csr_matrix((np.ones(tris.size), (tris.ravel(), np.repeat(np.arange(len(tris)), 3))),
+                               shape=(len(used), len(tris)))
     return Topology(used, faces, face_uvs, uvs, tris, unique[:, 0], gl_uv.astype(np.float32),
-                    inverse.ravel().astype(np.uint32), "\n".join(lines) + "\n")
+                    inverse.ravel().astype(np.uint32), "\n".join(lines) + "\n", corner_sum)
 
 
 def obj_text(topology: Topology, positions_mm: np.ndarray, name: str) -> str:
@@ -82,12 +86,12 @@ def mtl_text() -> str:
             f"newmtl {MATERIAL}\nKd {r:.3f} {g:.3f} {b:.3f}\nKa 0 0 0\nKs 0.05 0.05 0.05\nNs 20\nd 1\nillum 2\n")
 
 
-def vertex_normals(positions: np.ndarray, triangles: np.ndarray) -> np.ndarray:
-    a, b, c = positions[triangles[:, 0]], positions[triangles[:, 1]], positions[triangles[:, 2]]
-    fn = np.cross(b - a, c - a)
-    n = np.zeros_like(positions)
-    for k in range(3):
-        np.add.at(n, triangles[:, k], fn)
+def vertex_normals(positions: np.ndarray, topology: Topology) -> np.ndarray:
+    """Area-weighted vertex normals of the kept vertices."""
+    t = topology.triangles
+    a = positions[t[:, 0]]
+    fn = np.cross(positions[t[:, 1]] - a, positions[t[:, 2]] - a)
+    n = topology.corner_sum @ fn
     return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
 
 
@@ -140,7 +144,7 @@ def _material() -> list[dict]:
 def _member_attributes(builder: _GlbBuilder, topology: Topology, positions_mm: np.ndarray,
                        ground_mm: float) -> dict:
     kept = positions_mm[topology.vertices]
-    normals = vertex_normals(kept, topology.triangles)[topology.gl_source].astype(np.float32)
+    normals = vertex_normals(kept, topology)[topology.gl_source].astype(np.float32)
     pos = ((kept[topology.gl_source] - np.array([0.0, ground_mm, 0.0])) / 1000.0).astype(np.float32)
     return {"POSITION": builder.add(pos, FLOAT, "VEC3", ARRAY_BUFFER, minmax=True),
             "NORMAL": builder.add(normals, FLOAT, "VEC3", ARRAY_BUFFER)}

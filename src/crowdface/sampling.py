@@ -12,6 +12,9 @@ Samplers (values in mm):
 
 from __future__ import annotations
 
+import hashlib
+import json
+import os
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -23,6 +26,7 @@ from crowdface.populations import (Norm, Population, complete_norms, correlation
                                    nearest_correlation)
 
 SAMPLERS = ("gaussian", "thesis")
+MODEL_VERSION = "gaussian-1"  # bump when GaussianModel.build changes what it computes
 DEMOGRAPHICS = 0x5EED_D3E0
 MEASURE_STREAM = 1
 ASYMMETRY_LIMIT = 0.05  # thesis 3.1.4.4: the percentage-of-asymmetry range stays inside +/- 5 %
@@ -381,6 +385,41 @@ class GaussianModel:
         return cls(mset, norms, variable_of, offset, spread, side_sign, asym_group, len(roots), H, latent_mean, factor,
                    H @ latent_mean, np.sqrt(np.clip(np.diag(var_cov), 0, None)), var_cov, source)
 
+    ARRAYS = ("variable_of", "offset", "spread", "side_sign", "asym_group", "H", "latent_mean", "factor", "mean",
+              "sd", "cov")
+
+    @classmethod
+    def cached(cls, pop: Population, sex: str, base_values: dict[str, float], mset: MeasurementSet,
+               pops: dict[str, Population]) -> "GaussianModel":
+        """`build`, through a disk cache keyed by everything the model depends on."""
+        from crowdface.measurements import DATA_FILE
+        from crowdface.rig import cache_dir
+
+        key_doc = {"version": MODEL_VERSION, "pop": pop.id, "sex": sex, "pops": {p.id: p.version for p in pops.values()},
+                   "base": {k: round(v, 6) for k, v in sorted(base_values.items())},
+                   "measurements": hashlib.sha256(DATA_FILE.read_bytes()).hexdigest()}
+        key = hashlib.sha256(json.dumps(key_doc, sort_keys=True).encode()).hexdigest()[:24]
+        path = cache_dir() / "models" / f"gaussian-{key}.npz"
+        if path.exists():
+            try:
+                z = np.load(path)
+                arrays = {name: z[name] for name in cls.ARRAYS}
+                norms = complete_norms(pop, sex, base_values, mset, pops)
+                return cls(mset, norms, n_asym_groups=int(z["n_asym_groups"]),
+                           correlation_source=str(z["correlation_source"]), **arrays)
+            except (OSError, ValueError, KeyError):
+                pass  # a damaged entry is rebuilt
+        model = cls.build(pop, sex, base_values, mset, pops)
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_name(path.stem + f".{os.getpid()}.tmp.npz")
+            np.savez(tmp, n_asym_groups=model.n_asym_groups, correlation_source=model.correlation_source,
+                     **{name: getattr(model, name) for name in cls.ARRAYS})
+            tmp.replace(path)
+        except OSError:
+            pass  # an unwritable cache only costs a rebuild
+        return model
+
     @cached_property
     def left_index(self) -> np.ndarray:
         return np.array([k for k, m in enumerate(self.mset.measurements) if m.side == "l"], dtype=int)
@@ -510,7 +549,7 @@ class CrowdSampler:
             if self.sampler == "thesis":
                 self._models[key] = ThesisModel.build(pop, sex, self.base_values, self.mset)
             else:
-                self._models[key] = GaussianModel.build(pop, sex, self.base_values, self.mset, self.pops)
+                self._models[key] = GaussianModel.cached(pop, sex, self.base_values, self.mset, self.pops)
         return self._models[key]
 
     def member(self, index: int) -> MemberDraw:

@@ -29,7 +29,7 @@ MU = 1e-6  # exact measurement weight: 1/(sd^2 MU) against a unit smoothness ter
 MU_SOFT = 1e-2  # first, soft pass for 3D distances
 FEASIBLE_MOVE_MM = 15.0
 NEIGHBOURS = 6
-STAGES = 3
+STAGES = 2
 STEPS_PER_STAGE = 2
 FINAL_STEPS = 2
 STIFFNESS = 1.0
@@ -166,15 +166,17 @@ class JointSolver:
     def _line_search(self, X: np.ndarray, step: np.ndarray, centre: np.ndarray, targets: np.ndarray,
                      w: np.ndarray) -> np.ndarray:
         """Take the full Gauss-Newton step where it helps, a shorter one where it overshoots."""
-        best = X
-        best_f = self.objective(X, centre, targets, w)
+        f0 = self.objective(X, centre, targets, w)
+        out = X.copy()
+        todo = np.arange(len(X))
         for alpha in (1.0, 0.5, 0.25, 0.1):
-            trial = X + alpha * step
-            f = self.objective(trial, centre, targets, w)
-            better = f < best_f
-            best = np.where(better[:, None, None], trial, best)
-            best_f = np.where(better, f, best_f)
-        return best
+            trial = X[todo] + alpha * step[todo]
+            better = self.objective(trial, centre[todo], targets[todo], w[todo]) < f0[todo]
+            out[todo[better]] = trial[better]
+            todo = todo[~better]
+            if not len(todo):
+                break
+        return out
 
 
 def solve_thesis(mset: MeasurementSet, base_landmarks: np.ndarray, targets: np.ndarray) -> np.ndarray:
