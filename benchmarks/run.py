@@ -1,8 +1,11 @@
 """crowdface benchmarks (speed, not behaviour; not part of the test suite).
 
-Run:  make bench   (or .venv/bin/python benchmarks/run.py [--quick])
-Writes benchmarks/results.json and prints a table. Timings are wall-clock on this
-machine; compare them only with runs on the same machine.
+Run:  make bench          (all sizes: 10 / 1,000 / 10,000 members)
+      .venv/bin/python benchmarks/run.py --sizes 10,1000
+Each case runs in its own process, so its peak memory is its own. Writes
+benchmarks/results.json and prints a table. Timings are wall-clock on this machine:
+compare them only with runs on the same machine. If the optional peer `anny` is importable
+with torch, the same number of heads goes through its shape-only path and the ratio is printed.
 """
 
 from __future__ import annotations
@@ -11,77 +14,125 @@ import argparse
 import json
 import platform
 import resource
+import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
-
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
-
-from crowdface.crowd import CrowdSpec, member_record, requested_matrix  # noqa: E402
-from crowdface.faces import face_engine, member_weights, solve_members  # noqa: E402
-from crowdface.pipeline import base_values_for, generate_crowd  # noqa: E402
-from crowdface.populations import load_populations  # noqa: E402
-from crowdface.sampling import CrowdSampler  # noqa: E402
 
 MIX = {"3dfn-eur": 40, "ansur2-black": 30, "niosh2003-hispanic": 30}
 
 
-def timed(fn):
-    start = time.perf_counter()
-    out = fn()
-    return time.perf_counter() - start, out
+def case_sampling(n: int, sampler: str) -> dict:
+    from crowdface.pipeline import base_values_for
+    from crowdface.populations import load_populations
+    from crowdface.sampling import CrowdSampler
 
-
-def bench_sampling(n: int, sampler: str) -> dict:
     pops, base = load_populations(), base_values_for(None, None)
-    build, cs = timed(lambda: CrowdSampler(n, 50, MIX, 1, sampler, base, pops))
-    warm, _ = timed(lambda: [cs.model(p, s) for p in MIX for s in ("female", "male")])
-    seconds, draws = timed(cs.members)
-    return {"task": "sampling", "sampler": sampler, "members": n, "seconds": round(seconds, 3),
-            "members_per_s": round(n / seconds), "model_build_s": round(build + warm, 3)}
+    cs = CrowdSampler(n, 50, MIX, 1, sampler, base, pops)
+    t0 = time.perf_counter()
+    for p in MIX:
+        for s in ("female", "male"):
+            cs.model(p, s)
+    t1 = time.perf_counter()
+    cs.members()
+    t2 = time.perf_counter()
+    return {"model_build_s": round(t1 - t0, 3), "seconds": round(t2 - t1, 3), "members_per_s": round(n / (t2 - t1))}
 
 
-def bench_faces(n: int, solver: str) -> dict:
+def case_faces(n: int, sampler: str, solver: str) -> dict:
+    from crowdface.crowd import member_record, requested_matrix
+    from crowdface.faces import face_engine, member_weights, solve_members
+    from crowdface.pipeline import base_values_for
+    from crowdface.populations import load_populations
+    from crowdface.sampling import CrowdSampler
+
     pops, base = load_populations(), base_values_for(None, None)
-    cs = CrowdSampler(n, 50, MIX, 2, "gaussian", base, pops)
+    cs = CrowdSampler(n, 50, MIX, 2, sampler, base, pops)
     doc = {"members": [member_record(d, n, cs.mset) for d in cs.members()], "base_mesh": {"base_values_mm": base}}
     engine = face_engine()
     targets, weights = requested_matrix(doc, cs.mset), member_weights(doc, cs.mset)
-    solve_s, landmarks = timed(lambda: solve_members(engine, targets, weights, solver))
-    deform_s, _ = timed(lambda: [engine.deform(landmarks[i:i + 128]) for i in range(0, n, 128)])
-    return {"task": "solve+deform", "solver": solver, "members": n,
-            "solve_ms_per_member": round(solve_s / n * 1000, 3), "deform_ms_per_member": round(deform_s / n * 1000, 3),
-            "total_ms_per_member": round((solve_s + deform_s) / n * 1000, 3)}
+    t0 = time.perf_counter()
+    landmarks = solve_members(engine, targets, weights, solver)
+    t1 = time.perf_counter()
+    for i in range(0, n, 128):
+        engine.deform(landmarks[i:i + 128])
+    t2 = time.perf_counter()
+    return {"solve_ms_per_member": round((t1 - t0) / n * 1000, 3), "deform_ms_per_member": round((t2 - t1) / n * 1000, 3),
+            "solve_deform_ms_per_member": round((t2 - t0) / n * 1000, 3)}
 
 
-def bench_crowd(n: int) -> dict:
+def case_crowd(n: int, sampler: str, solver: str) -> dict:
+    from crowdface.crowd import CrowdSpec
+    from crowdface.pipeline import generate_crowd
+
     with tempfile.TemporaryDirectory() as tmp:
-        spec = CrowdSpec(name="bench", size=n, female_percent=50, mix=MIX, seed=3)
-        seconds, _ = timed(lambda: generate_crowd(spec, Path(tmp) / "c", formats=[], contact_sheet=False))
+        spec = CrowdSpec(name="bench", size=n, female_percent=50, mix=MIX, seed=3, sampler=sampler)
+        t0 = time.perf_counter()
+        generate_crowd(spec, Path(tmp) / "c", formats=[], solver=solver, contact_sheet=False)
+        seconds = time.perf_counter() - t0
         size = (Path(tmp) / "c" / "gallery.glb").stat().st_size
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    return {"task": "crowd with gallery GLB", "members": n, "seconds": round(seconds, 2),
-            "gallery_mb": round(size / 2**20, 1), "peak_rss_mb_so_far": round(peak)}
+    return {"crowd_with_gallery_s": round(seconds, 2), "gallery_mb": round(size / 2**20, 1)}
+
+
+def case_peer(n: int) -> dict:
+    """anny 0.6.2 on torch, shape-only, the same number of heads (optional peer)."""
+    try:
+        import torch  # noqa: F401
+        import anny
+    except Exception as exc:  # the peer is optional: no torch, no comparison
+        return {"skipped": f"anny with torch not importable ({type(exc).__name__})"}
+    model = anny.create_fullbody_model()
+    t0 = time.perf_counter()
+    with torch.no_grad():
+        for start in range(0, n, 1024):
+            batch = min(1024, n - start)
+            model(phenotype_kwargs={k: torch.rand(batch) for k in model.phenotype_labels})
+    return {"peer_heads_per_s": round(n / (time.perf_counter() - t0))}
+
+
+CASES = {"sampling": case_sampling, "faces": case_faces, "crowd": case_crowd, "peer": case_peer}
+
+
+def run_case(name: str, **kwargs) -> dict:
+    cmd = [sys.executable, __file__, "--case", name, "--kwargs", json.dumps(kwargs)]
+    done = subprocess.run(cmd, capture_output=True, text=True, check=False)
+    if done.returncode:
+        return {"case": name, **kwargs, "error": done.stderr.strip().splitlines()[-1:]}
+    return {"case": name, **kwargs, **json.loads(done.stdout.strip().splitlines()[-1])}
 
 
 def main() -> None:
     parser = argparse.ArgumentParser()
-    parser.add_argument("--quick", action="store_true", help="small sizes only")
+    parser.add_argument("--sizes", default="10,1000,10000")
+    parser.add_argument("--case")
+    parser.add_argument("--kwargs", default="{}")
     args = parser.parse_args()
-    face_engine()  # build (or load) the cached rig outside the timings
-    sizes = [10, 1000] if args.quick else [10, 1000, 10000]
+    if args.case:
+        result = CASES[args.case](**json.loads(args.kwargs))
+        result["peak_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
+        print(json.dumps(result))
+        return
+    from crowdface.faces import face_engine
+
+    face_engine()  # build the cached rig once, outside every timing
+    sizes = [int(s) for s in args.sizes.split(",")]
     rows = []
     for sampler in ("gaussian", "thesis"):
-        rows.append(bench_sampling(10000 if args.quick else 100000, sampler))
-    for solver in ("joint", "thesis"):
-        for n in sizes[:2]:
-            rows.append(bench_faces(n, solver))
+        rows.append(run_case("sampling", n=100_000, sampler=sampler))
     for n in sizes:
-        rows.append(bench_crowd(n))
+        for sampler, solver in (("gaussian", "joint"), ("thesis", "thesis")):
+            rows.append(run_case("faces", n=n, sampler=sampler, solver=solver))
+            rows.append(run_case("crowd", n=n, sampler=sampler, solver=solver))
+        peer = run_case("peer", n=n)
+        faces = next(r for r in rows if r["case"] == "faces" and r["n"] == n and r["solver"] == "joint")
+        if "peer_heads_per_s" in peer and "solve_deform_ms_per_member" in faces:
+            peer["crowdface_heads_per_s"] = round(1000 / faces["solve_deform_ms_per_member"])
+            peer["ratio_crowdface_over_peer"] = round(peer["crowdface_heads_per_s"] / peer["peer_heads_per_s"], 2)
+        rows.append(peer)
     out = {"machine": platform.platform(), "python": platform.python_version(), "results": rows}
     (ROOT / "benchmarks" / "results.json").write_text(json.dumps(out, indent=1) + "\n")
     for r in rows:

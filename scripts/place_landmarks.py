@@ -141,6 +141,23 @@ def main() -> None:
         _, tri, weights = best
         return {"vertices": [int(i) for i in tri], "weights": [round(float(x), 6) for x in weights]}
 
+    def front_pole(group_id: int) -> dict:
+        """The eyeball's surface point straight ahead of its centre, as a triangle and weights."""
+        eye_faces = [f for f, gg in zip(mesh.faces, mesh.face_groups) if gg == group_id]
+        centre = P[np.unique(np.concatenate(eye_faces))].mean(0)
+        for f in eye_faces:
+            for j in range(1, len(f) - 1):
+                tri = (f[0], f[j], f[j + 1])
+                a, b, c = P[list(tri)]
+                # Solve centre + t z = a + u (b - a) + w (c - a) for (t, u, w).
+                m = np.column_stack([[0.0, 0.0, 1.0], a - b, a - c])
+                if abs(np.linalg.det(m)) < 1e-12:
+                    continue
+                t, u, w = np.linalg.solve(m, a - centre)
+                if t > 0 and u >= 0 and w >= 0 and u + w <= 1:
+                    return {"vertices": [int(i) for i in tri], "weights": [round(1 - u - w, 6), round(u, 6), round(w, 6)]}
+        raise SystemExit("no eyeball triangle straight ahead of the eye's centre")
+
     def put(name: str, vertex: int, how: str) -> None:
         L[name] = {"vertex": int(vertex), "how": how}
 
@@ -230,8 +247,9 @@ def main() -> None:
     # Eye: the lid margin is where the socket's interior meets the outer skin.
     eye_g = mesh.group_names.index("helper-l-eye")
     eyeball = np.unique(np.concatenate([f for f, gg in zip(mesh.faces, mesh.face_groups) if gg == eye_g]))
-    p = pick(eyeball, P[eyeball, 2])
-    put("p_l", p, "centre of the pupil: the eyeball's most anterior vertex (moves rigidly with the eye)")
+    p = pick(eyeball, P[eyeball, 2])  # near the front pole; used below only to find the lid's middle
+    L["p_l"] = {**front_pole(eye_g), "how": "centre of the pupil: where the eyeball's forward axis (+Z from its "
+                                           "centre) leaves its surface; moves rigidly with the eye"}
     ring = eye_ring[S[eye_ring, 0] > 0]
     en = pick(ring, -S[ring, 0])
     put("en_l", en, "inner corner of the eye fissure: most medial vertex of the lid margin")
@@ -315,7 +333,9 @@ def main() -> None:
                         "helper-r-eyelashes-1", "helper-r-eyelashes-2", "helper-upper-teeth",
                         "helper-lower-teeth", "helper-tongue"],
         "rigid_groups": ["helper-l-eye", "helper-r-eye"],
-        "rigid_landmarks": {"helper-l-eye": "p_l", "helper-r-eye": "p_r"},
+        # Each eyeball moves with its socket: the mean motion of the four fissure landmarks.
+        "rigid_follow": {"helper-l-eye": ["en_l", "ex_l", "ps_l", "pi_l"],
+                         "helper-r-eye": ["en_r", "ex_r", "ps_r", "pi_r"]},
         "generated_by": "scripts/place_landmarks.py",
         "landmarks": landmarks,
     }

@@ -44,16 +44,21 @@ def test_joint_solver_meets_a_self_consistent_request(engine):
     X = engine.solve(request, sd)
     V = engine.deform(X)
     achieved = engine.measure_meshes(V)  # re-measured on the meshes through the landmark file
-    err = np.abs(achieved - request)
+    # The pupils sit on the eyeballs, which follow their sockets: their measures are checked below.
+    skin = [k for k, m in enumerate(MSET.measurements) if "p_l" not in m.landmarks and "p_r" not in m.landmarks]
+    err = np.abs(achieved - request)[:, skin]
     assert err.mean() < 0.1 and err.max() < 0.5
+    pupil = np.abs(achieved - request)[:, [k for k in range(len(MSET)) if k not in skin]]
+    assert pupil.mean() < 1.5
     assert np.abs(X[:, MSET.midline, 0]).max() == 0.0  # midline landmarks stay on the plane of symmetry
 
 
 def test_landmarks_land_exactly_and_stay_on_the_surface(engine):
     X = plausible_faces(engine, 8, seed=4)
     V = engine.deform(X)
-    used = [k for k, lid in enumerate(MSET.landmark_ids) if lid in MSET.used_landmarks]
-    assert len(used) >= 60
+    # Every measured skin landmark; the pupils ride on the eyeballs, which follow their sockets.
+    used = [k for k, lid in enumerate(MSET.landmark_ids) if lid in MSET.used_landmarks and lid not in ("p_l", "p_r")]
+    assert len(used) == 59
     assert np.abs(engine.landmarks_on(V)[:, used] - X[:, used]).max() < 1e-6
 
 
@@ -77,9 +82,9 @@ def test_body_below_the_neck_is_unchanged_and_eyes_move_rigidly(engine):
     for part, verts in base.rigid_parts.items():
         shift = V[:, verts] - base.positions[verts]
         assert np.abs(shift - shift[:, :1]).max() < 1e-9  # a pure translation
-        pupil = "p_l" if "-l-" in part else "p_r"
-        k = MSET.landmark_index[pupil]
-        np.testing.assert_allclose(shift[:, 0], X[:, k] - engine.base_landmarks[k], atol=1e-9)
+        side = "l" if "-l-" in part else "r"
+        socket = [MSET.landmark_index[f"{code}_{side}"] for code in ("en", "ex", "ps", "pi")]
+        np.testing.assert_allclose(shift[:, 0], (X[:, socket] - engine.base_landmarks[socket]).mean(axis=1), atol=1e-9)
 
 
 def test_eyes_stay_inside_their_lids(small_crowd, engine):

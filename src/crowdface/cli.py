@@ -133,6 +133,16 @@ def generate(
     typer.echo(summary)
 
 
+@app.command()
+@guarded
+def report(crowd_dir: Path = typer.Argument(..., help="A crowd directory (with crowd.json).")) -> None:
+    """Write CROWD_DIR/report/index.html (+ report.md, report.json, PNG plots)."""
+    from crowdface.report import write_report
+
+    path = write_report(crowd_dir, progress=lambda msg: typer.echo(msg, err=True))
+    typer.echo(f"wrote {path}")
+
+
 def main() -> None:  # pragma: no cover - console entry point
     app()
 

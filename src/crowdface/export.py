@@ -143,7 +143,9 @@ def _material() -> list[dict]:
 
 def _member_attributes(builder: _GlbBuilder, topology: Topology, positions_mm: np.ndarray,
                        ground_mm: float) -> dict:
-    kept = positions_mm[topology.vertices]
+    """POSITION and NORMAL accessors; `positions_mm` covers the whole base mesh, or only the
+    topology's kept vertices (as the gallery keeps them)."""
+    kept = positions_mm if len(positions_mm) == len(topology.vertices) else positions_mm[topology.vertices]
     normals = vertex_normals(kept, topology)[topology.gl_source].astype(np.float32)
     pos = ((kept[topology.gl_source] - np.array([0.0, ground_mm, 0.0])) / 1000.0).astype(np.float32)
     return {"POSITION": builder.add(pos, FLOAT, "VEC3", ARRAY_BUFFER, minmax=True),

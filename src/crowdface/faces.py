@@ -185,8 +185,8 @@ def build_meshes(doc: dict, out_dir: Path, *, formats: list[str], solver: str = 
                 path = mesh_dir / f"{name}.glb"
                 atomic_write_bytes(path, member_glb(topology, pos, name, ground_mm))
                 written.append(path)
-            if gallery:
-                gallery_members.append((name, pos))
+            if gallery:  # only the bust, in float32: a 10,000-member gallery stays in memory
+                gallery_members.append((name, pos[bust.vertices].astype(np.float32)))
             if contact_sheet and len(sheet_members) < CONTACT_SHEET_MEMBERS:
                 sheet_members.append((name, pos))
         done = min(start + BATCH, n)

@@ -15,8 +15,11 @@ base mesh and cached on disk, so it runs anywhere numpy runs:
    and lips (close in space, far apart on the surface) move independently; and it is
    exact: each landmark's own vertices (or barycentric point) land where the solver put
    them, so landmarks stay on the surface by construction.
-3. Rigid and attached parts: each eyeball translates with its pupil landmark; eyelashes,
-   teeth and tongue follow their nearest skin vertex.
+3. Rigid and attached parts: each eyeball translates with its socket (the mean motion of
+   its four fissure landmarks, so it cannot poke through the lids the way it would if it
+   followed the pupil landmark while en-en narrows and p-p widens); the pupil landmark
+   rides on the eyeball, and p-p is measured where the eyes end up. Eyelashes, teeth and
+   tongue follow their nearest skin vertex.
 
 Why biharmonic on the mesh rather than harmonic coordinates on a cage or an RBF: there is
 no cage to build and maintain per base mesh; RBFs in space couple lips and lids across
@@ -38,7 +41,7 @@ from scipy.spatial import cKDTree
 from crowdface.basemesh import BaseMesh
 from crowdface.errors import CrowdfaceError
 
-RIG_VERSION = "rig-1"
+RIG_VERSION = "rig-2"
 
 
 def cache_dir() -> Path:
@@ -150,11 +153,11 @@ def build_rig(base: BaseMesh, landmark_ids: list[str], handles: set[str] | None 
     held = np.zeros(n, bool)
     held[list(ring)] = True
 
-    rigid_landmark = {}
-    for part, lid in _rigid_landmarks(base).items():
-        rigid_landmark[lid] = part
+    follow = _rigid_follow(base)
+    on_rigid = {k for k, lid in enumerate(landmark_ids)
+                if set(base.landmarks[lid].vertices.tolist()) & {int(v) for vs in base.rigid_parts.values() for v in vs}}
     handles = set(landmark_ids) if handles is None else set(handles)
-    skin_landmarks = [k for k, lid in enumerate(landmark_ids) if lid not in rigid_landmark and lid in handles]
+    skin_landmarks = [k for k, lid in enumerate(landmark_ids) if k not in on_rigid and lid in handles]
     C = np.zeros((len(skin_landmarks), n))
     for row, k in enumerate(skin_landmarks):
         spec = base.landmarks[landmark_ids[k]]
@@ -179,16 +182,19 @@ def build_rig(base: BaseMesh, landmark_ids: list[str], handles: set[str] | None 
     fade = [smoothstep((skin_y[domain] - fixed_y) / max(full_y - fixed_y, 1e-9))]
     anchor = [positions[domain]]
     for part, verts in base.rigid_parts.items():
-        lid = _rigid_landmarks(base).get(part)
-        if lid is None or lid not in landmark_ids:
-            raise CrowdfaceError(f"rigid part {part} needs a landmark in 'rigid_landmarks' of {base.landmark_file}")
-        # Every vertex of the eyeball moves exactly as its pupil landmark: a translation.
+        leaders = follow.get(part)
+        if not leaders or any(lid not in landmark_ids for lid in leaders):
+            raise CrowdfaceError(f"rigid part {part} needs the skin landmarks it follows in 'rigid_follow' of "
+                                 f"{base.landmark_file}")
+        # Every vertex of the eyeball moves by the mean motion of its leaders: a translation.
         w = np.zeros((len(verts), len(landmark_ids)))
-        w[:, landmark_ids.index(lid)] = 1.0
+        for lid in leaders:
+            w[:, landmark_ids.index(lid)] = 1.0 / len(leaders)
         moving.append(verts)
         weights.append(w)
         fade.append(np.ones(len(verts)))
-        anchor.append(np.repeat(lm[lid][None], len(verts), axis=0))
+        centre = np.mean([lm[lid] for lid in leaders], axis=0)
+        anchor.append(np.repeat(centre[None], len(verts), axis=0))
     rigid_set = {int(v) for verts in base.rigid_parts.values() for v in verts}
     attached = np.array([v for v in range(n_skin, len(positions)) if v not in rigid_set], dtype=int)
     if len(attached):
@@ -208,11 +214,11 @@ def build_rig(base: BaseMesh, landmark_ids: list[str], handles: set[str] | None 
     return Rig(list(landmark_ids), base_lm, moving, weights, fade, anchor, affine_fit, positions.copy())
 
 
-def _rigid_landmarks(base: BaseMesh) -> dict[str, str]:
+def _rigid_follow(base: BaseMesh) -> dict[str, list[str]]:
     import json
 
     doc = json.loads(Path(base.landmark_file).read_text(encoding="utf-8"))
-    return doc.get("rigid_landmarks", {})
+    return doc.get("rigid_follow", {})
 
 
 def load_rig(base: BaseMesh, landmark_ids: list[str], handles: set[str] | None = None) -> Rig:

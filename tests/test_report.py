@@ -1,0 +1,55 @@
+"""A small report as a regression guard on accuracy and fidelity (never on timings)."""
+
+import json
+
+import numpy as np
+import pytest
+
+from crowdface.crowd import CrowdSpec
+from crowdface.pipeline import generate_crowd
+from crowdface.report import build_report, write_report
+
+
+@pytest.fixture(scope="module")
+def report_crowd(tmp_path_factory):
+    out = tmp_path_factory.mktemp("report") / "guard"
+    generate_crowd(CrowdSpec(name="guard", size=160, female_percent=50, mix={"niosh2003-white": 100}, seed=11),
+                   out, formats=[], gallery=False, contact_sheet=False)
+    return out
+
+
+def test_report_thresholds(report_crowd):
+    report = build_report(report_crowd)
+    report.pop("_arrays")
+    overall = np.mean([a["mean_abs_mm"] for a in report["accuracy"]])
+    assert overall < 1.5
+    measured = [r for r in report["fidelity"] if not r["derived"]]
+    assert len(measured) >= 20
+    for r in measured:
+        assert abs(r["mean_diff_sd"]) < 0.4, r
+        assert 0.7 < r["sd_ratio"] < 1.3, r
+        assert r["ks"] < 0.2, r
+    for c in report["correlations"]:
+        assert c["mean_abs_diff"] < 0.12, c
+    p = report["plausibility"]
+    assert p["share_within_3sd"] > 0.8
+    # Known limitation (README): lids can dip into the eyeball sphere by a few mm at the corners.
+    assert p["max_eyeball_penetration_mm"] < 8.0
+    assert np.median([m["eyeball_penetration_mm"] for m in report["members"]]) < 1.5
+    assert p["members_with_flips"] <= 0.2 * report["crowd"]["members"]
+    d = report["diversity"]
+    assert d["mm_nn_rms"]["min"] > 0.1  # no two members the same face
+    assert set(d["samplers"]) == {"gaussian", "thesis"}
+
+
+def test_report_files(small_crowd):
+    out, _doc = small_crowd
+    index = write_report(out)
+    html = index.read_text()
+    assert "Measurement accuracy" in html and "<table>" in html
+    folder = index.parent
+    for name in ("report.md", "report.json", "accuracy.png", "histograms.png", "diversity_z.png",
+                 "diversity_mm.png", "closest_pair.png"):
+        assert (folder / name).stat().st_size > 0, name
+    data = json.loads((folder / "report.json").read_text())
+    assert len(data["members"]) == 12 and len(data["accuracy"]) > 60
