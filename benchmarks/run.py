@@ -85,12 +85,14 @@ def case_peer(n: int) -> dict:
         import anny
     except Exception as exc:  # the peer is optional: no torch, no comparison
         return {"skipped": f"anny with torch not importable ({type(exc).__name__})"}
-    model = anny.create_fullbody_model()
+    # Its shape-only path: rest vertices from blend-shape coefficients, in batches of 1,024.
+    # (Written against anny 0.6.2's source; torch is absent here, so this path was not run.)
+    model = anny.create_head_model()
+    count = model.blendshapes.shape[0]
     t0 = time.perf_counter()
     with torch.no_grad():
         for start in range(0, n, 1024):
-            batch = min(1024, n - start)
-            model(phenotype_kwargs={k: torch.rand(batch) for k in model.phenotype_labels})
+            model.get_rest_vertices(torch.rand(min(1024, n - start), count))
     return {"peer_heads_per_s": round(n / (time.perf_counter() - t0))}
 
 

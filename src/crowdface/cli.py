@@ -143,6 +143,19 @@ def report(crowd_dir: Path = typer.Argument(..., help="A crowd directory (with c
     typer.echo(f"wrote {path}")
 
 
+@app.command()
+@guarded
+def studio(crowd_dir: Path = typer.Argument(Path("crowds"), help="The studio's crowds folder (or one crowd in it)."),
+           port: int = typer.Option(8765, help="Port to listen on."),
+           host: str = typer.Option("127.0.0.1", help="Address to bind (default: this machine only).")) -> None:
+    """Start the crowd studio (web app) and print its URL."""
+    from crowdface.crowd import CROWD_FILE
+    from crowdface.studio import serve
+
+    root = crowd_dir.parent if (crowd_dir / CROWD_FILE).exists() else crowd_dir
+    serve(root, host=host, port=port)
+
+
 def main() -> None:  # pragma: no cover - console entry point
     app()
 

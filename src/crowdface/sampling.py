@@ -552,10 +552,11 @@ class CrowdSampler:
                 self._models[key] = GaussianModel.cached(pop, sex, self.base_values, self.mset, self.pops)
         return self._models[key]
 
-    def member(self, index: int) -> MemberDraw:
+    def member(self, index: int, stream: int = MEASURE_STREAM) -> MemberDraw:
+        """Member `index`; another `stream` re-rolls it reproducibly (the studio's re-roll)."""
         sex, pop_id = self.table[index]
         model = self.model(pop_id, sex)
-        rng = member_rng(self.seed, index)
+        rng = member_rng(self.seed, index, stream)
         if isinstance(model, ThesisModel):
             values, derived = model.sample(rng), model.derived
         else:

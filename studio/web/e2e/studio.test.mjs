@@ -1,0 +1,122 @@
+// End-to-end test of the studio in Debian's Chromium, driven by playwright-core (no browser download).
+// Starts the real Python studio on a free port over a temporary folder, and restarts it once.
+import { test } from "node:test";
+import assert from "node:assert/strict";
+import { spawn } from "node:child_process";
+import { mkdtempSync, mkdirSync, readFileSync } from "node:fs";
+import { createServer } from "node:net";
+import { tmpdir } from "node:os";
+import { join, resolve } from "node:path";
+import { chromium } from "playwright-core";
+
+const repo = resolve(import.meta.dirname, "../../..");
+const python = process.env.CROWDFACE_PYTHON ?? join(repo, ".venv/bin/python");
+const browserPath = process.env.CHROMIUM ?? "/usr/bin/chromium";
+const artifacts = join(repo, "test-artifacts");
+mkdirSync(artifacts, { recursive: true });
+
+function freePort() {
+  return new Promise((ok) => {
+    const s = createServer();
+    s.listen(0, "127.0.0.1", () => { const { port } = s.address(); s.close(() => ok(port)); });
+  });
+}
+
+async function startStudio(root, port) {
+  const proc = spawn(python, ["-m", "crowdface.cli", "studio", root, "--port", String(port)], { stdio: ["ignore", "pipe", "pipe"] });
+  let log = "";
+  proc.stdout.on("data", (d) => { log += d; });
+  proc.stderr.on("data", (d) => { log += d; });
+  for (let i = 0; i < 200; i++) {
+    try {
+      const r = await fetch(`http://127.0.0.1:${port}/api/state`);
+      if (r.ok) return { proc, log: () => log };
+    } catch { /* not up yet */ }
+    await new Promise((r) => setTimeout(r, 100));
+  }
+  proc.kill();
+  throw new Error(`studio did not start:\n${log}`);
+}
+
+async function stop(studio) {
+  studio.proc.kill("SIGTERM");
+  await new Promise((r) => studio.proc.once("exit", r));
+}
+
+test("create a crowd, edit a member, export, restart and find the edit", { timeout: 240_000 }, async () => {
+  const root = mkdtempSync(join(tmpdir(), "crowdface-studio-"));
+  const port = await freePort();
+  let studio = await startStudio(root, port);
+  const browser = await chromium.launch({
+    executablePath: browserPath,
+    args: ["--no-sandbox", "--disable-gpu", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
+      "--disable-background-networking", "--disable-component-update", "--disable-sync", "--no-first-run", "--disable-quic"],
+  });
+  try {
+    const page = await browser.newPage({ viewport: { width: 1400, height: 860 } });
+    page.on("pageerror", (e) => console.error("page error:", e));
+    const url = `http://127.0.0.1:${port}/`;
+    await page.goto(url);
+    await page.waitForSelector("#mix-table input");
+
+    // New crowd (Fig. E.1): a bad mix is explained next to its field.
+    await page.fill('input[name="name"]', "e2e");
+    await page.fill('input[name="size"]', "6");
+    const mixInputs = page.locator("#mix-table input");
+    await mixInputs.nth(0).fill("60");
+    await page.click("#generate");
+    await page.waitForFunction(() => document.querySelector('.error[data-field="mix"]').textContent.includes("not 100"));
+    await page.screenshot({ path: join(artifacts, "studio-new-crowd-error.png") });
+    await mixInputs.nth(1).fill("40");
+    assert.equal(await page.textContent("#mix-total"), "100");
+    await page.screenshot({ path: join(artifacts, "studio-new-crowd.png") });
+    await page.click("#generate");
+    await page.waitForFunction(() => window.__crowdface.ready && !document.querySelector("#tab-browser").hidden, null, { timeout: 120_000 });
+    assert.equal(await page.locator("#member-list li").count(), 6);
+
+    // Crowd browser (Fig. E.2): move a slider, the value shows and the mesh changes.
+    const row = page.locator('.mrow[data-id="ch-ch"]');
+    const before = Number(await row.locator('input[type="number"]').inputValue());
+    const version = await page.evaluate(() => window.__crowdface.meshVersion);
+    const sum = await page.evaluate(() => window.__crowdface.positionsSum);
+    const slider = row.locator('input[type="range"]');
+    await slider.focus();
+    for (let i = 0; i < 25; i++) await page.keyboard.press("ArrowRight");
+    await page.waitForFunction((v) => window.__crowdface.meshVersion > v && !Number.isNaN(window.__crowdface.lastUpdateMs), version);
+    const shown = Number(await row.locator('input[type="number"]').inputValue());
+    assert.ok(Math.abs(shown - (before + 2.5)) < 0.15, `slider shows ${shown}, expected ${before + 2.5}`);
+    assert.notEqual(await page.evaluate(() => window.__crowdface.positionsSum), sum, "the mesh changed");
+    const updateMs = await page.evaluate(() => window.__crowdface.lastUpdateMs);
+    console.log(`slider input to redrawn mesh: ${updateMs.toFixed(1)} ms`);
+    await page.waitForFunction(() => document.querySelector("#status").textContent.startsWith("saved"));
+    await page.check("#toggle-landmarks");
+    await page.screenshot({ path: join(artifacts, "studio-browser.png") });
+    const memberId = await page.locator("#member-list li.selected").getAttribute("data-id");
+
+    // Export from the UI.
+    await page.click("#export-glb");
+    await page.waitForFunction(() => document.querySelector("#status").textContent.startsWith("exported"), null, { timeout: 60_000 });
+    const doc = JSON.parse(readFileSync(join(root, "e2e", "crowd.json"), "utf8"));
+    const saved = doc.members.find((m) => m.id === memberId).measurements["ch-ch"].requested;
+    assert.ok(Math.abs(saved - shown) < 0.15, `crowd.json has ${saved}, the page showed ${shown}`);
+    assert.ok(doc.faces.files.glb, "GLB export recorded");
+
+    // Gallery.
+    await page.click('button[data-tab="gallery"]');
+    await page.waitForTimeout(1500);
+    await page.screenshot({ path: join(artifacts, "studio-gallery.png") });
+
+    // Restart the studio: the edit persisted.
+    await stop(studio);
+    studio = await startStudio(root, port);
+    await page.goto(url);
+    await page.waitForFunction(() => window.__crowdface.ready, null, { timeout: 60_000 });
+    await page.click(`#member-list li[data-id="${memberId}"]`);
+    await page.waitForFunction((id) => document.querySelector("#status").textContent.startsWith(id), memberId);
+    const after = Number(await page.locator('.mrow[data-id="ch-ch"] input[type="number"]').inputValue());
+    assert.ok(Math.abs(after - shown) < 0.15, `after restart ${after}, before ${shown}`);
+  } finally {
+    await browser.close();
+    await stop(studio);
+  }
+});

@@ -1,0 +1,449 @@
+// crowdface studio: new crowd (thesis Fig. E.1), crowd browser (Fig. E.2), landmark editing, gallery.
+// All geometry arrives from the server in millimetres; the scene works in millimetres too.
+import * as THREE from "three";
+import { OrbitControls } from "three/examples/jsm/controls/OrbitControls.js";
+import { GLTFLoader } from "three/examples/jsm/loaders/GLTFLoader.js";
+
+interface Population { id: string; label: string; age_range: string; citation: string; sexes: string[]; sample_sizes: Record<string, number | null>; }
+interface Norm { mean: number; sd: number; source: string; }
+interface Row { id: string; name: string; region: string; pair: string | null; landmarks: [string, string]; sampled: number; requested: number; achieved: number | null; derived: boolean; norm: Norm; }
+interface MemberView { id: string; sex: string; population: string; measurements: Row[]; landmarks: Record<string, [number, number, number]>; }
+interface CrowdSummary { name: string; members: { id: string; sex: string; population: string }[]; }
+
+const $ = <T extends HTMLElement>(sel: string): T => document.querySelector(sel) as T;
+const status = (msg: string) => { $("#status").textContent = msg; };
+
+// Test and diagnostics hooks (read by the browser tests).
+const hooks = { meshVersion: 0, lastUpdateMs: NaN, positionsSum: 0, ready: false };
+(window as unknown as { __crowdface: typeof hooks }).__crowdface = hooks;
+
+async function api<T>(path: string, init?: RequestInit): Promise<T> {
+  const res = await fetch(path, { headers: { "Content-Type": "application/json" }, ...init });
+  if (!res.ok) {
+    const body = await res.json().catch(() => ({ error: res.statusText }));
+    throw Object.assign(new Error(body.error ?? "request failed"), { body, status: res.status });
+  }
+  return res.json() as Promise<T>;
+}
+
+// ------------------------------------------------------------------ tabs and crowd choice
+let currentCrowd = "";
+function showTab(name: string) {
+  document.querySelectorAll<HTMLButtonElement>("nav .tab").forEach((b) => b.classList.toggle("active", b.dataset.tab === name));
+  for (const t of ["new", "browser", "gallery"]) $(`#tab-${t}`).hidden = t !== name;
+  if (name === "browser") resizeViewer();
+  if (name === "gallery") loadGallery();
+}
+document.querySelectorAll<HTMLButtonElement>("nav .tab").forEach((b) => b.addEventListener("click", () => showTab(b.dataset.tab!)));
+
+async function refreshCrowds(select?: string) {
+  const state = await api<{ crowds: string[] }>("/api/state");
+  const sel = $<HTMLSelectElement>("#crowd-select");
+  sel.innerHTML = state.crowds.map((c) => `<option>${c}</option>`).join("");
+  if (select) sel.value = select;
+  if (sel.value) await openCrowd(sel.value);
+}
+$<HTMLSelectElement>("#crowd-select").addEventListener("change", (e) => openCrowd((e.target as HTMLSelectElement).value));
+
+// ------------------------------------------------------------------ new crowd form
+const form = $<HTMLFormElement>("#new-form");
+let populations: Population[] = [];
+function mixTotal(): number {
+  let total = 0;
+  form.querySelectorAll<HTMLInputElement>("#mix-table input").forEach((i) => { total += Number(i.value) || 0; });
+  $("#mix-total").textContent = String(Math.round(total * 100) / 100);
+  $("#mix-total").style.color = Math.abs(total - 100) < 1e-6 ? "green" : "#b3261e";
+  return total;
+}
+async function buildForm() {
+  populations = await api<Population[]>("/api/populations");
+  const body = form.querySelector("#mix-table tbody")!;
+  body.innerHTML = populations.map((p, k) => `<tr><td title="${p.id}">${p.label}</td>
+      <td><input data-pop="${p.id}" type="number" min="0" max="100" step="1" value="${k === 0 ? 100 : 0}" /></td>
+      <td title="${p.citation}">${p.citation.split("(")[0].slice(0, 40)}</td><td>${p.age_range}</td>
+      <td>${p.sample_sizes.female ?? "-"} / ${p.sample_sizes.male ?? "-"}</td></tr>`).join("");
+  body.querySelectorAll("input").forEach((i) => i.addEventListener("input", mixTotal));
+  mixTotal();
+  const range = form.elements.namedItem("female-range") as HTMLInputElement;
+  const number = form.elements.namedItem("female") as HTMLInputElement;
+  range.addEventListener("input", () => { number.value = range.value; });
+  number.addEventListener("input", () => { range.value = number.value; });
+}
+form.addEventListener("submit", async (e) => {
+  e.preventDefault();
+  form.querySelectorAll<HTMLElement>(".error").forEach((el) => { el.textContent = ""; });
+  const value = (n: string) => (form.elements.namedItem(n) as HTMLInputElement).value;
+  const mix: Record<string, number> = {};
+  form.querySelectorAll<HTMLInputElement>("#mix-table input").forEach((i) => { if (Number(i.value)) mix[i.dataset.pop!] = Number(i.value); });
+  const total = mixTotal();
+  if (Math.abs(total - 100) > 1e-6) {
+    form.querySelector<HTMLElement>('.error[data-field="mix"]')!.textContent = `the mix sums to ${total} %, not 100 %`;
+    return;
+  }
+  const request = { name: value("name").trim(), size: Number(value("size")), female: Number(value("female")), mix, sampler: value("sampler"), seed: Number(value("seed")) };
+  try {
+    const { job } = await api<{ job: string }>("/api/crowds", { method: "POST", body: JSON.stringify(request) });
+    $("#generate-progress").hidden = false;
+    for (;;) {
+      const s = await api<{ state: string; messages: string[]; error?: string }>(`/api/jobs/${job}`);
+      $("#generate-message").textContent = s.messages.at(-1) ?? "sampling…";
+      if (s.state === "error") throw Object.assign(new Error(s.error), { body: { errors: { size: s.error } } });
+      if (s.state === "done") break;
+      await new Promise((r) => setTimeout(r, 250));
+    }
+    $("#generate-progress").hidden = true;
+    $("#generate-message").textContent = `generated ${request.name}`;
+    await refreshCrowds(request.name);
+    showTab("browser");
+  } catch (err) {
+    $("#generate-progress").hidden = true;
+    const errors = (err as { body?: { errors?: Record<string, string> } }).body?.errors ?? { name: String(err) };
+    for (const [field, message] of Object.entries(errors)) {
+      const el = form.querySelector<HTMLElement>(`.error[data-field="${field}"]`) ?? form.querySelector<HTMLElement>('.error[data-field="name"]')!;
+      el.textContent = message;
+    }
+  }
+});
+
+// ------------------------------------------------------------------ 3D viewer
+const viewport = $("#viewport");
+const renderer = new THREE.WebGLRenderer({ antialias: true, preserveDrawingBuffer: true });
+renderer.setPixelRatio(window.devicePixelRatio);
+viewport.appendChild(renderer.domElement);
+const scene = new THREE.Scene();
+scene.background = new THREE.Color(0xddd6cf);
+const camera = new THREE.PerspectiveCamera(30, 1, 1, 5000);
+const controls = new OrbitControls(camera, renderer.domElement);
+scene.add(new THREE.HemisphereLight(0xffffff, 0x886655, 1.4));
+const key = new THREE.DirectionalLight(0xffffff, 1.6);
+key.position.set(-200, 300, 500);
+scene.add(key);
+const geometry = new THREE.BufferGeometry();
+const material = new THREE.MeshStandardMaterial({ color: 0xd8b6a0, roughness: 0.65, side: THREE.DoubleSide });
+const mesh = new THREE.Mesh(geometry, material);
+scene.add(mesh);
+const landmarkGroup = new THREE.Group();
+landmarkGroup.visible = false;
+scene.add(landmarkGroup);
+let target = new THREE.Vector3(0, 720, 60);
+
+function resizeViewer() {
+  const w = viewport.clientWidth || 600, h = viewport.clientHeight || 400;
+  renderer.setSize(w, h);
+  camera.aspect = w / h;
+  camera.updateProjectionMatrix();
+  render();
+}
+window.addEventListener("resize", resizeViewer);
+function render() { renderer.render(scene, camera); }
+controls.addEventListener("change", render);
+function viewFrom(yawDeg: number) {
+  const r = 650, a = (yawDeg * Math.PI) / 180;
+  camera.position.set(target.x + r * Math.sin(a), target.y, target.z + r * Math.cos(a));
+  controls.target.copy(target);
+  controls.update();
+  render();
+}
+$("#view-front").addEventListener("click", () => viewFrom(0));
+$("#view-profile").addEventListener("click", () => viewFrom(90));
+$<HTMLInputElement>("#toggle-wire").addEventListener("change", (e) => { material.wireframe = (e.target as HTMLInputElement).checked; render(); });
+$<HTMLInputElement>("#toggle-landmarks").addEventListener("change", (e) => { landmarkGroup.visible = (e.target as HTMLInputElement).checked; render(); });
+
+async function loadTopology() {
+  const topo = await api<{ vertex_count: number; indices: number[] }>("/api/topology");
+  geometry.setIndex(topo.indices);
+  geometry.setAttribute("position", new THREE.BufferAttribute(new Float32Array(topo.vertex_count * 3), 3));
+}
+function setPositions(buffer: ArrayBuffer) {
+  const attr = geometry.getAttribute("position") as THREE.BufferAttribute;
+  const data = new Float32Array(buffer);
+  (attr.array as Float32Array).set(data);
+  attr.needsUpdate = true;
+  geometry.computeVertexNormals();
+  geometry.computeBoundingSphere();
+  hooks.meshVersion += 1;
+  let sum = 0;
+  for (let i = 0; i < data.length; i += 7) sum += data[i];
+  hooks.positionsSum = sum;
+  render();
+}
+
+// ------------------------------------------------------------------ crowd browser
+let crowd: CrowdSummary | null = null;
+let member: MemberView | null = null;
+let edited: Record<string, number> = {};
+const undoStack: Record<string, number>[] = [];
+const redoStack: Record<string, number>[] = [];
+
+async function openCrowd(name: string) {
+  currentCrowd = name;
+  crowd = await api<CrowdSummary>(`/api/crowds/${name}`);
+  renderMemberList();
+  if (crowd.members.length) await openMember(crowd.members[0].id);
+}
+function renderMemberList() {
+  if (!crowd) return;
+  const filter = $<HTMLInputElement>("#member-filter").value.toLowerCase();
+  const list = $("#member-list");
+  list.innerHTML = crowd.members
+    .filter((m) => `${m.id} ${m.sex} ${m.population}`.toLowerCase().includes(filter))
+    .map((m) => `<li data-id="${m.id}" class="${member?.id === m.id ? "selected" : ""}">${m.id} · ${m.sex[0].toUpperCase()} · ${m.population}</li>`)
+    .join("");
+  list.querySelectorAll<HTMLLIElement>("li").forEach((li) => li.addEventListener("click", () => openMember(li.dataset.id!)));
+}
+$("#member-filter").addEventListener("input", renderMemberList);
+
+async function openMember(id: string) {
+  member = await api<MemberView>(`/api/crowds/${currentCrowd}/members/${id}`);
+  edited = {};
+  undoStack.length = 0;
+  redoStack.length = 0;
+  const res = await fetch(`/api/crowds/${currentCrowd}/members/${id}/mesh`);
+  setPositions(await res.arrayBuffer());
+  const lm = member.landmarks;
+  target = new THREE.Vector3(0, (lm.v[1] + lm.gn[1]) / 2, lm.t_l[2]);
+  if (hooks.meshVersion === 1) viewFrom(0);
+  renderLandmarks();
+  renderMeasurements();
+  renderMemberList();
+  status(`${member.id}: ${member.sex}, ${member.population}`);
+  hooks.ready = true;
+}
+
+const REGION_LABEL: Record<string, string> = { head: "Head", ears: "Ear", face: "Face", orbits: "Eyes", nose: "Nose", mouth: "Mouth" };
+const GROUPS = ["Head", "Ear", "Jaw", "Face", "Eyes", "Nose", "Mouth"];
+function groupOf(r: Row): string {
+  const jaw = r.landmarks.some((l) => l.startsWith("go")) || (r.landmarks.includes("gn") && r.id.startsWith("t-"));
+  return jaw ? "Jaw" : REGION_LABEL[r.region] ?? "Face";
+}
+const locks = new Set<string>();
+
+function renderMeasurements() {
+  if (!member) return;
+  const panel = $("#measure-panel");
+  const byGroup = new Map<string, Row[]>();
+  for (const r of member.measurements) byGroup.set(groupOf(r), [...(byGroup.get(groupOf(r)) ?? []), r]);
+  panel.innerHTML = GROUPS.filter((g) => byGroup.has(g)).map((g) => `<h3>${g}</h3>` + byGroup.get(g)!.map((r) => {
+    const lo = r.norm.mean - 4 * r.norm.sd, hi = r.norm.mean + 4 * r.norm.sd;
+    const pos = (v: number) => `${(100 * (v - lo)) / (hi - lo)}%`;
+    const ticks = [-3, -2, -1, 0, 1, 2, 3].map((k) => `<span class="tick ${k === 0 ? "mean" : ""}" style="left:${pos(r.norm.mean + k * r.norm.sd)}" title="${k === 0 ? "mean" : `${k > 0 ? "+" : ""}${k} SD`}"></span>`).join("");
+    const value = edited[r.id] ?? r.requested;
+    return `<div class="mrow" data-id="${r.id}" title="${r.norm.source.replace(/"/g, "'")}">
+      <span class="name">${r.name} <span class="badge ${r.derived ? "derived" : "measured"}">${r.derived ? "derived" : "measured"}</span></span>
+      <span class="slider"><input type="range" min="${lo.toFixed(2)}" max="${hi.toFixed(2)}" step="0.1" value="${value}" aria-label="${r.id}" />${ticks}</span>
+      <input type="number" step="0.1" value="${value.toFixed(1)}" aria-label="${r.id} mm" />
+      <input type="checkbox" class="lock" title="lock while re-rolling" ${locks.has(r.id) ? "checked" : ""} />
+      <button class="reset" title="reset to the sampled value">↺</button></div>`;
+  }).join("")).join("");
+  panel.querySelectorAll<HTMLDivElement>(".mrow").forEach((row) => {
+    const id = row.dataset.id!;
+    const slider = row.querySelector<HTMLInputElement>('input[type="range"]')!;
+    const number = row.querySelector<HTMLInputElement>('input[type="number"]')!;
+    slider.addEventListener("input", () => { number.value = Number(slider.value).toFixed(1); change(id, Number(slider.value), false); });
+    slider.addEventListener("change", () => change(id, Number(slider.value), true));
+    number.addEventListener("change", () => { slider.value = number.value; change(id, Number(number.value), true); });
+    row.querySelector<HTMLInputElement>(".lock")!.addEventListener("change", (e) => {
+      if ((e.target as HTMLInputElement).checked) locks.add(id); else locks.delete(id);
+    });
+    row.querySelector<HTMLButtonElement>(".reset")!.addEventListener("click", async () => {
+      member = await api<MemberView>(`/api/crowds/${currentCrowd}/members/${member!.id}/reset`, { method: "POST", body: JSON.stringify({ ids: [id] }) });
+      await refreshMesh();
+    });
+  });
+}
+
+function currentValues(): Record<string, number> {
+  const out: Record<string, number> = {};
+  for (const r of member!.measurements) out[r.id] = r.requested;
+  return out;
+}
+let previewInFlight = false;
+let commitTimer: ReturnType<typeof setTimeout> | null = null;
+let saveChain: Promise<void> = Promise.resolve();
+let pendingPreview: { values: Record<string, number>; t0: number } | null = null;
+async function change(id: string, value: number, commit: boolean) {
+  if (!member || !(value > 0)) return;
+  const t0 = performance.now();
+  const values: Record<string, number> = { [id]: value };
+  const row = member.measurements.find((r) => r.id === id)!;
+  if ($<HTMLInputElement>("#link-sides").checked && row.pair) {
+    values[row.pair] = value;
+    const other = document.querySelector<HTMLDivElement>(`.mrow[data-id="${row.pair}"]`);
+    other?.querySelectorAll<HTMLInputElement>("input[type=range], input[type=number]").forEach((i) => { i.value = value.toFixed(1); });
+  }
+  Object.assign(edited, values);
+  if (commit) {
+    // Keyboard and drag fire many commits: save once the control is idle, one save at a time.
+    if (commitTimer) clearTimeout(commitTimer);
+    commitTimer = setTimeout(() => {
+      commitTimer = null;
+      saveChain = saveChain.then(async () => {
+        undoStack.push(currentValues());
+        redoStack.length = 0;
+        await save({ ...currentValues(), ...edited }, false);
+      });
+    }, 250);
+  }
+  pendingPreview = { values: { ...edited }, t0 };
+  if (!previewInFlight) await flushPreview();
+}
+async function flushPreview() {
+  while (pendingPreview) {
+    const { values, t0 } = pendingPreview;
+    pendingPreview = null;
+    previewInFlight = true;
+    const res = await fetch(`/api/crowds/${currentCrowd}/members/${member!.id}/preview`, { method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify({ values }) });
+    if (res.ok) {
+      setPositions(await res.arrayBuffer());
+      requestAnimationFrame(() => {
+        hooks.lastUpdateMs = performance.now() - t0;
+        $("#update-ms").textContent = `update ${hooks.lastUpdateMs.toFixed(0)} ms`;
+      });
+    }
+    previewInFlight = false;
+  }
+}
+async function save(values: Record<string, number>, rebuildPanel = true) {
+  const sent = { ...edited };
+  member = await api<MemberView>(`/api/crowds/${currentCrowd}/members/${member!.id}`, { method: "PUT", body: JSON.stringify({ values }) });
+  // Keep edits made while this save was on its way; drop the ones it stored.
+  for (const [k, v] of Object.entries(sent)) if (edited[k] === v) delete edited[k];
+  await refreshMesh(rebuildPanel);
+  status(`saved ${member.id} to crowd.json`);
+}
+async function refreshMesh(rebuildPanel = true) {
+  const res = await fetch(`/api/crowds/${currentCrowd}/members/${member!.id}/mesh`);
+  setPositions(await res.arrayBuffer());
+  renderLandmarks();
+  if (rebuildPanel) renderMeasurements();
+}
+$("#undo").addEventListener("click", async () => {
+  const prev = undoStack.pop();
+  if (!prev || !member) return;
+  redoStack.push(currentValues());
+  await save(prev);
+});
+$("#redo").addEventListener("click", async () => {
+  const next = redoStack.pop();
+  if (!next || !member) return;
+  undoStack.push(currentValues());
+  await save(next);
+});
+$("#reset-member").addEventListener("click", async () => {
+  if (!member) return;
+  undoStack.push(currentValues());
+  member = await api<MemberView>(`/api/crowds/${currentCrowd}/members/${member.id}/reset`, { method: "POST", body: "{}" });
+  await refreshMesh();
+});
+$("#reroll").addEventListener("click", async () => {
+  if (!member) return;
+  undoStack.push(currentValues());
+  member = await api<MemberView>(`/api/crowds/${currentCrowd}/members/${member.id}/reroll`, { method: "POST", body: JSON.stringify({ locked: [...locks] }) });
+  await refreshMesh();
+  status(`re-rolled ${member.id}, ${locks.size} measurements locked`);
+});
+for (const fmt of ["obj", "glb"]) {
+  $(`#export-${fmt}`).addEventListener("click", async () => {
+    status(`exporting ${fmt.toUpperCase()}…`);
+    const out = await api<{ written: string[] }>(`/api/crowds/${currentCrowd}/export`, { method: "POST", body: JSON.stringify({ formats: [fmt] }) });
+    status(`exported ${out.written.length} files (${fmt.toUpperCase()})`);
+  });
+}
+
+// ------------------------------------------------------------------ direct landmark editing (thesis 3.2)
+const raycaster = new THREE.Raycaster();
+const pointer = new THREE.Vector2();
+let dragging: THREE.Mesh | null = null;
+function renderLandmarks() {
+  landmarkGroup.clear();
+  if (!member) return;
+  const sphere = new THREE.SphereGeometry(1.6, 12, 8);
+  for (const [id, p] of Object.entries(member.landmarks)) {
+    const dot = new THREE.Mesh(sphere, new THREE.MeshBasicMaterial({ color: 0xd02020 }));
+    dot.position.set(p[0], p[1], p[2]);
+    dot.name = id;
+    landmarkGroup.add(dot);
+  }
+  render();
+}
+function setPointer(e: PointerEvent) {
+  const rect = renderer.domElement.getBoundingClientRect();
+  pointer.set(((e.clientX - rect.left) / rect.width) * 2 - 1, -((e.clientY - rect.top) / rect.height) * 2 + 1);
+  raycaster.setFromCamera(pointer, camera);
+}
+renderer.domElement.addEventListener("pointerdown", (e) => {
+  if (!landmarkGroup.visible) return;
+  setPointer(e);
+  const hit = raycaster.intersectObjects(landmarkGroup.children)[0];
+  if (hit) { dragging = hit.object as THREE.Mesh; controls.enabled = false; }
+});
+renderer.domElement.addEventListener("pointermove", (e) => {
+  if (!dragging) return;
+  setPointer(e);
+  const hit = raycaster.intersectObject(mesh)[0];
+  if (hit) { dragging.position.copy(hit.point); render(); }
+});
+renderer.domElement.addEventListener("pointerup", async () => {
+  if (!dragging || !member) return;
+  const p = dragging.position;
+  const name = dragging.name;
+  dragging = null;
+  controls.enabled = true;
+  undoStack.push(currentValues());
+  member = await api<MemberView>(`/api/crowds/${currentCrowd}/members/${member.id}/landmark`, { method: "POST", body: JSON.stringify({ landmark: name, position: [p.x, p.y, p.z] }) });
+  await refreshMesh();
+  status(`moved ${name}; the measurements that use it followed`);
+});
+
+// ------------------------------------------------------------------ gallery (the thesis's museum of busts)
+let galleryRenderer: THREE.WebGLRenderer | null = null;
+async function loadGallery() {
+  if (!currentCrowd) return;
+  const host = $("#gallery-view");
+  const w = host.clientWidth || 800, h = host.clientHeight || 500;
+  if (!galleryRenderer) {
+    galleryRenderer = new THREE.WebGLRenderer({ antialias: true, preserveDrawingBuffer: true });
+    host.appendChild(galleryRenderer.domElement);
+  }
+  const gRenderer = galleryRenderer;
+  gRenderer.setSize(w, h);
+  const gScene = new THREE.Scene();
+  gScene.background = new THREE.Color(0xddd6cf);
+  gScene.add(new THREE.HemisphereLight(0xffffff, 0x886655, 1.4));
+  const sun = new THREE.DirectionalLight(0xffffff, 1.4);
+  sun.position.set(-2, 4, 5);
+  gScene.add(sun);
+  const gCamera = new THREE.PerspectiveCamera(35, w / h, 0.01, 100);
+  const gControls = new OrbitControls(gCamera, gRenderer.domElement);
+  const gltf = await new GLTFLoader().loadAsync(`/api/crowds/${currentCrowd}/gallery.glb?t=${Date.now()}`);
+  const shared = new THREE.MeshStandardMaterial({ color: 0xd8b6a0, roughness: 0.65 });
+  gltf.scene.traverse((o) => { if ((o as THREE.Mesh).isMesh) (o as THREE.Mesh).material = shared; });
+  gScene.add(gltf.scene);
+  const box = new THREE.Box3().setFromObject(gltf.scene);
+  const centre = box.getCenter(new THREE.Vector3());
+  gCamera.position.set(centre.x, centre.y + 0.4, box.max.z + 1.2 + box.getSize(new THREE.Vector3()).x * 0.6);
+  gControls.target.copy(centre);
+  gControls.update();
+  const draw = () => gRenderer.render(gScene, gCamera);
+  gControls.addEventListener("change", draw);
+  draw();
+  gRenderer.domElement.onclick = async (e: MouseEvent) => {
+    const rect = gRenderer.domElement.getBoundingClientRect();
+    const ray = new THREE.Raycaster();
+    ray.setFromCamera(new THREE.Vector2(((e.clientX - rect.left) / rect.width) * 2 - 1, -((e.clientY - rect.top) / rect.height) * 2 + 1), gCamera);
+    const hit = ray.intersectObject(gltf.scene, true)[0];
+    if (!hit) return;
+    let node: THREE.Object3D | null = hit.object;
+    while (node && !node.name.startsWith("crowd_")) node = node.parent;
+    if (node) { showTab("browser"); await openMember(node.name); }
+  };
+}
+
+// ------------------------------------------------------------------ start
+(async () => {
+  await Promise.all([buildForm(), loadTopology()]);
+  resizeViewer();
+  viewFrom(0);
+  await refreshCrowds();
+  if (crowd) showTab("browser");
+})().catch((e) => status(String(e)));

@@ -1,0 +1,91 @@
+import json
+import time
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from crowdface.studio import create_app
+
+
+@pytest.fixture(scope="module")
+def studio(tmp_path_factory):
+    root = tmp_path_factory.mktemp("studio")
+    client = TestClient(create_app(root))
+    r = client.post("/api/crowds", json={"name": "plaza", "size": 6, "female": 50, "sampler": "gaussian", "seed": 4,
+                                         "mix": {"3dfn-eur": 50, "niosh2003-white": 50}})
+    assert r.status_code == 200, r.text
+    job = r.json()["job"]
+    for _ in range(600):
+        state = client.get(f"/api/jobs/{job}").json()
+        if state["state"] != "running":
+            break
+        time.sleep(0.1)
+    assert state["state"] == "done", state
+    return root, client
+
+
+def test_form_errors_name_their_field(studio):
+    _root, client = studio
+    r = client.post("/api/crowds", json={"name": "x", "size": -1, "female": 120, "mix": {"3dfn-eur": 40}, "seed": 1})
+    assert r.status_code == 422
+    errors = r.json()["errors"]
+    assert {"size", "female", "mix"} <= set(errors)
+    r = client.post("/api/crowds", json={"name": "plaza", "size": 3, "female": 50, "mix": {"3dfn-eur": 100}})
+    assert r.status_code == 422 and "name" in r.json()["errors"]
+    r = client.post("/api/crowds", json={"name": "y", "size": 3, "female": 50, "mix": {"atlantis": 100}})
+    assert r.status_code == 422 and "atlantis" in r.json()["errors"]["mix"]
+
+
+def test_browse_edit_persist(studio):
+    root, client = studio
+    crowd = client.get("/api/crowds/plaza").json()
+    assert len(crowd["members"]) == 6
+    member_id = crowd["members"][0]["id"]
+    view = client.get(f"/api/crowds/plaza/members/{member_id}").json()
+    rows = {r["id"]: r for r in view["measurements"]}
+    assert rows["en-en"]["norm"]["sd"] > 0 and "region" in rows["en-en"]
+    topo = client.get("/api/topology").json()
+    before = np.frombuffer(client.get(f"/api/crowds/plaza/members/{member_id}/mesh").content, np.float32)
+    assert len(before) == 3 * topo["vertex_count"]
+    wider = rows["ch-ch"]["requested"] + 6.0
+    preview = np.frombuffer(client.post(f"/api/crowds/plaza/members/{member_id}/preview",
+                                        json={"values": {"ch-ch": wider}}).content, np.float32)
+    assert np.abs(preview - before).max() > 1.0
+    saved = client.put(f"/api/crowds/plaza/members/{member_id}", json={"values": {"ch-ch": wider}}).json()
+    assert {r["id"]: r for r in saved["measurements"]}["ch-ch"]["requested"] == pytest.approx(wider, abs=1e-3)
+    doc = json.loads((root / "plaza" / "crowd.json").read_text())
+    assert doc["members"][0]["measurements"]["ch-ch"]["requested"] == pytest.approx(wider, abs=1e-3)
+    # A restart (a new app over the same folder) finds the edit.
+    again = TestClient(create_app(root)).get(f"/api/crowds/plaza/members/{member_id}").json()
+    assert {r["id"]: r for r in again["measurements"]}["ch-ch"]["requested"] == pytest.approx(wider, abs=1e-3)
+    reset = client.post(f"/api/crowds/plaza/members/{member_id}/reset", json={"ids": ["ch-ch"]}).json()
+    row = {r["id"]: r for r in reset["measurements"]}["ch-ch"]
+    assert row["requested"] == row["sampled"]
+
+
+def test_reroll_keeps_locks_and_landmark_drag_moves_measures(studio):
+    _root, client = studio
+    member_id = client.get("/api/crowds/plaza").json()["members"][1]["id"]
+    before = {r["id"]: r for r in client.get(f"/api/crowds/plaza/members/{member_id}").json()["measurements"]}
+    after = client.post(f"/api/crowds/plaza/members/{member_id}/reroll", json={"locked": ["en-en"]}).json()
+    rows = {r["id"]: r for r in after["measurements"]}
+    assert rows["en-en"]["requested"] == before["en-en"]["requested"]
+    assert rows["zy-zy"]["requested"] != before["zy-zy"]["requested"]
+    position = after["landmarks"]["prn"]
+    moved = client.post(f"/api/crowds/plaza/members/{member_id}/landmark",
+                        json={"landmark": "prn", "position": [0.0, position[1], position[2] + 4.0]}).json()
+    new_rows = {r["id"]: r for r in moved["measurements"]}
+    assert new_rows["sn-prn"]["requested"] > rows["sn-prn"]["requested"] + 1.0
+    assert new_rows["en-en"]["requested"] == rows["en-en"]["requested"]
+
+
+def test_gallery_and_export(studio):
+    root, client = studio
+    glb = client.get("/api/crowds/plaza/gallery.glb")
+    assert glb.status_code == 200 and glb.content[:4] == b"glTF"
+    written = client.post("/api/crowds/plaza/export", json={"formats": ["glb"]}).json()["written"]
+    assert any(w.endswith(".glb") for w in written)
+    assert (root / "plaza" / "meshes").is_dir()
+    bad = client.post("/api/crowds/plaza/export", json={"formats": ["fbx"]})
+    assert bad.status_code == 400 and "format" in bad.json()["error"]
