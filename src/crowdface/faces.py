@@ -188,7 +188,7 @@ def build_meshes(doc: dict, out_dir: Path, *, formats: list[str], solver: str = 
             if gallery:  # only the bust, in float32: a 10,000-member gallery stays in memory
                 gallery_members.append((name, pos[bust.vertices].astype(np.float32)))
             if contact_sheet and len(sheet_members) < CONTACT_SHEET_MEMBERS:
-                sheet_members.append((name, pos))
+                sheet_members.append((f"{name}  {member['sex'][0].upper()}  {member['population']}", pos))
         done = min(start + BATCH, n)
         elapsed = time.perf_counter() - t0
         progress(f"faces {done}/{n} ({elapsed / done * 1000:.1f} ms per member, exports included)")

@@ -65,6 +65,9 @@ class MeasurementSet:
         self._a = np.array([self.landmark_index[m.a] for m in measurements])
         self._b = np.array([self.landmark_index[m.b] for m in measurements])
         self._axis = np.array([AXES.get(m.axis, -1) for m in measurements])
+        # Rows of each left/right pair: left_rows[k] and right_rows[k] are one measure's two sides.
+        self.left_rows = np.array([k for k, m in enumerate(measurements) if m.side == "l"], dtype=int)
+        self.right_rows = np.array([self.ids.index(measurements[k].pair) for k in self.left_rows], dtype=int)
 
     def __len__(self) -> int:
         return len(self.measurements)

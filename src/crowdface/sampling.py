@@ -156,26 +156,19 @@ class ThesisModel:
         lo = -ASYMMETRY_LIMIT * rng.random(len(self.regions))
         hi = ASYMMETRY_LIMIT * rng.random(len(self.regions))
         a = rng.uniform(lo[self.pair_region], hi[self.pair_region])
-        left, right = values[self.left], values[self.right]
-        values[self.left] = np.where(a >= 0, right * (1 - a), left)
-        values[self.right] = np.where(a >= 0, right, left * (1 + a))
+        lrows, rrows = self.mset.left_rows, self.mset.right_rows
+        left, right = values[lrows], values[rrows]
+        values[lrows] = np.where(a >= 0, right * (1 - a), left)
+        values[rrows] = np.where(a >= 0, right, left * (1 + a))
         return values
 
     @cached_property
-    def left(self) -> np.ndarray:
-        return np.array([k for k, m in enumerate(self.mset.measurements) if m.side == "l"], dtype=int)
-
-    @cached_property
-    def right(self) -> np.ndarray:
-        return np.array([self.mset.ids.index(self.mset.measurements[k].pair) for k in self.left], dtype=int)
-
-    @cached_property
     def regions(self) -> list[str]:
-        return sorted({self.mset.measurements[k].region for k in self.left})
+        return sorted({self.mset.measurements[k].region for k in self.mset.left_rows})
 
     @cached_property
     def pair_region(self) -> np.ndarray:
-        return np.array([self.regions.index(self.mset.measurements[k].region) for k in self.left], dtype=int)
+        return np.array([self.regions.index(self.mset.measurements[k].region) for k in self.mset.left_rows], dtype=int)
 
 
 # ---------------------------------------------------------------- the gaussian sampler
@@ -420,14 +413,6 @@ class GaussianModel:
             pass  # an unwritable cache only costs a rebuild
         return model
 
-    @cached_property
-    def left_index(self) -> np.ndarray:
-        return np.array([k for k, m in enumerate(self.mset.measurements) if m.side == "l"], dtype=int)
-
-    @cached_property
-    def right_index(self) -> np.ndarray:
-        return np.array([self.mset.ids.index(self.mset.measurements[k].pair) for k in self.left_index], dtype=int)
-
     def model_mean(self) -> np.ndarray:
         """Expected value (M,) of each measurement."""
         return self.mean[self.variable_of] + self.offset
@@ -469,7 +454,7 @@ class GaussianModel:
         factor[paired] = 1 + self.side_sign[paired] * a[self.asym_group[paired]] / 2
         centre = self.mean[self.variable_of]
         values = (centre + self.offset + self.spread * (x[self.variable_of] - centre)) * factor
-        return bound_asymmetry(values, self.left_index, self.right_index)
+        return bound_asymmetry(values, self.mset.left_rows, self.mset.right_rows)
 
 
 def bound_asymmetry(values: np.ndarray, left: np.ndarray, right: np.ndarray,
