@@ -54,14 +54,9 @@ def main() -> None:
     data = anny_data_dir()
     mesh = read_obj(data / "mpfb2" / "3dobjs" / "base.obj")
     targets = data / "mpfb2" / "targets"
-    units = data / "faceunits01" / "targets" / "faceunits"
     body = mesh.group_names.index("body")
-    skin = np.unique(np.concatenate([f for f, g in zip(mesh.faces, mesh.face_groups) if g == body]))
     P = mesh.positions * MM
-    S = np.full(len(P), np.nan)
-    S = P.copy()
-    is_skin = np.zeros(len(P), bool)
-    is_skin[skin] = True
+    S = P  # skin positions (mm); the eyeball's are read from P
 
     # Outward-facing surface normals per vertex (area-weighted), so that interior surfaces
     # (mouth cavity, eye sockets) can be told apart from the outer skin.
@@ -247,7 +242,6 @@ def main() -> None:
     # Eye: the lid margin is where the socket's interior meets the outer skin.
     eye_g = mesh.group_names.index("helper-l-eye")
     eyeball = np.unique(np.concatenate([f for f, gg in zip(mesh.faces, mesh.face_groups) if gg == eye_g]))
-    p = pick(eyeball, P[eyeball, 2])  # near the front pole; used below only to find the lid's middle
     L["p_l"] = {**front_pole(eye_g), "how": "centre of the pupil: where the eyeball's forward axis (+Z from its "
                                            "centre) leaves its surface; moves rigidly with the eye"}
     ring = eye_ring[S[eye_ring, 0] > 0]
@@ -255,7 +249,9 @@ def main() -> None:
     put("en_l", en, "inner corner of the eye fissure: most medial vertex of the lid margin")
     ex = pick(ring, S[ring, 0])
     put("ex_l", ex, "outer corner of the eye fissure: most lateral vertex of the lid margin")
-    px = P[p, 0]
+    # Mid-lid is sought around the eyeball's most anterior vertex (MakeHuman's eye looks
+    # slightly inward, so this is 2.7 mm medial of the eyeball's centre).
+    px = P[pick(eyeball, P[eyeball, 2]), 0]
     mid_ring = ring[np.abs(S[ring, 0] - px) < 3]
     ps = pick(mid_ring, S[mid_ring, 1])
     put("ps_l", ps, "highest point of the upper lid margin at mid-lid")

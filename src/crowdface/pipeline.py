@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 from typing import Callable
@@ -89,6 +88,3 @@ def generate_crowd(spec: CrowdSpec, out_dir: Path, *, force: bool = False, meshe
     extra = f", {len(written)} mesh files" if written else ""
     return f"wrote {out_dir / 'crowd.json'} and measurements.csv ({len(members)} members{extra}) in {elapsed:.1f} s"
 
-
-def load_json(path: Path) -> dict:
-    return json.loads(Path(path).read_text(encoding="utf-8"))
