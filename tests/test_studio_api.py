@@ -89,3 +89,17 @@ def test_gallery_and_export(studio):
     assert (root / "plaza" / "meshes").is_dir()
     bad = client.post("/api/crowds/plaza/export", json={"formats": ["fbx"]})
     assert bad.status_code == 400 and "format" in bad.json()["error"]
+
+
+def test_slider_blend_shape_matches_the_exact_solve(studio):
+    _root, client = studio
+    member_id = client.get("/api/crowds/plaza").json()["members"][2]["id"]
+    view = client.get(f"/api/crowds/plaza/members/{member_id}").json()
+    value = {r["id"]: r for r in view["measurements"]}["al-al"]["requested"]
+    current = np.frombuffer(client.get(f"/api/crowds/plaza/members/{member_id}/mesh").content, np.float32)
+    direction = np.frombuffer(client.post(f"/api/crowds/plaza/members/{member_id}/direction",
+                                          json={"measures": ["al-al"]}).content, np.float32)
+    exact = np.frombuffer(client.post(f"/api/crowds/plaza/members/{member_id}/preview",
+                                      json={"values": {"al-al": value + 1.0}}).content, np.float32)
+    assert np.abs(direction).max() > 0.2  # the alae move about half a mm per mm of nose width
+    assert np.abs(current + direction * 1.0 - exact).max() < 0.05

@@ -216,6 +216,26 @@ def create_app(root: Path):
             record["measurements"][mid]["requested"] = float(value)
         return mesh_response(doc, record)
 
+    @app.post("/api/crowds/{name}/members/{member_id}/direction")
+    def direction(name: str, member_id: str, body: dict = Body(...)):
+        """A slider as a blend shape: the bust's vertex motion per mm of the given measures
+        (finite difference of the full solve + rig at the current values), float32 mm/mm."""
+        engine, top = bust()
+        doc = studio.load(name)
+        record = copy.deepcopy(edit.find_member(doc, member_id)[1])
+        measures = [str(m) for m in body.get("measures", [])]
+        for mid in measures:
+            load_measurement_set().get(mid)
+        for mid, value in body.get("values", {}).items():
+            record["measurements"][load_measurement_set().get(mid).id]["requested"] = float(value)
+        base = edit.member_mesh(doc, record, measure=False)[top.vertices]
+        step = 0.5
+        for mid in measures:
+            record["measurements"][mid]["requested"] += step
+        moved = edit.member_mesh(doc, record, measure=False)[top.vertices]
+        return Response(((moved - base) / step).astype(np.float32).tobytes(), media_type="application/octet-stream",
+                        headers={"X-Units": "mm per mm", "Cache-Control": "no-store"})
+
     def saved(name: str, fn) -> dict:
         with studio.lock:
             doc = copy.deepcopy(studio.load(name))

@@ -154,9 +154,11 @@ async function loadTopology() {
   geometry.setIndex(topo.indices);
   geometry.setAttribute("position", new THREE.BufferAttribute(new Float32Array(topo.vertex_count * 3), 3));
 }
-function setPositions(buffer: ArrayBuffer) {
+let committed = new Float32Array(0); // the saved face's positions: blend shapes start from here
+function setPositions(buffer: ArrayBuffer | Float32Array, isCommitted = false) {
   const attr = geometry.getAttribute("position") as THREE.BufferAttribute;
-  const data = new Float32Array(buffer);
+  const data = buffer instanceof Float32Array ? buffer : new Float32Array(buffer);
+  if (isCommitted) committed = data.slice();
   (attr.array as Float32Array).set(data);
   attr.needsUpdate = true;
   geometry.computeVertexNormals();
@@ -199,7 +201,8 @@ async function openMember(id: string) {
   undoStack.length = 0;
   redoStack.length = 0;
   const res = await fetch(`/api/crowds/${currentCrowd}/members/${id}/mesh`);
-  setPositions(await res.arrayBuffer());
+  setPositions(await res.arrayBuffer(), true);
+  directions.clear();
   const lm = member.landmarks;
   target = new THREE.Vector3(0, (lm.v[1] + lm.gn[1]) / 2, lm.t_l[2]);
   if (hooks.meshVersion === 1) viewFrom(0);
@@ -239,6 +242,8 @@ function renderMeasurements() {
     const id = row.dataset.id!;
     const slider = row.querySelector<HTMLInputElement>('input[type="range"]')!;
     const number = row.querySelector<HTMLInputElement>('input[type="number"]')!;
+    slider.addEventListener("pointerdown", () => { void direction(id); });
+    slider.addEventListener("focus", () => { void direction(id); });
     slider.addEventListener("input", () => { number.value = Number(slider.value).toFixed(1); change(id, Number(slider.value), false); });
     slider.addEventListener("change", () => change(id, Number(slider.value), true));
     number.addEventListener("change", () => { slider.value = number.value; change(id, Number(number.value), true); });
@@ -284,8 +289,38 @@ async function change(id: string, value: number, commit: boolean) {
       });
     }, 250);
   }
+  // While a slider moves, it acts as a blend shape (the face's motion per mm, fetched when the
+  // slider is grabbed): instant, client-side. The exact solve runs when the value is saved.
+  const dir = directions.get(directionKey(id));
+  if (dir && dir.length === committed.length) {
+    const row0 = member.measurements.find((r) => r.id === id)!;
+    const delta = value - row0.requested;
+    const out = new Float32Array(committed.length);
+    for (let i = 0; i < out.length; i++) out[i] = committed[i] + dir[i] * delta;
+    setPositions(out);
+    requestAnimationFrame(() => {
+      hooks.lastUpdateMs = performance.now() - t0;
+      $("#update-ms").textContent = `update ${hooks.lastUpdateMs.toFixed(0)} ms`;
+    });
+    return;
+  }
   pendingPreview = { values: { ...edited }, t0 };
   if (!previewInFlight) await flushPreview();
+}
+
+const directions = new Map<string, Float32Array>();
+function directionKey(id: string): string {
+  const row = member!.measurements.find((r) => r.id === id)!;
+  return $<HTMLInputElement>("#link-sides").checked && row.pair ? [id, row.pair].sort().join("+") : id;
+}
+async function direction(id: string) {
+  if (!member) return;
+  const key = directionKey(id);
+  if (directions.has(key)) return;
+  const res = await fetch(`/api/crowds/${currentCrowd}/members/${member.id}/direction`, {
+    method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify({ measures: key.split("+") }),
+  });
+  if (res.ok) directions.set(key, new Float32Array(await res.arrayBuffer()));
 }
 async function flushPreview() {
   while (pendingPreview) {
@@ -313,7 +348,8 @@ async function save(values: Record<string, number>, rebuildPanel = true) {
 }
 async function refreshMesh(rebuildPanel = true) {
   const res = await fetch(`/api/crowds/${currentCrowd}/members/${member!.id}/mesh`);
-  setPositions(await res.arrayBuffer());
+  setPositions(await res.arrayBuffer(), true);
+  directions.clear();
   renderLandmarks();
   if (rebuildPanel) renderMeasurements();
 }
