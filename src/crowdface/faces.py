@@ -44,13 +44,13 @@ class FaceEngine:
     skin_normals: np.ndarray  # (T, 3) their base normals
 
     def solve(self, targets: np.ndarray, sd: np.ndarray, derived: np.ndarray | None = None,
-              mode: str = "joint") -> np.ndarray:
+              mode: str = "joint", guessed: np.ndarray | None = None) -> np.ndarray:
         """Landmarks (N, L, 3) mm for requests (N, M) mm; sd and derived weight the joint solver."""
         if mode not in SOLVERS:
             raise CrowdfaceError(f"unknown solver '{mode}' (use {' or '.join(SOLVERS)})")
         if mode == "thesis":
             return np.array([solve_thesis(self.mset, self.base_landmarks, t) for t in np.atleast_2d(targets)])
-        return self.solver.solve(targets, sd, derived)
+        return self.solver.solve(targets, sd, derived, guessed)
 
     def deform(self, landmarks: np.ndarray) -> np.ndarray:
         """Meshes (N, V, 3) mm for landmarks (N, L, 3) mm."""
@@ -98,11 +98,12 @@ def face_engine(mesh_path: Path | None = None, landmark_path: Path | None = None
     return _engine(str(mesh_path or ""), str(landmark_path or ""))
 
 
-def member_weights(doc: dict, mset: MeasurementSet) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Per member, the SD (mm) of each measurement's norm and whether it is derived."""
+def member_weights(doc: dict, mset: MeasurementSet) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Per member, the SD (mm) of each measurement's norm, whether it is derived, and whether
+    it is only the base-mesh rule's guess (no population measured it)."""
     pops = load_populations()
     base_values = doc["base_mesh"]["base_values_mm"]
-    cache: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]] = {}
+    cache: dict[tuple[str, str], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
     out = []
     for m in doc["members"]:
         key = (m["population"], m["sex"])
@@ -111,23 +112,24 @@ def member_weights(doc: dict, mset: MeasurementSet) -> list[tuple[np.ndarray, np
                 raise CrowdfaceError(f"crowd uses population '{key[0]}', which is not installed here")
             norms = complete_norms(pops[key[0]], key[1], base_values, mset, pops)
             cache[key] = (np.array([norms[mid].sd for mid in mset.ids]),
-                          np.array([norms[mid].derived for mid in mset.ids]))
+                          np.array([norms[mid].derived for mid in mset.ids]),
+                          np.array([norms[mid].derived and norms[mid].method == "rule" for mid in mset.ids]))
         out.append(cache[key])
     return out
 
 
-def solve_members(engine: FaceEngine, targets: np.ndarray, weights: list[tuple[np.ndarray, np.ndarray]],
-                  mode: str) -> np.ndarray:
+def solve_members(engine: FaceEngine, targets: np.ndarray,
+                  weights: list[tuple[np.ndarray, np.ndarray, np.ndarray]], mode: str) -> np.ndarray:
     """Landmarks for every member; members sharing a population and sex share one solve."""
     landmarks = np.zeros((len(targets), len(engine.mset.landmark_ids), 3))
     groups: dict[bytes, list[int]] = {}
-    for i, (sd, derived) in enumerate(weights):
-        groups.setdefault(sd.tobytes() + derived.tobytes(), []).append(i)
+    for i, (sd, derived, guessed) in enumerate(weights):
+        groups.setdefault(sd.tobytes() + derived.tobytes() + guessed.tobytes(), []).append(i)
     for idx in groups.values():
-        sd, derived = weights[idx[0]]
+        sd, derived, guessed = weights[idx[0]]
         for start in range(0, len(idx), BATCH):
             chunk = idx[start:start + BATCH]
-            landmarks[chunk] = engine.solve(targets[chunk], sd, derived, mode)
+            landmarks[chunk] = engine.solve(targets[chunk], sd, derived, mode, guessed)
     return landmarks
 
 

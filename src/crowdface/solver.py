@@ -92,11 +92,15 @@ class JointSolver:
             self._cache[key] = padded
         return self._cache[key]
 
-    def solve(self, targets: np.ndarray, sd: np.ndarray, derived: np.ndarray | None = None) -> np.ndarray:
+    def solve(self, targets: np.ndarray, sd: np.ndarray, derived: np.ndarray | None = None,
+              guessed: np.ndarray | None = None) -> np.ndarray:
         """Landmarks (N, L, 3) mm for targets (N, M) mm.
 
         `sd` (M,) mm weights each measurement; `derived` (M,) marks norms that came from a
-        rule rather than data. A request is met exactly when it can be. When it cannot (its
+        rule rather than the population's data; `guessed` (M,) marks those no population
+        measured at all (the thesis's base-mesh rule): their sampled deviations are noise
+        around a guess, so they are only ever met softly, and never fold a face to be met.
+        Everything else is met exactly when it can be. When it cannot (its
         3D distances conflict: t-t, v-t, t-n, t-sn, t-gn and ex-t all pin tragion), a first,
         soft pass meets the measured axis measures exactly and the 3D distances and derived
         measures in the least-squares sense, which finds the face the request describes
@@ -106,14 +110,16 @@ class JointSolver:
         """
         targets = np.atleast_2d(np.asarray(targets, dtype=float))
         derived = np.zeros(len(sd), bool) if derived is None else np.asarray(derived, bool)
+        guessed = np.zeros(len(sd), bool) if guessed is None else np.asarray(guessed, bool)
         n = len(targets)
         exact = 1.0 / np.asarray(sd, dtype=float) ** 2 / MU
         soft = exact * MU / MU_SOFT
         first = np.where(derived, soft, exact)
         first[self.dist_rows] = soft[self.dist_rows]
+        second = np.where(guessed, soft, exact)
         base = np.repeat(self.base[None], n, axis=0)
         X1 = self._gauss_newton(base, base, targets, first, STAGES)
-        X2 = self._gauss_newton(X1, X1, targets, exact, 1)
+        X2 = self._gauss_newton(X1, X1, targets, second, 1)
         moved = np.linalg.norm(X2 - X1, axis=-1).max(axis=1)
         return np.where((moved <= FEASIBLE_MOVE_MM)[:, None, None], X2, X1)
 
