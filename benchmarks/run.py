@@ -55,14 +55,21 @@ def case_faces(n: int, sampler: str, solver: str) -> dict:
     doc = {"members": [member_record(d, n, cs.mset) for d in cs.members()], "base_mesh": {"base_values_mm": base}}
     engine = face_engine()
     targets, weights = requested_matrix(doc, cs.mset), member_weights(doc, cs.mset)
+    from crowdface.export import build_topology, gallery_glb
+
+    bust = build_topology(engine.base, engine.head_vertices)
     t0 = time.perf_counter()
     landmarks = solve_members(engine, targets, weights, solver)
     t1 = time.perf_counter()
+    busts = []
     for i in range(0, n, 128):
-        engine.deform(landmarks[i:i + 128])
+        busts += [(f"m{i + k}", p[bust.vertices].astype("float32")) for k, p in enumerate(engine.deform(landmarks[i:i + 128]))]
     t2 = time.perf_counter()
+    blob = gallery_glb(bust, busts, float(engine.base.positions[:, 1].min()))
+    t3 = time.perf_counter()
     return {"solve_ms_per_member": round((t1 - t0) / n * 1000, 3), "deform_ms_per_member": round((t2 - t1) / n * 1000, 3),
-            "solve_deform_ms_per_member": round((t2 - t0) / n * 1000, 3)}
+            "solve_deform_ms_per_member": round((t2 - t0) / n * 1000, 3), "gallery_glb_s": round(t3 - t2, 3),
+            "gallery_mb": round(len(blob) / 2**20, 1)}
 
 
 def case_crowd(n: int, sampler: str, solver: str) -> dict:

@@ -158,6 +158,25 @@ def test_same_seed_gives_identical_meshes(tmp_path):
     for k in range(1, 4):
         assert (tmp_path / "a" / "meshes" / f"crowd_000{k}.glb").read_bytes() == \
             (tmp_path / "b" / "meshes" / f"crowd_000{k}.glb").read_bytes()
+    assert not list((tmp_path / "a" / "meshes").glob("*.obj"))  # only the formats asked for
+
+
+def test_head_only_export_remeasures_with_its_own_landmark_file(tmp_path, engine):
+    from crowdface.crowd import CrowdSpec
+    from crowdface.pipeline import generate_crowd
+
+    generate_crowd(CrowdSpec(name="h", size=2, female_percent=50, mix={"3dfn-eur": 100}, seed=5), tmp_path / "h",
+                   formats=["obj"], gallery=False, contact_sheet=False, head_only=True)
+    doc = json.loads((tmp_path / "h" / "crowd.json").read_text())
+    obj = read_obj(tmp_path / "h" / "meshes" / "crowd_0001.obj")
+    assert len(obj.positions) < 0.6 * len(engine.base.positions)
+    assert obj.positions[:, 1].min() > engine.base.positions[:, 1].min() + 1000  # no legs in a head
+    landmarks = json.loads((tmp_path / "h" / doc["faces"]["files"]["obj"]["landmark_file"]).read_text())["landmarks"]
+    pos = np.array([obj.positions[landmarks[lid]["vertex"]] if "vertex" in landmarks[lid] else
+                    (obj.positions[landmarks[lid]["vertices"]] * np.array(landmarks[lid]["weights"])[:, None]).sum(0)
+                    for lid in MSET.landmark_ids])
+    achieved = np.array([doc["members"][0]["measurements"][mid]["achieved"] for mid in MSET.ids])
+    assert np.abs(MSET.measure(pos) - achieved).max() < 1e-3
 
 
 def write_obj_with_groups(path, obj, positions):

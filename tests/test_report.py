@@ -18,6 +18,12 @@ def report_crowd(tmp_path_factory):
     return out
 
 
+def test_report_plots_correlations(report_crowd):
+    index = write_report(report_crowd)
+    assert (index.parent / "correlations.png").stat().st_size > 10000
+    assert "correlations.png" in index.read_text()
+
+
 def test_report_thresholds(report_crowd):
     report = build_report(report_crowd)
     report.pop("_arrays")

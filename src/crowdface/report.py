@@ -303,7 +303,7 @@ def write_report(crowd_dir: Path, progress=None) -> Path:
     savefig(fig, "accuracy.png")
 
     groups = sorted(data.norms)
-    fig, axes = plt.subplots(len(groups), len(MAIN_MEASURES), figsize=(2.2 * len(MAIN_MEASURES), 1.9 * len(groups)),
+    fig, axes = plt.subplots(len(groups), len(MAIN_MEASURES), figsize=(2.2 * len(MAIN_MEASURES), 2.3 * len(groups)),
                              squeeze=False)
     for r, g in enumerate(groups):
         idx = [i for i, gg in enumerate(data.groups) if gg == g]
@@ -319,7 +319,32 @@ def write_report(crowd_dir: Path, progress=None) -> Path:
             if c == 0:
                 ax.set_ylabel(f"{g[0]}\n{g[1]}", fontsize=7)
     fig.suptitle("Crowd histograms (mm) with the norm's density")
+    fig.tight_layout(rect=(0, 0, 1, 0.97))
     savefig(fig, "histograms.png")
+
+    # Correlation matrices: the crowd's against the population's, for the largest group
+    # whose population has them (individual records, or borrowed).
+    pops = load_populations()
+    sizes = sorted(((sum(g == gg for gg in data.groups), g) for g in groups), reverse=True)
+    for count, g in sizes:
+        pairs, source = correlation_pairs(pops[g[0]], g[1], pops)
+        if count < 10 or not pairs:
+            continue
+        ids = sorted({a for a, _ in pairs}, key=data.mset.ids.index)
+        cols = [data.mset.ids.index(i) for i in ids]
+        idx = [i for i, gg in enumerate(data.groups) if gg == g]
+        crowd_corr = np.corrcoef(data.requested[idx][:, cols], rowvar=False)
+        pop_corr = np.array([[1.0 if a == b else pairs.get((a, b), np.nan) for b in ids] for a in ids])
+        fig, axes = plt.subplots(1, 2, figsize=(11, 4.8))
+        for ax, mat, title in ((axes[0], crowd_corr, f"crowd ({count} {g[0]} {g[1]})"),
+                               (axes[1], pop_corr, f"population ({source})")):
+            im = ax.imshow(mat, vmin=-1, vmax=1, cmap="RdBu_r")
+            ax.set_xticks(range(len(ids)), ids, rotation=90, fontsize=6)
+            ax.set_yticks(range(len(ids)), ids, fontsize=6)
+            ax.set_title(title, fontsize=8)
+        fig.colorbar(im, ax=axes, shrink=0.8)
+        savefig(fig, "correlations.png")
+        break
 
     fig, ax = plt.subplots(figsize=(6, 3.5))
     ax.hist(arrays["nn_z"], bins=30, alpha=0.6, label=report["crowd"]["sampler"])
