@@ -80,14 +80,16 @@ test("create a crowd, edit a member, export, restart and find the edit", { timeo
     const version = await page.evaluate(() => window.__crowdface.meshVersion);
     const sum = await page.evaluate(() => window.__crowdface.positionsSum);
     const slider = row.locator('input[type="range"]');
-    await slider.focus();
+    await slider.focus();  // grabbing a slider fetches its blend shape
+    await page.waitForFunction(() => window.__crowdface.blendShapes > 0);
     for (let i = 0; i < 25; i++) await page.keyboard.press("ArrowRight");
     await page.waitForFunction((v) => window.__crowdface.meshVersion > v && !Number.isNaN(window.__crowdface.lastUpdateMs), version);
     const shown = Number(await row.locator('input[type="number"]').inputValue());
     assert.ok(Math.abs(shown - (before + 2.5)) < 0.15, `slider shows ${shown}, expected ${before + 2.5}`);
     assert.notEqual(await page.evaluate(() => window.__crowdface.positionsSum), sum, "the mesh changed");
     const updateMs = await page.evaluate(() => window.__crowdface.lastUpdateMs);
-    console.log(`slider input to redrawn mesh: ${updateMs.toFixed(1)} ms`);
+    const renderMs = await page.evaluate(() => window.__crowdface.lastRenderMs);
+    console.log(`slider input to redrawn mesh: ${updateMs.toFixed(1)} ms (of which the WebGL render call: ${renderMs.toFixed(1)} ms)`);
     await page.waitForFunction(() => document.querySelector("#status").textContent.startsWith("saved"));
     await page.check("#toggle-landmarks");
     await page.screenshot({ path: join(artifacts, "studio-browser.png") });

@@ -14,7 +14,7 @@ const $ = <T extends HTMLElement>(sel: string): T => document.querySelector(sel)
 const status = (msg: string) => { $("#status").textContent = msg; };
 
 // Test and diagnostics hooks (read by the browser tests).
-const hooks = { meshVersion: 0, lastUpdateMs: NaN, positionsSum: 0, ready: false };
+const hooks = { meshVersion: 0, lastUpdateMs: NaN, lastRenderMs: NaN, positionsSum: 0, ready: false, blendShapes: 0 };
 (window as unknown as { __crowdface: typeof hooks }).__crowdface = hooks;
 
 async function api<T>(path: string, init?: RequestInit): Promise<T> {
@@ -135,7 +135,11 @@ function resizeViewer() {
   render();
 }
 window.addEventListener("resize", resizeViewer);
-function render() { renderer.render(scene, camera); }
+function render() {
+  const t = performance.now();
+  renderer.render(scene, camera);
+  hooks.lastRenderMs = performance.now() - t;
+}
 controls.addEventListener("change", render);
 function viewFrom(yawDeg: number) {
   const r = 650, a = (yawDeg * Math.PI) / 180;
@@ -298,14 +302,20 @@ async function change(id: string, value: number, commit: boolean) {
     const out = new Float32Array(committed.length);
     for (let i = 0; i < out.length; i++) out[i] = committed[i] + dir[i] * delta;
     setPositions(out);
-    requestAnimationFrame(() => {
-      hooks.lastUpdateMs = performance.now() - t0;
-      $("#update-ms").textContent = `update ${hooks.lastUpdateMs.toFixed(0)} ms`;
-    });
+    reportLatency(t0);
     return;
   }
   pendingPreview = { values: { ...edited }, t0 };
   if (!previewInFlight) await flushPreview();
+}
+
+// Input-to-pixels latency: reading one pixel back waits until the frame is really drawn.
+const pixel = new Uint8Array(4);
+function reportLatency(t0: number) {
+  const gl = renderer.getContext();
+  gl.readPixels(0, 0, 1, 1, gl.RGBA, gl.UNSIGNED_BYTE, pixel);
+  hooks.lastUpdateMs = performance.now() - t0;
+  $("#update-ms").textContent = `update ${hooks.lastUpdateMs.toFixed(0)} ms`;
 }
 
 const directions = new Map<string, Float32Array>();
@@ -320,7 +330,10 @@ async function direction(id: string) {
   const res = await fetch(`/api/crowds/${currentCrowd}/members/${member.id}/direction`, {
     method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify({ measures: key.split("+") }),
   });
-  if (res.ok) directions.set(key, new Float32Array(await res.arrayBuffer()));
+  if (res.ok) {
+    directions.set(key, new Float32Array(await res.arrayBuffer()));
+    hooks.blendShapes = directions.size;
+  }
 }
 async function flushPreview() {
   while (pendingPreview) {
@@ -330,10 +343,7 @@ async function flushPreview() {
     const res = await fetch(`/api/crowds/${currentCrowd}/members/${member!.id}/preview`, { method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify({ values }) });
     if (res.ok) {
       setPositions(await res.arrayBuffer());
-      requestAnimationFrame(() => {
-        hooks.lastUpdateMs = performance.now() - t0;
-        $("#update-ms").textContent = `update ${hooks.lastUpdateMs.toFixed(0)} ms`;
-      });
+      reportLatency(t0);
     }
     previewInFlight = false;
   }
