@@ -13,7 +13,7 @@ import csv
 import hashlib
 import io
 import json
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -40,12 +40,9 @@ class CrowdSpec:
     seed: int
     sampler: str = "gaussian"
     truncate_sd: float = 3.0
-    extra: dict = field(default_factory=dict)
 
     def as_json(self) -> dict:
-        out = asdict(self)
-        out.pop("extra")
-        return out
+        return asdict(self)
 
 
 def parse_mix(text: str) -> dict[str, float]:

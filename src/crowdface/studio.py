@@ -10,6 +10,7 @@ every edit is written to that crowd's crowd.json atomically.
 from __future__ import annotations
 
 import copy
+import re
 import threading
 import uuid
 from pathlib import Path
@@ -33,7 +34,7 @@ class Studio:
         self._docs: dict[str, tuple[int | None, dict]] = {}
 
     def crowd_dir(self, name: str) -> Path:
-        if not name or "/" in name or name.startswith(".") or name != Path(name).name:
+        if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_-]{0,63}", name or ""):
             raise CrowdfaceError(f"'{name}' is not a crowd name (letters, digits, - and _)")
         return self.root / name
 
