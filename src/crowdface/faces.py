@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 import time
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cached_property, lru_cache
 from pathlib import Path
 from typing import Callable
 
@@ -62,6 +62,16 @@ class FaceEngine:
         p0 = positions[..., t[:, 0], :]
         n = np.cross(positions[..., t[:, 1], :] - p0, positions[..., t[:, 2], :] - p0)
         return np.einsum("...tc,tc->...t", n, self.skin_normals) <= 0
+
+    @cached_property
+    def full_topology(self) -> Topology:
+        """Export topology of the whole kept mesh (body, new head, eyes, teeth, ...)."""
+        return build_topology(self.base)
+
+    @cached_property
+    def bust_topology(self) -> Topology:
+        """Export topology of the head-and-neck region: head-only exports, gallery busts, the studio."""
+        return build_topology(self.base, self.head_vertices)
 
     def landmarks_on(self, positions: np.ndarray) -> np.ndarray:
         """Landmark positions (N, L, 3) read off meshes (N, V, 3) through the landmark file."""
@@ -162,9 +172,8 @@ def build_meshes(doc: dict, out_dir: Path, *, formats: list[str], solver: str = 
     progress(f"base mesh and rig ready in {time.perf_counter() - started:.2f} s")
     targets = requested_matrix(doc, mset)
     landmarks = solve_members(engine, targets, member_weights(doc, mset), solver)
-    full = build_topology(engine.base)
-    topology = build_topology(engine.base, engine.head_vertices) if head_only else full
-    bust = build_topology(engine.base, engine.head_vertices)
+    bust = engine.bust_topology
+    topology = bust if head_only else engine.full_topology
     mesh_dir = out_dir / MESH_DIR
     ground_mm = float(engine.base.positions[:, 1].min())
     written: list[Path] = []

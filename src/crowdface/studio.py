@@ -89,7 +89,7 @@ def create_app(root: Path):
 
     from crowdface import edit
     from crowdface.crowd import parse_mix
-    from crowdface.export import build_topology, gallery_glb
+    from crowdface.export import gallery_glb
     from crowdface.faces import face_engine
     from crowdface.measurements import load_measurement_set
     from crowdface.populations import load_populations
@@ -102,14 +102,9 @@ def create_app(root: Path):
     async def crowdface_error(_request: Request, exc: CrowdfaceError):
         return JSONResponse(status_code=400, content={"error": str(exc)})
 
-    bust_cache: dict = {}
-
     def bust():
-        """The default base mesh's bust, built once per studio."""
-        if "bust" not in bust_cache:
-            engine = face_engine()
-            bust_cache["bust"] = (engine, build_topology(engine.base, engine.head_vertices))
-        return bust_cache["bust"]
+        engine = face_engine()
+        return engine, engine.bust_topology
 
     @app.get("/api/state")
     def state():
