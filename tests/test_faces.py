@@ -135,6 +135,14 @@ def test_glb_is_metres_and_gallery_shares_buffers(small_crowd):
     assert len({p["indices"] for p in prims}) == 1
     assert len({p["attributes"]["TEXCOORD_0"] for p in prims}) == 1
     assert len({p["attributes"]["POSITION"] for p in prims}) == len(prims)
+    # Quantised (KHR_mesh_quantization): the node's transform restores metres to within 10 um.
+    assert "KHR_mesh_quantization" in gallery["extensionsRequired"]
+    node = gallery["nodes"][0]
+    q = glb_accessor(gallery, gblob, prims[0]["attributes"]["POSITION"])
+    restored = q * node["scale"][0] + np.array(node["translation"])
+    single = glb_accessor(gltf, blob, gltf["meshes"][0]["primitives"][0]["attributes"]["POSITION"])
+    assert restored[:, 1].min() > 1.3  # busts stand at head height
+    assert abs(restored[:, 1].max() - single[:, 1].max()) < 1e-5
 
 
 def test_crowd_records_accuracy_units_and_landmark_files(small_crowd):

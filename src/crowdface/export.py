@@ -102,20 +102,32 @@ class _GlbBuilder:
         self.accessors: list[dict] = []
 
     def add(self, array: np.ndarray, component: int, kind: str, target: int | None = None,
-            minmax: bool = False) -> int:
-        data = np.ascontiguousarray(array).tobytes()
+            minmax: bool = False, normalized: bool = False) -> int:
+        """One accessor over its own buffer view. A VEC3 of 1- or 2-byte components is padded
+        to 4 or 8 bytes per vertex, as glTF requires vertex attributes to be 4-byte aligned."""
+        width = {"SCALAR": 1, "VEC2": 2, "VEC3": 3}[kind]
+        stored = np.ascontiguousarray(array)
+        stride = None
+        if width == 3 and stored.dtype.itemsize < 4:
+            stored = np.ascontiguousarray(np.pad(stored, ((0, 0), (0, 1))))
+            stride = 4 * stored.dtype.itemsize
+        data = stored.tobytes()
         while len(self.blob) % 4:
             self.blob.append(0)
         view = {"buffer": 0, "byteOffset": len(self.blob), "byteLength": len(data)}
+        if stride:
+            view["byteStride"] = stride
         if target:
             view["target"] = target
         self.blob.extend(data)
         self.views.append(view)
-        count = array.shape[0]
-        acc = {"bufferView": len(self.views) - 1, "componentType": component, "count": int(count), "type": kind}
+        acc = {"bufferView": len(self.views) - 1, "componentType": component, "count": int(array.shape[0]), "type": kind}
+        if normalized:
+            acc["normalized"] = True
         if minmax:
-            acc["min"] = [float(v) for v in array.min(axis=0)]
-            acc["max"] = [float(v) for v in array.max(axis=0)]
+            cast = int if np.issubdtype(array.dtype, np.integer) else float
+            acc["min"] = [cast(v) for v in array.min(axis=0)]
+            acc["max"] = [cast(v) for v in array.max(axis=0)]
         self.accessors.append(acc)
         return len(self.accessors) - 1
 
@@ -132,7 +144,7 @@ class _GlbBuilder:
                 + struct.pack("<II", len(self.blob), 0x004E4942) + bytes(self.blob))
 
 
-FLOAT, UINT32 = 5126, 5125
+FLOAT, UINT32, SHORT, BYTE = 5126, 5125, 5122, 5120
 ARRAY_BUFFER, ELEMENT_ARRAY_BUFFER = 34962, 34963
 
 
@@ -166,6 +178,24 @@ def member_glb(topology: Topology, positions_mm: np.ndarray, name: str, ground_m
     return b.glb(gltf)
 
 
+def _quantized_attributes(builder: _GlbBuilder, topology: Topology, positions_mm: np.ndarray,
+                          ground_mm: float) -> tuple[dict, list[float], float]:
+    """KHR_mesh_quantization: positions as normalised int16 around the bust's centre (the
+    node's translation and uniform scale undo it; 5 um steps), normals as normalised int8.
+    A third of the float32 size, which matters for a gallery of thousands."""
+    kept = positions_mm if len(positions_mm) == len(topology.vertices) else positions_mm[topology.vertices]
+    normals = vertex_normals(kept, topology)[topology.gl_source]
+    pos = (kept[topology.gl_source] - np.array([0.0, ground_mm, 0.0])) / 1000.0
+    lo, hi = pos.min(axis=0), pos.max(axis=0)
+    centre = (lo + hi) / 2
+    scale = float((hi - lo).max() / 2) or 1.0
+    q = np.round((pos - centre) / scale * 32767).astype(np.int16)
+    n = np.round(normals * 127).astype(np.int8)
+    attrs = {"POSITION": builder.add(q, SHORT, "VEC3", ARRAY_BUFFER, minmax=True, normalized=True),
+             "NORMAL": builder.add(n, BYTE, "VEC3", ARRAY_BUFFER, normalized=True)}
+    return attrs, [float(c) for c in centre], scale
+
+
 def gallery_glb(topology: Topology, members: list[tuple[str, np.ndarray]], ground_mm: float,
                 spacing_m: float = 0.35) -> bytes:
     """Every member on a grid (rows of busts at their standing height), sharing one index
@@ -176,13 +206,15 @@ def gallery_glb(topology: Topology, members: list[tuple[str, np.ndarray]], groun
     columns = max(1, math.ceil(math.sqrt(len(members))))
     nodes, meshes = [], []
     for k, (name, positions_mm) in enumerate(members):
-        attrs = _member_attributes(b, topology, positions_mm, ground_mm)
+        attrs, centre, scale = _quantized_attributes(b, topology, positions_mm, ground_mm)
         attrs["TEXCOORD_0"] = uv
         meshes.append({"name": name, "primitives": [{"attributes": attrs, "indices": indices, "material": 0}]})
         row, col = divmod(k, columns)
-        nodes.append({"name": name, "mesh": k, "translation": [col * spacing_m, 0.0, -row * spacing_m],
-                      "extras": {"member": name}})
+        nodes.append({"name": name, "mesh": k,
+                      "translation": [col * spacing_m + centre[0], centre[1], -row * spacing_m + centre[2]],
+                      "scale": [scale, scale, scale], "extras": {"member": name}})
     gltf = {"asset": {"version": "2.0", "generator": "crowdface"}, "extras": {"units": "metres", "up": "Y"},
+            "extensionsUsed": ["KHR_mesh_quantization"], "extensionsRequired": ["KHR_mesh_quantization"],
             "scene": 0, "scenes": [{"nodes": list(range(len(nodes)))}], "nodes": nodes, "meshes": meshes,
             "materials": _material()}
     return b.glb(gltf)
@@ -200,9 +232,14 @@ def read_glb(data: bytes) -> tuple[dict, bytes]:
 
 
 def glb_accessor(gltf: dict, blob: bytes, index: int) -> np.ndarray:
+    """An accessor's values; normalised integers come back as floats in [-1, 1]."""
     acc = gltf["accessors"][index]
     view = gltf["bufferViews"][acc["bufferView"]]
-    dtype = {FLOAT: np.float32, UINT32: np.uint32}[acc["componentType"]]
+    dtype = {FLOAT: np.float32, UINT32: np.uint32, SHORT: np.int16, BYTE: np.int8}[acc["componentType"]]
     width = {"SCALAR": 1, "VEC2": 2, "VEC3": 3}[acc["type"]]
-    arr = np.frombuffer(blob, dtype=dtype, count=acc["count"] * width, offset=view["byteOffset"])
-    return arr.reshape(acc["count"], width) if width > 1 else arr
+    per_vertex = view.get("byteStride", width * np.dtype(dtype).itemsize) // np.dtype(dtype).itemsize
+    arr = np.frombuffer(blob, dtype=dtype, count=acc["count"] * per_vertex, offset=view["byteOffset"])
+    arr = arr.reshape(acc["count"], per_vertex)[:, :width]
+    if acc.get("normalized"):
+        arr = np.maximum(arr / float(np.iinfo(dtype).max), -1.0)
+    return arr if width > 1 else arr[:, 0]
