@@ -274,11 +274,12 @@ def main() -> None:
                     & (S[not_ear, 2] > S[t, 2] + 10) & (S[not_ear, 2] < S[t, 2] + 40)]
     zy = pick(cheek, S[cheek, 0])
     put("zy_l", zy, "most lateral point of the zygomatic arch, just in front of the ear")
-    jaw = not_ear[(S[not_ear, 1] > S[gn, 1]) & (S[not_ear, 1] < S[sba, 1] - 5)
-                  & (S[not_ear, 2] > S[sba, 2] - 15) & (S[not_ear, 2] < S[gn, 2])]
-    corner = np.array([0.55, -0.6, -0.6])
-    go = pick(jaw, normals[jaw] @ (corner / np.linalg.norm(corner)))
-    put("go_l", go, "angle of the mandible: where the jaw's lower border turns into the ramus (normal facing out, down and back)")
+    # Gonion sits below the ear, well clear of the lobe: on the jaw's lateral surface within
+    # 10 mm (front-back) of the lobe, at least 12 mm below it, where the jaw flares widest.
+    jaw = not_ear[(S[not_ear, 1] > S[gn, 1] + 10) & (S[not_ear, 1] < S[sba, 1] - 12)
+                  & (np.abs(S[not_ear, 2] - S[sba, 2]) < 10) & (normals[not_ear, 0] > 0.5)]
+    go = pick(jaw, S[jaw, 0])
+    put("go_l", go, "angle of the mandible: the widest point of the jaw's lateral surface below the ear, 12 mm or more under the lobe")
     near_t = not_ear[(np.abs(S[not_ear, 1] - S[t, 1]) < 5) & (S[not_ear, 2] > S[t, 2] + 2) & (S[not_ear, 2] < S[t, 2] + 16)]
     cdl = pick(near_t, S[near_t, 0])
     put("cdl_l", cdl, "lateral condyle: most lateral point just in front of the tragus")
