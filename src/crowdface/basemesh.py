@@ -60,10 +60,9 @@ class BaseMesh:
     faces: list[np.ndarray]  # polygons over kept vertices
     face_uvs: list[np.ndarray]
     triangles: np.ndarray  # (F3, 3) fan triangulation of `faces`, same winding
-    triangle_face: np.ndarray  # (F3,) which polygon each triangle came from
     skin_vertex_count: int  # vertices [0, n) are the skin surface; the rest are helper parts
     rigid_parts: dict[str, np.ndarray]  # eyeballs: vertex sets moved rigidly
-    part_vertices: dict[str, np.ndarray]  # every kept group's vertices (eyelashes, teeth, ...)
+    rigid_follow: dict[str, list[str]]  # per rigid part, the skin landmarks whose mean motion it takes
     landmarks: dict[str, Landmark]
     landmark_file: Path
     mesh_file: Path
@@ -80,13 +79,8 @@ class BaseMesh:
         return self.triangles[(self.triangles < n).all(axis=1)]
 
 
-def _triangulate(faces: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-    tris, owner = [], []
-    for k, f in enumerate(faces):
-        for j in range(1, len(f) - 1):
-            tris.append((f[0], f[j], f[j + 1]))
-            owner.append(k)
-    return np.asarray(tris, dtype=np.int64), np.asarray(owner, dtype=np.int64)
+def _triangulate(faces: list[np.ndarray]) -> np.ndarray:
+    return np.asarray([(f[0], f[j], f[j + 1]) for f in faces for j in range(1, len(f) - 1)], dtype=np.int64)
 
 
 def _sha(path: Path) -> str:
@@ -142,9 +136,9 @@ def _load_cached(mesh_path_s: str, landmark_path_s: str) -> BaseMesh:
     seen = set(skin.tolist())
     part_old: dict[str, np.ndarray] = {}
     for g in keep_groups[1:]:
-        verts = np.array([v for v in group_vertices(g).tolist() if v not in seen], dtype=np.int64)
-        seen.update(verts.tolist())
         part_old[g] = group_vertices(g)
+        verts = np.array([v for v in part_old[g].tolist() if v not in seen], dtype=np.int64)
+        seen.update(verts.tolist())
         order.append(verts)
     old_ids = np.concatenate(order)
     new_of_old = np.full(len(obj.positions), -1, dtype=np.int64)
@@ -164,7 +158,7 @@ def _load_cached(mesh_path_s: str, landmark_path_s: str) -> BaseMesh:
     face_uvs = [new_uv[t] if len(t) else t for t in face_uvs]
     scale = float(doc["mesh_unit_mm"])
     positions = obj.positions[old_ids] * scale
-    triangles, owner = _triangulate(faces)
+    triangles = _triangulate(faces)
 
     landmarks: dict[str, Landmark] = {}
     for lid, spec in doc["landmarks"].items():
@@ -182,10 +176,10 @@ def _load_cached(mesh_path_s: str, landmark_path_s: str) -> BaseMesh:
         landmarks[lid] = Landmark(lid, new_of_old[verts], weights)
 
     rigid = {name: new_of_old[part_old[name]] for name in doc.get("rigid_groups", []) if name in part_old}
-    parts = {name: new_of_old[v] for name, v in part_old.items()}
     fingerprint = hashlib.sha256((_sha(mesh_path) + _sha(landmark_path)).encode()).hexdigest()[:16]
     return BaseMesh(
         name=doc.get("name", mesh_path.stem), positions=positions, uvs=obj.uvs[uv_ids], faces=faces,
-        face_uvs=face_uvs, triangles=triangles, triangle_face=owner, skin_vertex_count=len(skin),
-        rigid_parts=rigid, part_vertices=parts, landmarks=landmarks, landmark_file=landmark_path,
+        face_uvs=face_uvs, triangles=triangles, skin_vertex_count=len(skin), rigid_parts=rigid,
+        rigid_follow={k: list(v) for k, v in doc.get("rigid_follow", {}).items()}, landmarks=landmarks,
+        landmark_file=landmark_path,
         mesh_file=mesh_path, mesh_unit_mm=scale, fingerprint=fingerprint)

@@ -225,7 +225,9 @@ def build_meshes(doc: dict, out_dir: Path, *, formats: list[str], solver: str = 
         atomic_write_text(path, json.dumps(export_landmark_file(engine, bust, 1000.0, "gallery.glb (each mesh)"),
                                            indent=1) + "\n")
         unit_files["gallery"] = {"unit": "metres", "mesh_unit_mm": 1000.0,
-                                 "landmark_file": "gallery_landmarks.json", "layout": "grid of busts"}
+                                 "landmark_file": "gallery_landmarks.json", "layout": "grid of busts",
+                                 "positions": "quantised (KHR_mesh_quantization): apply each node's scale and "
+                                              "translation before re-measuring"}
     if contact_sheet and sheet_members:
         from crowdface.preview import render_contact_sheet
 

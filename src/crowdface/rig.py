@@ -60,7 +60,7 @@ class Rig:
     weights: np.ndarray  # (K, L) local part: vertex displacement = weights @ residual landmark displacement
     fade: np.ndarray  # (K,) how much of the global affine part each moving vertex takes (0..1)
     anchor: np.ndarray  # (K, 3) mm: where each moving vertex evaluates the affine part (itself,
-    #                      its eyeball's pupil for a rigid eyeball, its skin vertex for an attached part)
+    #                      its socket's landmark centre for an eyeball, its skin vertex for an attached part)
     affine_fit: np.ndarray  # (4, L): affine coefficients B (4, 3) = affine_fit @ landmark displacements
     base_positions: np.ndarray  # (V, 3) mm, the whole kept mesh
 
@@ -145,17 +145,14 @@ def build_rig(base: BaseMesh, landmark_ids: list[str], handles: set[str] | None 
     mass = np.maximum(mass, mass[mass > 0].min() if (mass > 0).any() else 1.0)
     Q = (lap.T @ sp.diags(1.0 / mass) @ lap).tocsc()
 
-    # A band of two rings at the bottom of the domain is held still (value and slope).
-    band = skin_y[domain] < fixed_y + 0.02 * (lm["v"][1] - lm["gn"][1])
-    ring = set(np.where(band)[0].tolist())
-    for _ in range(1):
-        ring |= {int(j) for i in list(ring) for j in lap[i].indices}
+    # The bottom of the domain and one ring above it are held still (value and slope).
+    band = np.where(skin_y[domain] < fixed_y + 0.02 * (lm["v"][1] - lm["gn"][1]))[0]
     held = np.zeros(n, bool)
-    held[list(ring)] = True
+    held[band] = True
+    held[np.unique(lap[band].indices)] = True
 
-    follow = _rigid_follow(base)
-    on_rigid = {k for k, lid in enumerate(landmark_ids)
-                if set(base.landmarks[lid].vertices.tolist()) & {int(v) for vs in base.rigid_parts.values() for v in vs}}
+    rigid_set = {int(v) for verts in base.rigid_parts.values() for v in verts}
+    on_rigid = {k for k, lid in enumerate(landmark_ids) if set(base.landmarks[lid].vertices.tolist()) & rigid_set}
     handles = set(landmark_ids) if handles is None else set(handles)
     skin_landmarks = [k for k, lid in enumerate(landmark_ids) if k not in on_rigid and lid in handles]
     C = np.zeros((len(skin_landmarks), n))
@@ -182,7 +179,7 @@ def build_rig(base: BaseMesh, landmark_ids: list[str], handles: set[str] | None 
     fade = [smoothstep((skin_y[domain] - fixed_y) / max(full_y - fixed_y, 1e-9))]
     anchor = [positions[domain]]
     for part, verts in base.rigid_parts.items():
-        leaders = follow.get(part)
+        leaders = base.rigid_follow.get(part)
         if not leaders or any(lid not in landmark_ids for lid in leaders):
             raise CrowdfaceError(f"rigid part {part} needs the skin landmarks it follows in 'rigid_follow' of "
                                  f"{base.landmark_file}")
@@ -195,7 +192,6 @@ def build_rig(base: BaseMesh, landmark_ids: list[str], handles: set[str] | None 
         fade.append(np.ones(len(verts)))
         centre = np.mean([lm[lid] for lid in leaders], axis=0)
         anchor.append(np.repeat(centre[None], len(verts), axis=0))
-    rigid_set = {int(v) for verts in base.rigid_parts.values() for v in verts}
     attached = np.array([v for v in range(n_skin, len(positions)) if v not in rigid_set], dtype=int)
     if len(attached):
         tree = cKDTree(positions[domain])
@@ -212,13 +208,6 @@ def build_rig(base: BaseMesh, landmark_ids: list[str], handles: set[str] | None 
     aug = np.c_[base_lm, np.ones(len(base_lm))]
     affine_fit = np.linalg.pinv(aug)  # (4, L)
     return Rig(list(landmark_ids), base_lm, moving, weights, fade, anchor, affine_fit, positions.copy())
-
-
-def _rigid_follow(base: BaseMesh) -> dict[str, list[str]]:
-    import json
-
-    doc = json.loads(Path(base.landmark_file).read_text(encoding="utf-8"))
-    return doc.get("rigid_follow", {})
 
 
 def load_rig(base: BaseMesh, landmark_ids: list[str], handles: set[str] | None = None) -> Rig:

@@ -57,28 +57,40 @@ def largest_remainder(total: int, weights: list[float]) -> list[int]:
     return counts.tolist()
 
 
-def validate_request(size: int, female_percent: float, mix: dict[str, float], pops: dict[str, Population],
-                     max_size: int = 1_000_000) -> None:
+def request_errors(size: int, female_percent: float, mix: dict[str, float], pops: dict[str, Population],
+                   max_size: int = 1_000_000) -> dict[str, str]:
+    """What is wrong with a crowd request, per field (size, female, mix); empty when nothing is."""
+    errors: dict[str, str] = {}
     if not isinstance(size, int) or size <= 0:
-        raise CrowdfaceError(f"crowd size must be a positive whole number, got {size}")
-    if size > max_size:
-        raise CrowdfaceError(f"crowd size {size} is absurd: the limit is {max_size:,}")
+        errors["size"] = f"crowd size must be a positive whole number, got {size}"
+    elif size > max_size:
+        errors["size"] = f"crowd size {size} is absurd: the limit is {max_size:,}"
     if not 0 <= female_percent <= 100:
-        raise CrowdfaceError(f"--female must be a percentage between 0 and 100, got {female_percent}")
-    if not mix:
-        raise CrowdfaceError("the population mix is empty: give --mix POP=PERCENT,...")
+        errors["female"] = f"--female must be a percentage between 0 and 100, got {female_percent}"
+    mix_errors = [] if mix else ["the population mix is empty: give --mix POP=PERCENT,..."]
     for pop_id, pct in mix.items():
         if pop_id not in pops:
-            raise CrowdfaceError(f"unknown population '{pop_id}' (known: {', '.join(sorted(pops))})")
-        if pct < 0:
-            raise CrowdfaceError(f"population '{pop_id}' has a negative share ({pct} %)")
+            mix_errors.append(f"unknown population '{pop_id}' (known: {', '.join(sorted(pops))})")
+        elif pct < 0:
+            mix_errors.append(f"population '{pop_id}' has a negative share ({pct} %)")
     total = sum(mix.values())
-    if abs(total - 100) > 1e-6:
-        raise CrowdfaceError(f"the population mix sums to {total:g} %, not 100 %")
-    for pop_id, pct in mix.items():
-        for sex, share in (("female", female_percent), ("male", 100 - female_percent)):
-            if pct > 0 and share > 0 and sex not in pops[pop_id].sexes:
-                raise CrowdfaceError(f"population '{pop_id}' has no {sex} data; set its share or --female accordingly")
+    if mix and abs(total - 100) > 1e-6:
+        mix_errors.append(f"the population mix sums to {total:g} %, not 100 %")
+    if not mix_errors and "female" not in errors:
+        for pop_id, pct in mix.items():
+            for sex, share in (("female", female_percent), ("male", 100 - female_percent)):
+                if pct > 0 and share > 0 and sex not in pops[pop_id].sexes:
+                    mix_errors.append(f"population '{pop_id}' has no {sex} data; set its share or --female accordingly")
+    if mix_errors:
+        errors["mix"] = mix_errors[0]
+    return errors
+
+
+def validate_request(size: int, female_percent: float, mix: dict[str, float], pops: dict[str, Population],
+                     max_size: int = 1_000_000) -> None:
+    errors = request_errors(size, female_percent, mix, pops, max_size)
+    if errors:
+        raise CrowdfaceError(next(iter(errors.values())))
 
 
 def demographics(size: int, female_percent: float, mix: dict[str, float], seed: int) -> list[tuple[str, str]]:

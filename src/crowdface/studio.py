@@ -21,6 +21,7 @@ from crowdface.crowd import CROWD_FILE, CrowdSpec, read_crowd, write_crowd
 from crowdface.errors import CrowdfaceError
 
 STATIC_DIR = Path(__file__).parent / "studio_static"
+STUDIO_MAX_SIZE = 5000  # members per crowd generated from the page
 
 
 class Studio:
@@ -64,7 +65,7 @@ class Studio:
         from crowdface.sampling import SAMPLERS, validate_request
 
         check_output_dir(out, force=False)
-        validate_request(spec.size, spec.female_percent, spec.mix, load_populations(), max_size=5000)
+        validate_request(spec.size, spec.female_percent, spec.mix, load_populations(), max_size=STUDIO_MAX_SIZE)
         if spec.sampler not in SAMPLERS:
             raise CrowdfaceError(f"unknown sampler '{spec.sampler}'")
         job = uuid.uuid4().hex[:12]
@@ -93,6 +94,7 @@ def create_app(root: Path):
     from crowdface.faces import face_engine
     from crowdface.measurements import load_measurement_set
     from crowdface.populations import load_populations
+    from crowdface.sampling import request_errors
 
     studio = Studio(root)
     app = FastAPI(title="crowdface studio")
@@ -134,26 +136,23 @@ def create_app(root: Path):
             errors["name"] = str(exc)
         try:
             size = int(body.get("size", 0))
-            if size <= 0 or size > 5000:
-                errors["size"] = "size must be a whole number from 1 to 5,000"
         except (TypeError, ValueError):
             errors["size"] = "size must be a whole number"
             size = 0
         try:
             female = float(body.get("female", 50))
-            if not 0 <= female <= 100:
-                errors["female"] = "the share of women is a percentage from 0 to 100"
         except (TypeError, ValueError):
             errors["female"] = "the share of women must be a number"
             female = 50.0
         mix = body.get("mix") or {}
         try:
             mix = {str(k): float(v) for k, v in mix.items() if float(v) != 0} if isinstance(mix, dict) else parse_mix(mix)
-            total = sum(mix.values())
-            if abs(total - 100) > 1e-6:
-                errors["mix"] = f"the mix sums to {total:g} %, not 100 %"
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, CrowdfaceError):
             errors["mix"] = "each population share must be a number"
+            mix = {}
+        # The same rules as the command line, reported per field.
+        for field, message in request_errors(size, female, mix, load_populations(), STUDIO_MAX_SIZE).items():
+            errors.setdefault(field, message)
         sampler = str(body.get("sampler", "gaussian"))
         try:
             seed = int(body.get("seed", 0))
