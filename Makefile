@@ -7,7 +7,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 WEB := studio/web
-STATIC := src/crowdface/studio_static/index.html
+STATIC := src/crowdface/studio/static/index.html
 CHROMIUM ?= /usr/bin/chromium
 
 .PHONY: demo test test-python test-browser studio bench

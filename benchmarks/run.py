@@ -28,8 +28,8 @@ MIX = {"3dfn-eur": 40, "ansur2-black": 30, "niosh2003-hispanic": 30}
 
 def case_sampling(n: int, sampler: str) -> dict:
     from crowdface.pipeline import base_values_for
-    from crowdface.populations import load_populations
-    from crowdface.sampling import CrowdSampler
+    from crowdface.anthropometry.populations import load_populations
+    from crowdface.anthropometry.sampling import CrowdSampler
 
     pops, base = load_populations(), base_values_for(None, None)
     cs = CrowdSampler(n, 50, MIX, 1, sampler, base, pops)
@@ -45,17 +45,17 @@ def case_sampling(n: int, sampler: str) -> dict:
 
 def case_faces(n: int, sampler: str, solver: str) -> dict:
     from crowdface.crowd import member_record, requested_matrix
-    from crowdface.faces import face_engine, member_weights, solve_members
+    from crowdface.geometry.engine import face_engine, member_weights, solve_members
     from crowdface.pipeline import base_values_for
-    from crowdface.populations import load_populations
-    from crowdface.sampling import CrowdSampler
+    from crowdface.anthropometry.populations import load_populations
+    from crowdface.anthropometry.sampling import CrowdSampler
 
     pops, base = load_populations(), base_values_for(None, None)
     cs = CrowdSampler(n, 50, MIX, 2, sampler, base, pops)
     doc = {"members": [member_record(d, n, cs.mset) for d in cs.members()], "base_mesh": {"base_values_mm": base}}
     engine = face_engine()
     targets, weights = requested_matrix(doc, cs.mset), member_weights(doc, cs.mset)
-    from crowdface.export import build_topology, gallery_glb
+    from crowdface.exchange.gltf import build_topology, gallery_glb
 
     bust = build_topology(engine.base, engine.head_vertices)
     t0 = time.perf_counter()
@@ -125,7 +125,7 @@ def main() -> None:
         result["peak_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
         print(json.dumps(result))
         return
-    from crowdface.faces import face_engine
+    from crowdface.geometry.engine import face_engine
 
     face_engine()  # build the cached rig once, outside every timing
     sizes = [int(s) for s in args.sizes.split(",")]

@@ -11,7 +11,7 @@ Nothing here is estimated beyond plain arithmetic on the source data:
 - ANSUR II and NIOSH 2003: sample mean, SD (ddof 1) and Pearson correlations over the
   individual records of one self-identified group and sex (no weights; see the READMEs).
 Measurements a source lacks are not written here; crowdface fills them at load time by
-the documented rule in crowdface.populations and marks them derived.
+the documented rule in crowdface.anthropometry.populations and marks them derived.
 """
 
 from __future__ import annotations
@@ -160,7 +160,7 @@ def derive_3dfn(data: Path) -> dict:
         "data_file": {"path": "3dfn/tdfnsummary.csv", "sha256": sha256(path)},
         "sexes": sexes,
         "correlation_note": "3DFN publishes summary statistics only: no correlations. crowdface uses the stated "
-                            "structure of crowdface.populations (NIOSH White within-sex correlations for the "
+                            "structure of crowdface.anthropometry.populations (NIOSH White within-sex correlations for the "
                             "measures NIOSH covers, by landmark pair, and the general-size rule elsewhere).",
         "borrow_correlation_from": "niosh2003-white",
     }

@@ -3,12 +3,12 @@ import json
 import numpy as np
 import pytest
 
-from crowdface.basemesh import load_base_mesh
+from crowdface.geometry.basemesh import load_base_mesh
 from crowdface.errors import CrowdfaceError
-from crowdface.export import glb_accessor, read_glb
-from crowdface.faces import face_engine
-from crowdface.measurements import load_measurement_set
-from crowdface.objfile import read_obj
+from crowdface.exchange.gltf import glb_accessor, read_glb
+from crowdface.geometry.engine import face_engine
+from crowdface.anthropometry.measurements import load_measurement_set
+from crowdface.exchange.obj import read_obj
 
 MSET = load_measurement_set()
 
@@ -237,8 +237,8 @@ def test_a_custom_base_mesh_works_and_a_broken_pair_is_refused(tmp_path, engine)
 
 def test_every_population_mean_face_deforms_without_folds(engine):
     from crowdface.pipeline import base_values_for
-    from crowdface.populations import load_populations
-    from crowdface.sampling import GaussianModel
+    from crowdface.anthropometry.populations import load_populations
+    from crowdface.anthropometry.sampling import GaussianModel
 
     pops, base = load_populations(), base_values_for(None, None)
     for pop in pops.values():

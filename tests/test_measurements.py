@@ -1,6 +1,6 @@
 import numpy as np
 
-from crowdface.measurements import REGIONS, load_measurement_set
+from crowdface.anthropometry.measurements import REGIONS, load_measurement_set
 from crowdface.pipeline import base_values_for
 
 

@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 
 from crowdface.errors import CrowdfaceError
-from crowdface.measurements import load_measurement_set
+from crowdface.anthropometry.measurements import load_measurement_set
 from crowdface.pipeline import base_values_for
-from crowdface.populations import (PACKAGED_DIR, complete_norms, import_table, load_populations,
+from crowdface.anthropometry.populations import (PACKAGED_DIR, complete_norms, import_table, load_populations,
                                    read_population)
 
 from conftest import SHARED_DATA

@@ -7,7 +7,7 @@ import pytest
 
 from crowdface.crowd import CrowdSpec
 from crowdface.pipeline import generate_crowd
-from crowdface.report import build_report, write_report
+from crowdface.report.analysis import build_report, write_report
 
 
 @pytest.fixture(scope="module")

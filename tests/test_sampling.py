@@ -1,10 +1,10 @@
 import numpy as np
 import pytest
 
-from crowdface.measurements import load_measurement_set
+from crowdface.anthropometry.measurements import load_measurement_set
 from crowdface.pipeline import base_values_for
-from crowdface.populations import load_populations
-from crowdface.sampling import (ASYMMETRY_LIMIT, CrowdSampler, GaussianModel, chain_structure, demographics,
+from crowdface.anthropometry.populations import load_populations
+from crowdface.anthropometry.sampling import (ASYMMETRY_LIMIT, CrowdSampler, GaussianModel, chain_structure, demographics,
                                 largest_remainder)
 
 MSET = load_measurement_set()
@@ -56,7 +56,7 @@ def test_gaussian_crowd_matches_its_norms(pops, base, pop_id, sex):
         assert abs(mean[k] - target_mean[k]) < 0.05 * target_sd[k], mid
         assert abs(sd[k] / target_sd[k] - 1) < 0.05, mid
     # The population's own correlations (individual records, or the borrowed ones).
-    from crowdface.populations import correlation_pairs
+    from crowdface.anthropometry.populations import correlation_pairs
     pairs, _source = correlation_pairs(pops[pop_id], sex, pops)
     corr = np.corrcoef(X, rowvar=False)
     checked = 0

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from crowdface.studio import create_app
+from crowdface.studio.app import create_app
 
 
 @pytest.fixture(scope="module")

@@ -44,7 +44,7 @@ def populations(ctx: typer.Context,
     if ctx.invoked_subcommand is not None:
         return
     from crowdface.pipeline import base_values_for
-    from crowdface.populations import complete_norms, load_populations
+    from crowdface.anthropometry.populations import complete_norms, load_populations
 
     pops = load_populations()
     if as_json:
@@ -75,7 +75,7 @@ def populations_import(
                                                        "(default: ~/.local/share/crowdface/populations)."),
         prefix: str = typer.Option("farkas2005", help="Prefix of the new population ids.")) -> None:
     """Add populations from a published table shaped like Farkas et al. 2005."""
-    from crowdface.populations import import_table, read_population
+    from crowdface.anthropometry.populations import import_table, read_population
 
     for path in import_table(table, into, prefix):
         pop = read_population(path)
@@ -86,7 +86,7 @@ def populations_import(
 @guarded
 def measurements(as_json: bool = typer.Option(False, "--json", help="Machine-readable list.")) -> None:
     """The measurement set: id, name, landmarks, axis, region."""
-    from crowdface.measurements import load_measurement_set
+    from crowdface.anthropometry.measurements import load_measurement_set
 
     mset = load_measurement_set()
     if as_json:
@@ -137,7 +137,7 @@ def generate(
 @guarded
 def report(crowd_dir: Path = typer.Argument(..., help="A crowd directory (with crowd.json).")) -> None:
     """Write CROWD_DIR/report/index.html (+ report.md, report.json, PNG plots)."""
-    from crowdface.report import write_report
+    from crowdface.report.analysis import write_report
 
     path = write_report(crowd_dir, progress=lambda msg: typer.echo(msg, err=True))
     typer.echo(f"wrote {path}")
@@ -150,7 +150,7 @@ def studio(crowd_dir: Path = typer.Argument(Path("crowds"), help="The studio's c
            host: str = typer.Option("127.0.0.1", help="Address to bind (default: this machine only).")) -> None:
     """Start the crowd studio (web app) and print its URL."""
     from crowdface.crowd import CROWD_FILE
-    from crowdface.studio import serve
+    from crowdface.studio.app import serve
 
     root = crowd_dir.parent if (crowd_dir / CROWD_FILE).exists() else crowd_dir
     serve(root, host=host, port=port)

@@ -19,12 +19,12 @@ from pathlib import Path
 import numpy as np
 
 from crowdface import __version__
-from crowdface.atomic import atomic_write_text
+from crowdface.exchange.atomic import atomic_write_text
 from crowdface.errors import CrowdfaceError
-from crowdface.measurements import DATA_FILE as MEASUREMENT_FILE
-from crowdface.measurements import MeasurementSet, load_measurement_set
-from crowdface.populations import Population
-from crowdface.sampling import CrowdSampler, MemberDraw
+from crowdface.anthropometry.measurements import DATA_FILE as MEASUREMENT_FILE
+from crowdface.anthropometry.measurements import MeasurementSet, load_measurement_set
+from crowdface.anthropometry.populations import Population
+from crowdface.anthropometry.sampling import CrowdSampler, MemberDraw
 
 CROWD_FORMAT = "crowdface-crowd/1"
 CROWD_FILE = "crowd.json"

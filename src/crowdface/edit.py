@@ -9,10 +9,10 @@ from __future__ import annotations
 import numpy as np
 
 from crowdface.errors import CrowdfaceError
-from crowdface.faces import FaceEngine, face_engine, member_weights, solve_members
-from crowdface.measurements import load_measurement_set
-from crowdface.populations import complete_norms, load_populations
-from crowdface.sampling import MEASURE_STREAM, CrowdSampler
+from crowdface.geometry.engine import FaceEngine, face_engine, member_weights, solve_members
+from crowdface.anthropometry.measurements import load_measurement_set
+from crowdface.anthropometry.populations import complete_norms, load_populations
+from crowdface.anthropometry.sampling import MEASURE_STREAM, CrowdSampler
 
 
 def find_member(doc: dict, member_id: str) -> tuple[int, dict]:

@@ -6,12 +6,12 @@ import time
 from pathlib import Path
 from typing import Callable
 
-from crowdface.basemesh import DEFAULT_LANDMARK_FILE, load_base_mesh, read_landmark_file
+from crowdface.geometry.basemesh import DEFAULT_LANDMARK_FILE, load_base_mesh, read_landmark_file
 from crowdface.crowd import (CrowdSpec, build_crowd_document, check_output_dir, member_record, write_crowd)
 from crowdface.errors import CrowdfaceError
-from crowdface.measurements import load_measurement_set
-from crowdface.populations import load_populations
-from crowdface.sampling import CrowdSampler
+from crowdface.anthropometry.measurements import load_measurement_set
+from crowdface.anthropometry.populations import load_populations
+from crowdface.anthropometry.sampling import CrowdSampler
 
 FORMATS = ("obj", "glb")
 
@@ -78,7 +78,7 @@ def generate_crowd(spec: CrowdSpec, out_dir: Path, *, force: bool = False, meshe
     progress(f"sampled {len(members)} members in {time.perf_counter() - started:.2f} s")
     written = []
     if meshes:
-        from crowdface.faces import build_meshes
+        from crowdface.geometry.engine import build_meshes
 
         written = build_meshes(doc, out_dir, formats=formats, solver=solver, gallery=gallery,
                                contact_sheet=contact_sheet, head_only=head_only, mesh_path=mesh_path,

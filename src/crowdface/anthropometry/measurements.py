@@ -13,9 +13,10 @@ from pathlib import Path
 
 import numpy as np
 
+from crowdface.data import MEASUREMENT_FILE
 from crowdface.errors import CrowdfaceError
 
-DATA_FILE = Path(__file__).parent / "data" / "measurements.json"
+DATA_FILE = MEASUREMENT_FILE
 AXES = {"x": 0, "y": 1, "z": 2}
 REGIONS = ("head", "face", "orbits", "nose", "mouth", "ears")
 

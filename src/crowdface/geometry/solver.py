@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from crowdface.errors import CrowdfaceError
-from crowdface.measurements import AXES, MeasurementSet
+from crowdface.anthropometry.measurements import AXES, MeasurementSet
 
 SOLVERS = ("joint", "thesis")
 MU = 1e-6  # exact measurement weight: 1/(sd^2 MU) against a unit smoothness term

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from crowdface.basemesh import BaseMesh
+from crowdface.geometry.basemesh import BaseMesh
 
 MTL_NAME = "crowd.mtl"
 MATERIAL = "crowdface_skin"

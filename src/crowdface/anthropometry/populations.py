@@ -43,11 +43,12 @@ from pathlib import Path
 
 import numpy as np
 
-from crowdface.atomic import atomic_write_text
+from crowdface.exchange.atomic import atomic_write_text
+from crowdface.data import POPULATION_DIR
 from crowdface.errors import CrowdfaceError
-from crowdface.measurements import MeasurementSet, load_measurement_set
+from crowdface.anthropometry.measurements import MeasurementSet, load_measurement_set
 
-PACKAGED_DIR = Path(__file__).parent / "data" / "populations"
+PACKAGED_DIR = POPULATION_DIR
 POPULATION_FORMAT = "crowdface-population/1"
 SEXES = ("female", "male")
 SELLION_STANDS_FOR_NASION = {"se-sn": "n-sn", "se-gn": "n-gn"}

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image, ImageDraw
 
-from crowdface.atomic import atomic_write_bytes
+from crowdface.exchange.atomic import atomic_write_bytes
 
 
 def rotation_y(degrees: float) -> np.ndarray:
@@ -125,3 +125,13 @@ def save_png(image: Image.Image, path: Path) -> None:
     buffer = io.BytesIO()
     image.save(buffer, format="PNG")
     atomic_write_bytes(Path(path), buffer.getvalue())
+
+
+def render_contact_sheet(engine, members: list[tuple[str, np.ndarray]], path: Path, size: int = 220) -> None:
+    """Members (label, positions mm) front and profile, framed alike by the engine's head frame."""
+    tris, centre, extent = engine.head_frame
+    tiles = []
+    for name, positions in members:
+        views = [render_view(positions, tris, yaw, size=size, centre=centre, extent=extent) for yaw in (0.0, 90.0)]
+        tiles.append((name, views))
+    save_png(contact_sheet(tiles, columns=4), path)

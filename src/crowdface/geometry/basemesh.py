@@ -22,10 +22,10 @@ from pathlib import Path
 import numpy as np
 
 from crowdface.errors import CrowdfaceError
-from crowdface.objfile import read_obj
+from crowdface.exchange.obj import read_obj
 
-DATA_DIR = Path(__file__).parent / "data"
-DEFAULT_LANDMARK_FILE = DATA_DIR / "makehuman_landmarks.json"
+from crowdface.data import DEFAULT_LANDMARK_FILE
+
 LANDMARK_FORMAT = "crowdface-landmarks/1"
 
 

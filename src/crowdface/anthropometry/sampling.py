@@ -21,8 +21,8 @@ from functools import cached_property
 import numpy as np
 
 from crowdface.errors import CrowdfaceError
-from crowdface.measurements import AXES, MeasurementSet, load_measurement_set
-from crowdface.populations import (Norm, Population, complete_norms, correlation_pairs, general_size_correlation,
+from crowdface.anthropometry.measurements import AXES, MeasurementSet, load_measurement_set
+from crowdface.anthropometry.populations import (Norm, Population, complete_norms, correlation_pairs, general_size_correlation,
                                    nearest_correlation)
 
 SAMPLERS = ("gaussian", "thesis")
@@ -397,8 +397,8 @@ class GaussianModel:
     def cached(cls, pop: Population, sex: str, base_values: dict[str, float], mset: MeasurementSet,
                pops: dict[str, Population]) -> "GaussianModel":
         """`build`, through a disk cache keyed by everything the model depends on."""
-        from crowdface.measurements import DATA_FILE
-        from crowdface.rig import cache_dir
+        from crowdface.anthropometry.measurements import DATA_FILE
+        from crowdface.geometry.rig import cache_dir
 
         key_doc = {"version": MODEL_VERSION, "pop": pop.id, "sex": sex, "pops": {p.id: p.version for p in pops.values()},
                    "base": {k: round(v, 6) for k, v in sorted(base_values.items())},

@@ -38,7 +38,7 @@ import scipy.sparse as sp
 from scipy.sparse.linalg import splu
 from scipy.spatial import cKDTree
 
-from crowdface.basemesh import BaseMesh
+from crowdface.geometry.basemesh import BaseMesh
 from crowdface.errors import CrowdfaceError
 
 RIG_VERSION = "rig-2"

@@ -16,17 +16,22 @@ from typing import Callable
 
 import numpy as np
 
-from crowdface.atomic import atomic_write_bytes, atomic_write_text
-from crowdface.basemesh import LANDMARK_FORMAT, BaseMesh, load_base_mesh
+from crowdface.exchange.atomic import atomic_write_bytes, atomic_write_text
+from crowdface.geometry.basemesh import LANDMARK_FORMAT, BaseMesh, load_base_mesh
 from crowdface.crowd import requested_matrix
 from crowdface.errors import CrowdfaceError
-from crowdface.export import MTL_NAME, Topology, build_topology, gallery_glb, member_glb, mtl_text, obj_text
-from crowdface.measurements import MeasurementSet, load_measurement_set
-from crowdface.populations import complete_norms, load_populations
-from crowdface.rig import Rig, load_rig, neck_levels
-from crowdface.solver import SOLVERS, JointSolver, solve_thesis
+from crowdface.exchange.gltf import MTL_NAME, Topology, build_topology, gallery_glb, member_glb, mtl_text, obj_text
+from crowdface.anthropometry.measurements import MeasurementSet, load_measurement_set
+from crowdface.anthropometry.populations import complete_norms, load_populations
+from crowdface.geometry.rig import Rig, load_rig, neck_levels
+from crowdface.geometry.solver import SOLVERS, JointSolver, solve_thesis
 
 MESH_DIR = "meshes"
+# Contact-sheet framing: the neck 25 mm below gnathion shows the jaw line without the
+# shoulders; a half-width of 0.62 x the framed height leaves a 12 % margin around the
+# head and room for the widest ears in profile (checked on the demo's contact sheet).
+CONTACT_SHEET_BELOW_CHIN_MM = 25.0
+CONTACT_SHEET_MARGIN = 0.62
 BATCH = 128
 
 
@@ -72,6 +77,19 @@ class FaceEngine:
     def bust_topology(self) -> Topology:
         """Export topology of the head-and-neck region: head-only exports, gallery busts, the studio."""
         return build_topology(self.base, self.head_vertices)
+
+    @cached_property
+    def head_frame(self) -> tuple[np.ndarray, np.ndarray, float]:
+        """Triangles of the head above the chin-neck line and one camera frame (mm) for every member,
+        so contact sheets compare faces at one scale."""
+        positions = self.base.positions
+        lm = self.base.landmark_positions()
+        floor = lm["gn"][1] - CONTACT_SHEET_BELOW_CHIN_MM
+        tris = self.base.triangles
+        head_tris = tris[(positions[tris][:, :, 1] > floor).all(axis=1)]
+        centre = np.array([0.0, (lm["v"][1] + floor) / 2, lm["t_l"][2]])
+        extent = CONTACT_SHEET_MARGIN * (lm["v"][1] - floor)
+        return head_tris, centre, extent
 
     def landmarks_on(self, positions: np.ndarray) -> np.ndarray:
         """Landmark positions (N, L, 3) read off meshes (N, V, 3) through the landmark file."""
@@ -229,7 +247,7 @@ def build_meshes(doc: dict, out_dir: Path, *, formats: list[str], solver: str = 
                                  "positions": "quantised (KHR_mesh_quantization): apply each node's scale and "
                                               "translation before re-measuring"}
     if contact_sheet and sheet_members:
-        from crowdface.preview import render_contact_sheet
+        from crowdface.exchange.render import render_contact_sheet
 
         path = out_dir / "contact_sheet.png"
         render_contact_sheet(engine, sheet_members, path)

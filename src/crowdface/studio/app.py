@@ -1,7 +1,7 @@
 """crowdface studio: the thesis's user interface (Figures E.1, E.2) as a local web app.
 
 A small FastAPI app over the same engine functions as the CLI (crowdface.pipeline,
-crowdface.edit, crowdface.export): no rule is implemented twice. The front end
+crowdface.edit, crowdface.exchange.gltf): no rule is implemented twice. The front end
 (TypeScript + three.js, built by Vite from studio/web/) is served from
 crowdface/studio_static/. Crowds live in the studio's root directory, one folder each;
 every edit is written to that crowd's crowd.json atomically.
@@ -20,7 +20,7 @@ import numpy as np
 from crowdface.crowd import CROWD_FILE, CrowdSpec, read_crowd, write_crowd
 from crowdface.errors import CrowdfaceError
 
-STATIC_DIR = Path(__file__).parent / "studio_static"
+STATIC_DIR = Path(__file__).parent / "static"
 STUDIO_MAX_SIZE = 5000  # members per crowd generated from the page
 
 
@@ -61,8 +61,8 @@ class Studio:
 
         out = self.crowd_dir(spec.name)
         from crowdface.crowd import check_output_dir
-        from crowdface.populations import load_populations
-        from crowdface.sampling import SAMPLERS, validate_request
+        from crowdface.anthropometry.populations import load_populations
+        from crowdface.anthropometry.sampling import SAMPLERS, validate_request
 
         check_output_dir(out, force=False)
         validate_request(spec.size, spec.female_percent, spec.mix, load_populations(), max_size=STUDIO_MAX_SIZE)
@@ -90,11 +90,11 @@ def create_app(root: Path):
 
     from crowdface import edit
     from crowdface.crowd import parse_mix
-    from crowdface.export import gallery_glb
-    from crowdface.faces import face_engine
-    from crowdface.measurements import load_measurement_set
-    from crowdface.populations import load_populations
-    from crowdface.sampling import request_errors
+    from crowdface.exchange.gltf import gallery_glb
+    from crowdface.geometry.engine import face_engine
+    from crowdface.anthropometry.measurements import load_measurement_set
+    from crowdface.anthropometry.populations import load_populations
+    from crowdface.anthropometry.sampling import request_errors
 
     studio = Studio(root)
     app = FastAPI(title="crowdface studio")
@@ -261,14 +261,14 @@ def create_app(root: Path):
         if not path.exists() or path.stat().st_mtime < (studio.crowd_dir(name) / CROWD_FILE).stat().st_mtime:
             engine, top = bust()
             members = [(m["id"], edit.member_mesh(doc, m)[top.vertices]) for m in doc["members"]]
-            from crowdface.atomic import atomic_write_bytes
+            from crowdface.exchange.atomic import atomic_write_bytes
 
             atomic_write_bytes(path, gallery_glb(top, members, float(engine.base.positions[:, 1].min())))
         return FileResponse(path, media_type="model/gltf-binary")
 
     @app.post("/api/crowds/{name}/export")
     def export(name: str, body: dict = Body(default={})):
-        from crowdface.faces import build_meshes
+        from crowdface.geometry.engine import build_meshes
 
         formats = [f for f in body.get("formats", ["obj", "glb"]) if f in ("obj", "glb")]
         if not formats:

@@ -20,11 +20,11 @@ import numpy as np
 from scipy import stats
 from scipy.spatial import cKDTree
 
-from crowdface.atomic import atomic_write_text
+from crowdface.exchange.atomic import atomic_write_text
 from crowdface.crowd import read_crowd, requested_matrix
-from crowdface.measurements import MeasurementSet, load_measurement_set
-from crowdface.populations import Norm, complete_norms, correlation_pairs, load_populations
-from crowdface.sampling import CrowdSampler, GaussianModel
+from crowdface.anthropometry.measurements import MeasurementSet, load_measurement_set
+from crowdface.anthropometry.populations import Norm, complete_norms, correlation_pairs, load_populations
+from crowdface.anthropometry.sampling import CrowdSampler, GaussianModel
 
 INDICES = {
     "facial index (n-gn / zy-zy)": ("n-gn", "zy-zy"),
@@ -188,7 +188,7 @@ def other_sampler_requests(doc: dict, sampler: str) -> tuple[np.ndarray, list]:
 
 def build_report(crowd_dir: Path, progress=None) -> dict:
     """Compute every figure of the report (no files written)."""
-    from crowdface.faces import face_engine, member_weights, solve_members
+    from crowdface.geometry.engine import face_engine, member_weights, solve_members
 
     progress = progress or (lambda _m: None)
     doc = read_crowd(crowd_dir)
@@ -268,9 +268,7 @@ def write_report(crowd_dir: Path, progress=None) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from crowdface.preview import render_contact_sheet
-    from crowdface.render import contact_sheet, render_view, save_png
-    from crowdface.preview import head_frame
+    from crowdface.exchange.render import contact_sheet, render_contact_sheet, render_view, save_png
 
     crowd_dir = Path(crowd_dir)
     report = build_report(crowd_dir, progress)
@@ -286,7 +284,7 @@ def write_report(crowd_dir: Path, progress=None) -> Path:
         buffer = io.BytesIO()
         fig.savefig(buffer, format="png", dpi=90, bbox_inches="tight")
         plt.close(fig)
-        from crowdface.atomic import atomic_write_bytes
+        from crowdface.exchange.atomic import atomic_write_bytes
 
         atomic_write_bytes(out / name, buffer.getvalue())
         images.append(name)
@@ -362,7 +360,7 @@ def write_report(crowd_dir: Path, progress=None) -> Path:
     pair = report["diversity"]["closest_pair"]
     if pair:
         ids = [m["id"] for m in data.doc["members"]]
-        tris, centre, extent = head_frame(engine)
+        tris, centre, extent = engine.head_frame
         tiles = [(f"{mid} (closest pair, {report['diversity']['closest_pair_rms_mm']:.2f} mm RMS)",
                   [render_view(positions[ids.index(mid)], tris, yaw, size=240, centre=centre, extent=extent)
                    for yaw in (0.0, 90.0)]) for mid in pair]
