@@ -27,11 +27,12 @@ MIX = {"3dfn-eur": 40, "ansur2-black": 30, "niosh2003-hispanic": 30}
 
 
 def case_sampling(n: int, sampler: str) -> dict:
-    from crowdface.pipeline import base_values_for
+    from crowdface.anthropometry.measurements import load_measurement_set
     from crowdface.anthropometry.populations import load_populations
     from crowdface.anthropometry.sampling import CrowdSampler
+    from crowdface.geometry.basemesh import base_values
 
-    pops, base = load_populations(), base_values_for(None, None)
+    pops, base = load_populations(), base_values(None, None, load_measurement_set())
     cs = CrowdSampler(n, 50, MIX, 1, sampler, base, pops)
     t0 = time.perf_counter()
     for p in MIX:
@@ -44,28 +45,24 @@ def case_sampling(n: int, sampler: str) -> dict:
 
 
 def case_faces(n: int, sampler: str, solver: str) -> dict:
-    from crowdface.crowd import member_record, requested_matrix
-    from crowdface.geometry.engine import face_engine, member_weights, solve_members
-    from crowdface.pipeline import base_values_for
-    from crowdface.anthropometry.populations import load_populations
-    from crowdface.anthropometry.sampling import CrowdSampler
+    from crowdface.crowd import CrowdSpec, FaceSettings
+    from crowdface.exchange.gltf import gallery_glb
+    from crowdface.geometry.engine import BATCH
+    from crowdface.pipeline import sample_crowd
 
-    pops, base = load_populations(), base_values_for(None, None)
-    cs = CrowdSampler(n, 50, MIX, 2, sampler, base, pops)
-    doc = {"members": [member_record(d, n, cs.mset) for d in cs.members()], "base_mesh": {"base_values_mm": base}}
-    engine = face_engine()
-    targets, weights = requested_matrix(doc, cs.mset), member_weights(doc, cs.mset)
-    from crowdface.exchange.gltf import build_topology, gallery_glb
-
-    bust = build_topology(engine.base, engine.head_vertices)
+    crowd = sample_crowd(CrowdSpec(name="bench", size=n, female_percent=50, mix=MIX, seed=2, sampler=sampler),
+                         FaceSettings(solver=solver))
+    engine = crowd.engine
+    bust = engine.bust_topology
     t0 = time.perf_counter()
-    landmarks = solve_members(engine, targets, weights, solver)
+    landmarks = crowd.solve_all()
     t1 = time.perf_counter()
     busts = []
-    for i in range(0, n, 128):
-        busts += [(f"m{i + k}", p[bust.vertices].astype("float32")) for k, p in enumerate(engine.deform(landmarks[i:i + 128]))]
+    for i in range(0, n, BATCH):
+        busts += [(f"m{i + k}", p[bust.vertices].astype("float32"))
+                  for k, p in enumerate(engine.deform(landmarks[i:i + BATCH]))]
     t2 = time.perf_counter()
-    blob = gallery_glb(bust, busts, float(engine.base.positions[:, 1].min()))
+    blob = gallery_glb(bust, busts, engine.ground_mm)
     t3 = time.perf_counter()
     return {"solve_ms_per_member": round((t1 - t0) / n * 1000, 3), "deform_ms_per_member": round((t2 - t1) / n * 1000, 3),
             "solve_deform_ms_per_member": round((t2 - t0) / n * 1000, 3), "gallery_glb_s": round(t3 - t2, 3),

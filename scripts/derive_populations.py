@@ -1,9 +1,11 @@
 """Derive crowdface's population files from the raw data in ../shared/data.
 
-Run from the repository root:  python scripts/derive_populations.py [--data ../shared/data]
+Run from the repository root:  python scripts/derive_populations.py [--data ../shared/data] [--out DIR]
 Writes src/crowdface/data/populations/*.json: per population and sex, the mean and SD (mm)
 of every measurement the source covers, with the source, the technique and how each
 number was obtained, plus a within-sex correlation matrix where individual records exist.
+derive_populations(data) returns the same documents without writing anything (tests/test_derivation.py
+runs it on a small synthetic copy of the data folder).
 
 Nothing here is estimated beyond plain arithmetic on the source data:
 - 3DFN: the eight one-year bins 18..25 are pooled exactly:
@@ -130,13 +132,13 @@ def correlation_block(columns: dict[str, np.ndarray], ids_of: dict[str, list[str
                       "both sides (right ear, right tragion) correlates 1 with its copy"}
 
 
-def derive_3dfn(data: Path) -> dict:
+def derive_3dfn(data: Path, fields: dict[str, tuple[str, str]] = TDFN_FIELDS) -> dict:
     path = data / "3dfn" / "tdfnsummary.csv"
     rows = list(csv.DictReader(path.open()))
     sexes = {}
     for sex_code, sex in (("1", "male"), ("2", "female")):
         stats = {}
-        for field, (mid, technique) in TDFN_FIELDS.items():
+        for field, (mid, technique) in fields.items():
             bins = [r for r in rows if r["field"] == field and r["sex"] == sex_code
                     and 18 <= float(r["age_floor"]) <= 25]
             if len(bins) != 8:
@@ -196,14 +198,14 @@ def read_ansur(data: Path) -> dict[str, list[dict]]:
     return out
 
 
-def derive_ansur(data: Path) -> list[dict]:
+def derive_ansur(data: Path, min_group_n: int = MIN_GROUP_N) -> list[dict]:
     records = read_ansur(data)
     pops = []
     for code, group in ANSUR_GROUPS.items():
         sexes = {}
         for sex, rows in records.items():
             rows = [r for r in rows if int(r["DODRace"]) == code]
-            if len(rows) < MIN_GROUP_N:
+            if len(rows) < min_group_n:
                 continue
             columns = {c: np.array([float(r[c]) * scale for r in rows]) for c, (_ids, scale, _t) in ANSUR_COLUMNS.items()}
             stats = {}
@@ -230,7 +232,7 @@ def derive_ansur(data: Path) -> list[dict]:
     return pops
 
 
-def derive_niosh(data: Path) -> list[dict]:
+def derive_niosh(data: Path, min_group_n: int = MIN_GROUP_N) -> list[dict]:
     path = data / "niosh2003" / "RespiratorUsersData-all-subjects.csv"
     with path.open(newline="") as handle:
         rows = [r for r in csv.DictReader(handle) if r["SUBNO"].strip()]
@@ -249,7 +251,7 @@ def derive_niosh(data: Path) -> list[dict]:
             complete = np.all([~np.isnan(v) for v in columns.values()], axis=0)
             columns = {c: v[complete] for c, v in columns.items()}
             n = int(complete.sum())
-            if n < MIN_GROUP_N:
+            if n < min_group_n:
                 continue
             stats = {}
             for c, (ids, technique) in NIOSH_COLUMNS.items():
@@ -273,18 +275,35 @@ def derive_niosh(data: Path) -> list[dict]:
     return pops
 
 
-def main() -> None:
+def derive_populations(data: Path, min_group_n: int = MIN_GROUP_N,
+                       tdfn_fields: dict[str, tuple[str, str]] = TDFN_FIELDS) -> list[dict]:
+    """Every population document, as main() writes it, in the order it writes them.
+    min_group_n and tdfn_fields exist so that a small synthetic data folder can be derived."""
+    pops = [derive_3dfn(data, tdfn_fields)] + derive_ansur(data, min_group_n) + derive_niosh(data, min_group_n)
+    return [{"format": "crowdface-population/1", **pop, "generated_by": "scripts/derive_populations.py"}
+            for pop in pops]
+
+
+def write_populations(pops: list[dict], out: Path) -> list[Path]:
+    out.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for pop in pops:
+        path = out / f"{pop['id']}.json"
+        path.write_text(json.dumps(pop, indent=1) + "\n")
+        paths.append(path)
+    return paths
+
+
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", type=Path, default=ROOT.parent / "shared" / "data")
-    args = parser.parse_args()
-    OUT.mkdir(parents=True, exist_ok=True)
-    pops = [derive_3dfn(args.data)] + derive_ansur(args.data) + derive_niosh(args.data)
-    for pop in pops:
-        pop = {"format": "crowdface-population/1", **pop, "generated_by": "scripts/derive_populations.py"}
-        path = OUT / f"{pop['id']}.json"
-        path.write_text(json.dumps(pop, indent=1) + "\n")
+    parser.add_argument("--out", type=Path, default=OUT, help="folder for the JSON files (default: the packaged one)")
+    args = parser.parse_args(argv)
+    pops = derive_populations(args.data)
+    for pop, path in zip(pops, write_populations(pops, args.out)):
         sizes = ", ".join(f"{s} n={v['n']}" for s, v in pop["sexes"].items())
-        print(f"wrote {path.relative_to(ROOT)}: {sizes}")
+        shown = path.resolve().relative_to(ROOT) if path.resolve().is_relative_to(ROOT) else path
+        print(f"wrote {shown}: {sizes}")
 
 
 if __name__ == "__main__":

@@ -35,13 +35,20 @@ def test_generate_without_meshes_writes_crowd_and_csv(tmp_path):
                  "--mix", "3dfn-eur=40,ansur2-black=35,niosh2003-hispanic=25", "--seed", "7", "--no-meshes")
     assert result.exit_code == 0, result.output
     doc = json.loads((out / "crowd.json").read_text())
-    assert doc["format"] == "crowdface-crowd/1" and doc["spec"]["seed"] == 7
+    assert doc["format"] == "crowdface-crowd/2" and doc["spec"]["seed"] == 7
     assert doc["members"][0]["id"] == "crowd_0001" and len(doc["members"]) == 30
     assert sum(m["sex"] == "female" for m in doc["members"]) == 18
     assert set(doc["populations"]) == {"3dfn-eur", "ansur2-black", "niosh2003-hispanic"}
     assert all(p["version"] for p in doc["populations"].values())
-    m = doc["members"][0]["measurements"]["en-en"]
-    assert {"sampled", "requested", "derived"} <= set(m)
+    ids = doc["measurement_set"]["ids"]
+    first = doc["members"][0]
+    assert len(first["sampled_mm"]) == len(first["requested_mm"]) == len(ids) and first["achieved_mm"] is None
+    # Every member's norms are recorded with the crowd: a 3DFN woman's en-en is measured, with its source.
+    woman = next(m for m in doc["members"] if m["population"] == "3dfn-eur" and m["sex"] == "female")
+    norms = doc["norms"]["3dfn-eur/female"]
+    k = ids.index("en-en")
+    assert norms["derived"][k] is False and "3DFN" in norms["source"][k]
+    assert abs(woman["sampled_mm"][k] - norms["mean_mm"][k]) < 4 * norms["sd_mm"][k]
     rows = (out / "measurements.csv").read_text().splitlines()
     assert len(rows) == 31 and rows[0].startswith("id,sex,population,")
 

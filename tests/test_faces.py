@@ -6,11 +6,14 @@ import pytest
 from crowdface.geometry.basemesh import load_base_mesh
 from crowdface.errors import CrowdfaceError
 from crowdface.exchange.gltf import glb_accessor, read_glb
-from crowdface.geometry.engine import face_engine
+from crowdface.geometry.engine import SolverWeights, face_engine
 from crowdface.anthropometry.measurements import load_measurement_set
 from crowdface.exchange.obj import read_obj
 
+from conftest import write_obj
+
 MSET = load_measurement_set()
+NONE = np.zeros(len(MSET), bool)
 
 
 @pytest.fixture(scope="module")
@@ -41,7 +44,7 @@ def test_joint_solver_meets_a_self_consistent_request(engine):
     truth = plausible_faces(engine, 60, seed=3)
     request = MSET.measure(truth)
     sd = 0.05 * MSET.measure(engine.base_landmarks)
-    X = engine.solve(request, sd)
+    X = engine.solve(request, SolverWeights(sd, NONE, NONE))
     V = engine.deform(X)
     achieved = engine.measure_meshes(V)  # re-measured on the meshes through the landmark file
     # The pupils sit on the eyeballs, which follow their sockets: their measures are checked below.
@@ -62,14 +65,30 @@ def test_landmarks_land_exactly_and_stay_on_the_surface(engine):
     assert np.abs(engine.landmarks_on(V)[:, used] - X[:, used]).max() < 1e-6
 
 
-def test_thesis_solver_runs_its_rules_and_reports_its_error(engine):
+def test_thesis_solver_applies_its_rules_in_order(engine):
     truth = plausible_faces(engine, 10, seed=5)
     request = MSET.measure(truth)
-    X = engine.solve(request, np.ones(len(MSET)), mode="thesis")
-    err = np.abs(MSET.measure(X) - request)
-    assert np.isfinite(err).all()
-    assert err.mean() > 1e-3  # later rules override earlier ones: the thesis mode is not exact
+    X = engine.solve(request, SolverWeights(np.ones(len(MSET)), NONE, NONE), mode="thesis")
     assert np.abs(X[:, MSET.midline, 0]).max() < 1e-9
+    # A rule sets its measurement exactly; only a later rule that moves one of its landmarks
+    # can undo that. So every rule whose landmarks no later rule moves is met exactly.
+    def movers(m):
+        if m.centre:
+            return {m.a, m.b}
+        return {"a": {m.a}, "b": {m.b}, "both": {m.a, m.b}}[m.thesis_moves]
+    later: set[str] = set()
+    final = []
+    for k in reversed(range(len(MSET))):
+        m = MSET.measurements[k]
+        if not ({m.a, m.b} & later):
+            final.append(k)
+        later |= movers(m)
+    assert len(final) >= 10
+    achieved = MSET.measure(X)
+    np.testing.assert_allclose(achieved[:, final], request[:, final], atol=1e-6)
+    # ... and the others are left where later rules put them: the thesis mode is not exact.
+    overridden = [k for k in range(len(MSET)) if k not in final]
+    assert np.abs(achieved[:, overridden] - request[:, overridden]).max() > 0.1
 
 
 def test_body_below_the_neck_is_unchanged_and_eyes_move_rigidly(engine):
@@ -89,8 +108,8 @@ def test_body_below_the_neck_is_unchanged_and_eyes_move_rigidly(engine):
 
 def test_eyes_stay_inside_their_lids(small_crowd, engine):
     out, doc = small_crowd
-    for member in doc["members"]:
-        V = read_obj(out / "meshes" / f"{member['id']}.obj").positions
+    for member_id in doc.ids:
+        V = read_obj(out / "meshes" / f"{member_id}.obj").positions
         lm = engine.landmarks_on(V[None])[0]
         at = MSET.landmark_index
         for s in "lr":
@@ -104,8 +123,8 @@ def test_exports_share_topology_and_remeasure(small_crowd, engine):
     out, doc = small_crowd
     base = engine.base
     first = None
-    for member in doc["members"]:
-        obj = read_obj(out / "meshes" / f"{member['id']}.obj")
+    for i, member_id in enumerate(doc.ids):
+        obj = read_obj(out / "meshes" / f"{member_id}.obj")
         assert not np.isnan(obj.positions).any()
         assert len(obj.faces) == len(base.faces)
         if first is None:
@@ -114,24 +133,23 @@ def test_exports_share_topology_and_remeasure(small_crowd, engine):
             assert all(np.array_equal(a, b) for a, b in zip(obj.faces, first.faces))
             assert np.array_equal(obj.uvs, first.uvs)
         # Re-measure the exported OBJ (mm) with the exported landmark file: equals crowd.json.
-        landmarks = json.loads((out / doc["faces"]["files"]["obj"]["landmark_file"]).read_text())["landmarks"]
+        landmarks = json.loads((out / doc.exports["files"]["obj"]["landmark_file"]).read_text())["landmarks"]
         pos = np.array([obj.positions[landmarks[lid]["vertex"]] if "vertex" in landmarks[lid] else
                         (obj.positions[landmarks[lid]["vertices"]] * np.array(landmarks[lid]["weights"])[:, None]).sum(0)
                         for lid in MSET.landmark_ids])
-        achieved = np.array([member["measurements"][mid]["achieved"] for mid in MSET.ids])
-        assert np.abs(MSET.measure(pos) - achieved).max() < 1e-3
+        assert np.abs(MSET.measure(pos) - doc.achieved[i]).max() < 1e-3
     assert np.array_equal(first.uvs, base.uvs)
 
 
 def test_glb_is_metres_and_gallery_shares_buffers(small_crowd):
     out, doc = small_crowd
-    gltf, blob = read_glb((out / "meshes" / f"{doc['members'][0]['id']}.glb").read_bytes())
+    gltf, blob = read_glb((out / "meshes" / f"{doc.ids[0]}.glb").read_bytes())
     pos = glb_accessor(gltf, blob, gltf["meshes"][0]["primitives"][0]["attributes"]["POSITION"])
     assert pos[:, 1].min() == pytest.approx(0.0, abs=1e-6)  # feet on the ground, Y up
     assert 1.55 < pos[:, 1].max() < 1.8  # a 1.67 m body, in metres
     gallery, gblob = read_glb((out / "gallery.glb").read_bytes())
     prims = [m["primitives"][0] for m in gallery["meshes"]]
-    assert len(prims) == len(doc["members"])
+    assert len(prims) == len(doc)
     assert len({p["indices"] for p in prims}) == 1
     assert len({p["attributes"]["TEXCOORD_0"] for p in prims}) == 1
     assert len({p["attributes"]["POSITION"] for p in prims}) == len(prims)
@@ -145,15 +163,27 @@ def test_glb_is_metres_and_gallery_shares_buffers(small_crowd):
     assert abs(restored[:, 1].max() - single[:, 1].max()) < 1e-5
 
 
-def test_crowd_records_accuracy_units_and_landmark_files(small_crowd):
-    out, doc = small_crowd
-    assert doc["faces"]["files"]["glb"]["unit"] == "metres"
-    assert doc["faces"]["files"]["obj"]["unit"] == "millimetres"
-    assert (out / "contact_sheet.png").stat().st_size > 10000
-    rows = (out / "measurements.csv").read_text().splitlines()
-    assert "en-en_achieved_mm" in rows[0]
-    errors = [abs(m["achieved"] - m["requested"]) for mem in doc["members"] for m in mem["measurements"].values()]
-    assert np.mean(errors) < 1.5  # sampled requests conflict a little; see the README
+def test_crowd_records_what_its_meshes_measure(small_crowd):
+    import csv
+
+    from PIL import Image
+
+    out, crowd = small_crowd
+    rows = list(csv.DictReader((out / "measurements.csv").open()))
+    assert [r["id"] for r in rows] == list(crowd.ids)
+    for row, requested, achieved in zip(rows, crowd.requested, crowd.achieved):
+        assert np.allclose([float(row[f"{mid}_mm"]) for mid in MSET.ids], requested, atol=5e-4)
+        assert np.allclose([float(row[f"{mid}_achieved_mm"]) for mid in MSET.ids], achieved, atol=5e-4)
+    residual = np.abs(crowd.achieved - crowd.requested)
+    assert crowd.exports["accuracy_mm"]["mean_abs"] == pytest.approx(residual.mean(), abs=1e-4)
+    assert residual.mean() < 1.5  # sampled requests conflict a little; see the README
+    # The contact sheet: 12 members in a 4-column grid of front + profile tiles, each tile with a face on it.
+    sheet = np.asarray(Image.open(out / "contact_sheet.png").convert("L"), dtype=float)
+    tile_h, tile_w = sheet.shape[0] // 3, sheet.shape[1] // 4
+    for k in range(len(crowd)):
+        r, c = divmod(k, 4)
+        tile = sheet[r * tile_h + 18:(r + 1) * tile_h, c * tile_w:(c + 1) * tile_w]
+        assert (tile < 200).mean() > 0.1, k  # shaded skin, not the light background
 
 
 def test_same_seed_gives_identical_meshes(tmp_path):
@@ -176,6 +206,7 @@ def test_head_only_export_remeasures_with_its_own_landmark_file(tmp_path, engine
     generate_crowd(CrowdSpec(name="h", size=2, female_percent=50, mix={"3dfn-eur": 100}, seed=5), tmp_path / "h",
                    formats=["obj"], gallery=False, contact_sheet=False, head_only=True)
     doc = json.loads((tmp_path / "h" / "crowd.json").read_text())
+    assert doc["faces"]["head_only"] is True and doc["faces"]["region"] == "head only"
     obj = read_obj(tmp_path / "h" / "meshes" / "crowd_0001.obj")
     assert len(obj.positions) < 0.6 * len(engine.base.positions)
     assert obj.positions[:, 1].min() > engine.base.positions[:, 1].min() + 1000  # no legs in a head
@@ -183,20 +214,8 @@ def test_head_only_export_remeasures_with_its_own_landmark_file(tmp_path, engine
     pos = np.array([obj.positions[landmarks[lid]["vertex"]] if "vertex" in landmarks[lid] else
                     (obj.positions[landmarks[lid]["vertices"]] * np.array(landmarks[lid]["weights"])[:, None]).sum(0)
                     for lid in MSET.landmark_ids])
-    achieved = np.array([doc["members"][0]["measurements"][mid]["achieved"] for mid in MSET.ids])
-    assert np.abs(MSET.measure(pos) - achieved).max() < 1e-3
-
-
-def write_obj_with_groups(path, obj, positions):
-    lines = [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in positions]
-    lines += [f"vt {u:.6f} {v:.6f}" for u, v in obj.uvs]
-    current = None
-    for f, t, g in zip(obj.faces, obj.face_uvs, obj.face_groups):
-        if g != current:
-            lines.append(f"g {obj.group_names[g]}")
-            current = g
-        lines.append("f " + " ".join(f"{a + 1}/{b + 1}" for a, b in zip(f, t)))
-    path.write_text("\n".join(lines) + "\n")
+    achieved = dict(zip(doc["measurement_set"]["ids"], doc["members"][0]["achieved_mm"]))
+    assert np.abs(MSET.measure(pos) - np.array([achieved[mid] for mid in MSET.ids])).max() < 1e-3
 
 
 def test_a_custom_base_mesh_works_and_a_broken_pair_is_refused(tmp_path, engine):
@@ -207,7 +226,7 @@ def test_a_custom_base_mesh_works_and_a_broken_pair_is_refused(tmp_path, engine)
     # A user's own pair: the default mesh in centimetres, moved up 5 cm; its landmark file says so.
     obj = read_obj(base.mesh_file)
     mesh = tmp_path / "my_head.obj"
-    write_obj_with_groups(mesh, obj, obj.positions * 10.0 + np.array([0.0, 5.0, 0.0]))
+    write_obj(mesh, obj, obj.positions * 10.0 + np.array([0.0, 5.0, 0.0]))
     doc = json.loads(base.landmark_file.read_text())
     doc["mesh_unit_mm"] = 10.0
     doc.pop("base_measurements_mm")
@@ -216,7 +235,9 @@ def test_a_custom_base_mesh_works_and_a_broken_pair_is_refused(tmp_path, engine)
     generate_crowd(CrowdSpec(name="c", size=2, female_percent=50, mix={"3dfn-eur": 100}, seed=1), tmp_path / "c",
                    formats=["obj"], gallery=False, contact_sheet=False, mesh_path=mesh, landmark_path=landmarks)
     custom = json.loads((tmp_path / "c" / "crowd.json").read_text())
-    assert custom["base_mesh"]["landmark_file"] == str(landmarks)
+    # The pair travels with the crowd, named relative to it: the folder can move to another machine.
+    assert custom["base_mesh"]["landmark_file"] == "base_mesh/my_head_landmarks.json"
+    assert (tmp_path / "c" / custom["base_mesh"]["mesh_file"]).read_bytes() == mesh.read_bytes()
     assert custom["faces"]["accuracy_mm"]["mean_abs"] < 1.5
     default = face_engine().base.positions
     assert np.abs(load_base_mesh(mesh, landmarks).positions - (default + [0.0, 50.0, 0.0])).max() < 1e-3
@@ -236,24 +257,24 @@ def test_a_custom_base_mesh_works_and_a_broken_pair_is_refused(tmp_path, engine)
 
 
 def test_every_population_mean_face_deforms_without_folds(engine):
-    from crowdface.pipeline import base_values_for
+    from crowdface.geometry.basemesh import base_values
     from crowdface.anthropometry.populations import load_populations
     from crowdface.anthropometry.sampling import GaussianModel
 
-    pops, base = load_populations(), base_values_for(None, None)
+    pops, base = load_populations(), base_values(None, None, load_measurement_set())
     for pop in pops.values():
         for sex in pop.sexes:
             model = GaussianModel.build(pop, sex, base, MSET, pops)
             sd = np.array([model.norms[i].sd for i in MSET.ids])
             derived = np.array([model.norms[i].derived for i in MSET.ids])
-            V = engine.deform(engine.solve(model.model_mean()[None], sd, derived))
+            V = engine.deform(engine.solve(model.model_mean()[None], SolverWeights(sd, derived, NONE)))
             assert not engine.flipped(V).any(), (pop.id, sex)
             assert not np.isnan(V).any()
 
 
 def test_sampled_crowd_folds_stay_rare_and_small(small_crowd, engine):
     out, doc = small_crowd
-    meshes = np.array([read_obj(out / "meshes" / f"{m['id']}.obj").positions for m in doc["members"]])
+    meshes = np.array([read_obj(out / "meshes" / f"{member_id}.obj").positions for member_id in doc.ids])
     flipped = engine.flipped(meshes)
     # Known limitation (README): sampled requests far out in the tails can fold a few
     # sliver triangles by the ear lobe, the alae or the outer canthus.

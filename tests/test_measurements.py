@@ -1,7 +1,7 @@
 import numpy as np
 
 from crowdface.anthropometry.measurements import REGIONS, load_measurement_set
-from crowdface.pipeline import base_values_for
+from crowdface.geometry.basemesh import base_values
 
 
 def test_measurement_set_shape():
@@ -20,7 +20,7 @@ def test_measurement_set_shape():
 
 
 def test_every_base_value_is_positive_and_symmetric():
-    values = base_values_for(None, None)
+    values = base_values(None, None, load_measurement_set())
     mset = load_measurement_set()
     assert all(values[mid] > 0 for mid in mset.ids)
     for m in mset.measurements:

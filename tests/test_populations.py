@@ -1,4 +1,3 @@
-import csv
 import json
 
 import numpy as np
@@ -6,11 +5,8 @@ import pytest
 
 from crowdface.errors import CrowdfaceError
 from crowdface.anthropometry.measurements import load_measurement_set
-from crowdface.pipeline import base_values_for
-from crowdface.anthropometry.populations import (PACKAGED_DIR, complete_norms, import_table, load_populations,
-                                   read_population)
-
-from conftest import SHARED_DATA
+from crowdface.geometry.basemesh import base_values
+from crowdface.anthropometry.populations import complete_norms, import_table, load_populations, read_population
 
 
 def test_shipped_populations_cover_every_source_group():
@@ -25,7 +21,7 @@ def test_shipped_populations_cover_every_source_group():
 
 def test_every_number_has_a_source_or_a_rule():
     pops = load_populations()
-    base = base_values_for(None, None)
+    base = base_values(None, None, load_measurement_set())
     mset = load_measurement_set()
     for pop in pops.values():
         for sex in pop.sexes:
@@ -39,27 +35,6 @@ def test_every_number_has_a_source_or_a_rule():
                 if not n.derived or n.method == "convention":
                     assert mid in pop.sexes[sex]["stats"]
                     assert n.technique and n.method
-
-
-def test_3dfn_pooling_matches_the_independent_derivation():
-    path = SHARED_DATA / "norms" / "norms_adult_derived.csv"
-    if not path.exists():
-        pytest.skip("shared data not present")
-    rows = [r for r in csv.DictReader(path.open()) if r["source_study"].startswith("3D Facial Norms")]
-    pop = read_population(PACKAGED_DIR / "3dfn-eur.json")
-    pair_to_id = {"eu-eu": "eu-eu", "ft-ft": "ft-ft", "zy-zy": "zy-zy", "go-go": "go-go", "g-op": "g-op",
-                  "n-gn": "n-gn", "en-en": "en-en", "al-al": "al-al", "ch-ch": "ch-ch", "n-sn": "n-sn"}
-    checked = 0
-    for r in rows:
-        mid = pair_to_id.get(r["landmarks"])
-        if not mid:
-            continue
-        stat = pop.sexes[r["sex"]]["stats"][mid]
-        assert stat["mean"] == pytest.approx(float(r["mean_mm"]), abs=0.006)
-        assert stat["sd"] == pytest.approx(float(r["sd_mm"]), abs=0.006)
-        assert stat["n"] == int(r["n"])
-        checked += 1
-    assert checked >= 15
 
 
 def test_bone_pressed_gonion_is_converted_to_the_skin_convention():

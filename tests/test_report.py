@@ -5,9 +5,10 @@ import json
 import numpy as np
 import pytest
 
-from crowdface.crowd import CrowdSpec
+from crowdface.crowd import Crowd, CrowdSpec
 from crowdface.pipeline import generate_crowd
-from crowdface.report.analysis import build_report, write_report
+from crowdface.report.analysis import build_report
+from crowdface.report.pages import write_report
 
 
 @pytest.fixture(scope="module")
@@ -19,13 +20,21 @@ def report_crowd(tmp_path_factory):
 
 
 def test_report_plots_correlations(report_crowd):
+    from PIL import Image
+
     index = write_report(report_crowd)
-    assert (index.parent / "correlations.png").stat().st_size > 10000
-    assert "correlations.png" in index.read_text()
+    # Two matrices side by side (crowd, population) in a diverging colour map: wide, and colourful.
+    image = Image.open(index.parent / "correlations.png").convert("RGB")
+    assert image.width > 1.6 * image.height > 500
+    pixels = np.asarray(image).reshape(-1, 3).astype(int)
+    reds = ((pixels[:, 0] - pixels[:, 2]) > 60).mean()
+    assert reds > 0.05  # positive correlations drawn red: the crowd's measures do correlate
+    page = index.read_text()
+    assert '<img src="correlations.png"' in page and "<table>" in page
 
 
 def test_report_thresholds(report_crowd):
-    report = build_report(report_crowd)
+    report = build_report(Crowd.load(report_crowd))
     report.pop("_arrays")
     overall = np.mean([a["mean_abs_mm"] for a in report["accuracy"]])
     assert overall < 1.5

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from crowdface.anthropometry.measurements import load_measurement_set
-from crowdface.pipeline import base_values_for
+from crowdface.geometry.basemesh import base_values
 from crowdface.anthropometry.populations import load_populations
 from crowdface.anthropometry.sampling import (ASYMMETRY_LIMIT, CrowdSampler, GaussianModel, chain_structure, demographics,
                                 largest_remainder)
@@ -12,7 +12,7 @@ MSET = load_measurement_set()
 
 @pytest.fixture(scope="module")
 def base():
-    return base_values_for(None, None)
+    return base_values(None, None, load_measurement_set())
 
 
 @pytest.fixture(scope="module")

@@ -45,7 +45,7 @@ def test_browse_edit_persist(studio):
     view = client.get(f"/api/crowds/plaza/members/{member_id}").json()
     rows = {r["id"]: r for r in view["measurements"]}
     assert rows["en-en"]["norm"]["sd"] > 0 and "region" in rows["en-en"]
-    topo = client.get("/api/topology").json()
+    topo = client.get("/api/crowds/plaza/topology").json()
     before = np.frombuffer(client.get(f"/api/crowds/plaza/members/{member_id}/mesh").content, np.float32)
     assert len(before) == 3 * topo["vertex_count"]
     wider = rows["ch-ch"]["requested"] + 6.0
@@ -55,7 +55,11 @@ def test_browse_edit_persist(studio):
     saved = client.put(f"/api/crowds/plaza/members/{member_id}", json={"values": {"ch-ch": wider}}).json()
     assert {r["id"]: r for r in saved["measurements"]}["ch-ch"]["requested"] == pytest.approx(wider, abs=1e-3)
     doc = json.loads((root / "plaza" / "crowd.json").read_text())
-    assert doc["members"][0]["measurements"]["ch-ch"]["requested"] == pytest.approx(wider, abs=1e-3)
+    k = doc["measurement_set"]["ids"].index("ch-ch")
+    assert doc["members"][0]["requested_mm"][k] == pytest.approx(wider, abs=1e-3)
+    # The saved achieved value is the one measured on the member's new mesh.
+    assert doc["members"][0]["achieved_mm"][k] == pytest.approx({r["id"]: r for r in saved["measurements"]}["ch-ch"]
+                                                                ["achieved"], abs=1e-3)
     # A restart (a new app over the same folder) finds the edit.
     again = TestClient(create_app(root)).get(f"/api/crowds/plaza/members/{member_id}").json()
     assert {r["id"]: r for r in again["measurements"]}["ch-ch"]["requested"] == pytest.approx(wider, abs=1e-3)
@@ -88,7 +92,7 @@ def test_gallery_and_export(studio):
     assert any(w.endswith(".glb") for w in written)
     assert (root / "plaza" / "meshes").is_dir()
     bad = client.post("/api/crowds/plaza/export", json={"formats": ["fbx"]})
-    assert bad.status_code == 400 and "format" in bad.json()["error"]
+    assert bad.status_code == 422 and "format" in bad.json()["error"]
 
 
 def test_slider_blend_shape_matches_the_exact_solve(studio):
@@ -103,3 +107,46 @@ def test_slider_blend_shape_matches_the_exact_solve(studio):
                                       json={"values": {"al-al": value + 1.0}}).content, np.float32)
     assert np.abs(direction).max() > 0.2  # the alae move about half a mm per mm of nose width
     assert np.abs(current + direction * 1.0 - exact).max() < 0.05
+
+
+def test_reads_change_nothing_and_a_save_solves_once(studio):
+    root, client = studio
+    path = root / "plaza" / "crowd.json"
+    member_id = client.get("/api/crowds/plaza").json()["members"][3]["id"]
+    before = (path.read_bytes(), path.stat().st_mtime_ns)
+    client.get(f"/api/crowds/plaza/members/{member_id}")
+    client.get(f"/api/crowds/plaza/members/{member_id}/mesh")
+    client.post(f"/api/crowds/plaza/members/{member_id}/preview", json={"values": {"en-en": 30.0}})
+    assert (path.read_bytes(), path.stat().st_mtime_ns) == before
+    # A save solves the member's new face once; the view it returns and the mesh the page then
+    # fetches are that same face.
+    engine = client.app.state.studio.load("plaza").engine
+    calls = []
+    solve = engine.solve
+    engine.solve = lambda *args, **kwargs: calls.append(1) or solve(*args, **kwargs)
+    try:
+        view = client.put(f"/api/crowds/plaza/members/{member_id}", json={"values": {"en-en": 31.5}}).json()
+        mesh = np.frombuffer(client.get(f"/api/crowds/plaza/members/{member_id}/mesh").content, np.float32)
+    finally:
+        engine.solve = solve
+    assert len(calls) == 1
+    assert {r["id"]: r for r in view["measurements"]}["en-en"]["requested"] == 31.5
+    assert np.isfinite(mesh).all()
+
+
+def test_bad_bodies_name_their_field_and_save_nothing(studio):
+    root, client = studio
+    path = root / "plaza" / "crowd.json"
+    member_id = client.get("/api/crowds/plaza").json()["members"][4]["id"]
+    before = path.read_bytes()
+    for body in ({"values": {"en-en": True}}, {"values": {"en-en": "31"}}, {"values": {"en-en": -5}},
+                 {"values": {"en-en": 1e-300}}, {"values": {"nose": 31}}, {"value": {"en-en": 31}}):
+        r = client.put(f"/api/crowds/plaza/members/{member_id}", json=body)
+        assert r.status_code in (400, 422), (body, r.text)
+        assert r.json()["error"], body
+    r = client.post(f"/api/crowds/plaza/members/{member_id}/landmark", json={"landmark": "prn", "position": [0, 1]})
+    assert r.status_code == 422 and "position" in r.json()["errors"]
+    r = client.post("/api/crowds", json={"name": "half", "size": 2.5, "female": 50, "mix": {"3dfn-eur": 100}})
+    assert r.status_code == 422 and "size" in r.json()["errors"]
+    assert path.read_bytes() == before
+    assert not (root / "half").exists()

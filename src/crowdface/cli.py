@@ -43,12 +43,13 @@ def populations(ctx: typer.Context,
     """Populations: id, label, sexes, age range, sources, sample sizes."""
     if ctx.invoked_subcommand is not None:
         return
-    from crowdface.pipeline import base_values_for
+    from crowdface.anthropometry.measurements import load_measurement_set
     from crowdface.anthropometry.populations import complete_norms, load_populations
+    from crowdface.geometry.basemesh import base_values
 
     pops = load_populations()
     if as_json:
-        base = base_values_for(None, None)
+        base = base_values(None, None, load_measurement_set())
         out = []
         for pop in pops.values():
             entry = pop.summary()
@@ -121,12 +122,12 @@ def generate(
     from crowdface.crowd import CrowdSpec, parse_mix
     from crowdface.pipeline import generate_crowd
 
-    if (base_mesh is None) != (landmarks is None) and base_mesh is not None:
-        raise CrowdfaceError("--base-mesh needs --landmarks (a landmark file for that mesh)")
+    if (base_mesh is None) != (landmarks is None):
+        raise CrowdfaceError("--base-mesh and --landmarks go together (a mesh OBJ and its landmark file)")
     spec = CrowdSpec(name=name or out.resolve().name, size=size, female_percent=female, mix=parse_mix(mix),
                      seed=seed, sampler=sampler, truncate_sd=truncate)
     fmt = [f.strip().lower() for f in formats.split(",") if f.strip()]
-    summary = generate_crowd(spec, out, force=force, meshes=not no_meshes, formats=fmt, solver=solver,
+    _crowd, summary = generate_crowd(spec, out, force=force, meshes=not no_meshes, formats=fmt, solver=solver,
                              gallery=gallery, contact_sheet=contact_sheet, head_only=head_only,
                              mesh_path=base_mesh, landmark_path=landmarks,
                              progress=lambda msg: typer.echo(msg, err=True))
@@ -137,7 +138,7 @@ def generate(
 @guarded
 def report(crowd_dir: Path = typer.Argument(..., help="A crowd directory (with crowd.json).")) -> None:
     """Write CROWD_DIR/report/index.html (+ report.md, report.json, PNG plots)."""
-    from crowdface.report.analysis import write_report
+    from crowdface.report.pages import write_report
 
     path = write_report(crowd_dir, progress=lambda msg: typer.echo(msg, err=True))
     typer.echo(f"wrote {path}")

@@ -1,48 +1,80 @@
-"""crowd.json, the crowd's source of truth, and measurements.csv beside it.
+"""The crowd: one typed object that the CLI, the report, the studio and the benchmarks share.
 
-crowd.json records the request, the seed and sampler, the versions of the population
-files and of the measurement set, the base mesh, and per member its sex, population and,
-per measurement (mm): the sampled value, the requested value (the sampled one until an
-artist edits it), whether its norm was measured or derived, and, once meshes exist, the
-value achieved on the mesh. Every write is atomic.
+A `Crowd` owns its request (`CrowdSpec`), how its faces are made (`FaceSettings`), its
+base mesh (`BaseMeshRef`, and through it the one face engine of that mesh), the norms each
+member was drawn from (`NormTable` per population and sex, fixed when the crowd is made),
+and per member the sampled, requested and achieved values (N x M arrays, mm, in the order
+of `measurement_ids`). Its arrays are read-only: a read never changes a crowd, and an edit
+(`with_member`) returns a new one. JSON exists only at the file boundary: `Crowd.load` and
+`Crowd.save` (atomic; measurements.csv first, crowd.json, the source of truth, last).
+
+crowd.json, format `crowdface-crowd/2` (`crowdface-crowd/1` files load through a migration):
+- `spec`: name, size, female_percent, mix (percent), seed, sampler, truncate_sd;
+- `faces`: solver and head_only, and once meshes are exported: region, mesh_dir, formats,
+  per format its unit, landmark file and vertical offset (mm), and the accuracy (mm);
+- `base_mesh`: `default: true` (MakeHuman's mesh in the installed anny wheel and the landmark
+  file shipped in crowdface's data), or `mesh_file` and `landmark_file` relative to the
+  crowd's folder (a custom pair is copied into `base_mesh/` there), with their digests;
+  and the base mesh's own measurement values (mm);
+- `populations` (label, file version, ages, citation), `measurement_set` (file, version, ids);
+- `norms`: per "population/sex" the mean and SD (mm), derived flag, method and source of
+  every measurement, in `measurement_set.ids` order;
+- `members`: id, index, sex, population, rerolls and `sampled_mm`, `requested_mm`,
+  `achieved_mm` (null until a mesh was measured), each in `measurement_set.ids` order.
 """
 
 from __future__ import annotations
 
 import csv
-import hashlib
 import io
 import json
-from dataclasses import asdict, dataclass
+import os
+from dataclasses import asdict, dataclass, field, replace
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
 
 from crowdface import __version__
-from crowdface.exchange.atomic import atomic_write_text
-from crowdface.errors import CrowdfaceError
 from crowdface.anthropometry.measurements import DATA_FILE as MEASUREMENT_FILE
 from crowdface.anthropometry.measurements import MeasurementSet, load_measurement_set
-from crowdface.anthropometry.populations import Population
-from crowdface.anthropometry.sampling import CrowdSampler, MemberDraw
+from crowdface.anthropometry.populations import SEXES, Norm, Population, complete_norms, load_populations
+from crowdface.cache import VERSION_DIGITS, file_digest
+from crowdface.data import DEFAULT_LANDMARK_FILE
+from crowdface.errors import CrowdfaceError
+from crowdface.exchange.atomic import atomic_write_bytes, atomic_write_text
+from crowdface.geometry.basemesh import base_values, read_landmark_file
+from crowdface.geometry.engine import FaceEngine, MemberGeometry, SolverWeights, face_engine
+from crowdface.geometry.solver import SOLVERS
 
-CROWD_FORMAT = "crowdface-crowd/1"
+CROWD_FORMAT = "crowdface-crowd/2"
+LEGACY_FORMAT_1 = "crowdface-crowd/1"
 CROWD_FILE = "crowd.json"
 CSV_FILE = "measurements.csv"
+BASE_MESH_DIR = "base_mesh"
+# Values are stored to 0.1 um: far below any anthropometric precision (calipers read 1 mm,
+# 3D scans ~0.1 mm), and short enough that a 10,000-member crowd.json stays tens of MB.
+STORED_DECIMALS = 4
+UNITS = {"measurements": "mm", "mesh_exports": "glTF in metres, OBJ in millimetres; Y up, Z forward"}
 
 
-@dataclass
-class CrowdSpec:
-    name: str
-    size: int
-    female_percent: float
-    mix: dict[str, float]
-    seed: int
-    sampler: str = "gaussian"
-    truncate_sd: float = 3.0
+def stored(value: float) -> float:
+    return round(float(value), STORED_DECIMALS)
 
-    def as_json(self) -> dict:
-        return asdict(self)
+
+def stored_array(values: np.ndarray) -> np.ndarray:
+    # Python's round() per value (correctly rounded), as every earlier crowd was written.
+    return np.array([stored(v) for v in np.ravel(values)], dtype=float).reshape(np.shape(values))
+
+
+def _frozen(array: np.ndarray) -> np.ndarray:
+    array = np.array(array)
+    array.flags.writeable = False
+    return array
+
+
+def member_id(index: int, size: int) -> str:
+    return f"crowd_{index + 1:0{max(4, len(str(size)))}d}"
 
 
 def parse_mix(text: str) -> dict[str, float]:
@@ -63,63 +95,423 @@ def parse_mix(text: str) -> dict[str, float]:
     return mix
 
 
-def member_id(index: int, size: int) -> str:
-    return f"crowd_{index + 1:0{max(4, len(str(size)))}d}"
+@dataclass(frozen=True)
+class CrowdSpec:
+    """What the artist asked for: values in percent, the seed, the sampler."""
+
+    name: str
+    size: int
+    female_percent: float
+    mix: dict[str, float]
+    seed: int
+    sampler: str = "gaussian"
+    truncate_sd: float = 3.0
+
+    def as_json(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_json(cls, doc: dict) -> "CrowdSpec":
+        return cls(name=str(doc["name"]), size=int(doc["size"]), female_percent=float(doc["female_percent"]),
+                   mix={str(k): float(v) for k, v in doc["mix"].items()}, seed=int(doc["seed"]),
+                   sampler=str(doc.get("sampler", "gaussian")), truncate_sd=float(doc.get("truncate_sd", 3.0)))
 
 
-def file_sha(path: Path) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
+@dataclass(frozen=True)
+class FaceSettings:
+    """How the crowd's faces are made; every consumer (export, report, studio) uses these."""
+
+    solver: str = "joint"
+    head_only: bool = False
+
+    def __post_init__(self):
+        if self.solver not in SOLVERS:
+            raise CrowdfaceError(f"unknown solver '{self.solver}' (use {' or '.join(SOLVERS)})")
+
+    @property
+    def region(self) -> str:
+        return "head only" if self.head_only else "full body, new head"
 
 
-def member_record(draw: MemberDraw, size: int, mset: MeasurementSet) -> dict:
-    return {
-        "id": member_id(draw.index, size),
-        "index": draw.index,
-        "sex": draw.sex,
-        "population": draw.population,
-        "measurements": {
-            mid: {"sampled": round(float(v), 4), "requested": round(float(v), 4), "derived": bool(d)}
-            for mid, v, d in zip(mset.ids, draw.values, draw.derived)
-        },
-    }
+@dataclass(frozen=True)
+class BaseMeshRef:
+    """The crowd's base mesh: MakeHuman's default pair (both paths None) or a custom pair."""
+
+    mesh_path: Path | None = None
+    landmark_path: Path | None = None
+
+    def __post_init__(self):
+        if (self.mesh_path is None) != (self.landmark_path is None):
+            raise CrowdfaceError("a custom base mesh needs both the mesh (OBJ) and its landmark file")
+
+    @property
+    def default(self) -> bool:
+        return self.mesh_path is None
+
+    @property
+    def name(self) -> str:
+        return read_landmark_file(self.landmark_path or DEFAULT_LANDMARK_FILE).get("name", "")
+
+    def engine(self) -> FaceEngine:
+        return face_engine(self.mesh_path, self.landmark_path)
+
+    def values(self, mset: MeasurementSet) -> dict[str, float]:
+        """The base mesh's own measurement values (mm)."""
+        return base_values(self.mesh_path, self.landmark_path, mset)
 
 
-def build_crowd_document(spec: CrowdSpec, sampler: CrowdSampler, pops: dict[str, Population],
-                         base_mesh_info: dict, members: list[dict]) -> dict:
-    return {
-        "format": CROWD_FORMAT,
-        "crowdface_version": __version__,
-        "name": spec.name,
-        "units": {"measurements": "mm", "mesh_exports": "glTF in metres, OBJ in millimetres; Y up, Z forward"},
-        "spec": spec.as_json(),
-        "populations": {pid: {"label": pops[pid].label, "version": pops[pid].version, "file": pops[pid].path.name,
-                              "age_range": pops[pid].age_range, "citation": pops[pid].citation}
-                        for pid in spec.mix},
-        "measurement_set": {"file": MEASUREMENT_FILE.name, "version": file_sha(MEASUREMENT_FILE),
-                            "ids": sampler.mset.ids},
-        "base_mesh": base_mesh_info,
-        "members": members,
-    }
+@dataclass(frozen=True)
+class NormTable:
+    """The norms of one population and sex, per measurement (M,), as the crowd was drawn from them."""
+
+    mean: np.ndarray  # mm
+    sd: np.ndarray  # mm
+    derived: np.ndarray  # bool
+    method: tuple[str, ...]  # "" for data; transfer, rule or convention when derived
+    source: tuple[str, ...]
+
+    @classmethod
+    def from_norms(cls, norms: dict[str, Norm], ids: list[str]) -> "NormTable":
+        return cls(_frozen([norms[i].mean for i in ids]), _frozen([norms[i].sd for i in ids]),
+                   _frozen([bool(norms[i].derived) for i in ids]), tuple(norms[i].method for i in ids),
+                   tuple(norms[i].source for i in ids))
+
+    @cached_property
+    def weights(self) -> SolverWeights:
+        guessed = self.derived & np.array([m == "rule" for m in self.method])
+        return SolverWeights(self.sd, self.derived, guessed)
+
+    def as_json(self) -> dict:
+        return {"mean_mm": [round(float(v), 6) for v in self.mean], "sd_mm": [round(float(v), 6) for v in self.sd],
+                "derived": [bool(v) for v in self.derived], "method": list(self.method), "source": list(self.source)}
+
+    @classmethod
+    def from_json(cls, doc: dict, order: np.ndarray) -> "NormTable":
+        return cls(_frozen(np.asarray(doc["mean_mm"], float)[order]), _frozen(np.asarray(doc["sd_mm"], float)[order]),
+                   _frozen(np.asarray(doc["derived"], bool)[order]), tuple(doc["method"][k] for k in order),
+                   tuple(doc["source"][k] for k in order))
 
 
-def measurements_csv(doc: dict, mset: MeasurementSet | None = None) -> str:
-    """One row per member, one column per measurement (mm): the requested value, and the
-    achieved value on the mesh where meshes exist."""
-    mset = mset or load_measurement_set()
-    achieved = any("achieved" in m for member in doc["members"] for m in member["measurements"].values())
-    buffer = io.StringIO()
-    writer = csv.writer(buffer, lineterminator="\n")
-    header = ["id", "sex", "population"] + [f"{mid}_mm" for mid in mset.ids]
-    if achieved:
-        header += [f"{mid}_achieved_mm" for mid in mset.ids]
-    writer.writerow(header)
+def group_key(population: str, sex: str) -> str:
+    return f"{population}/{sex}"
+
+
+@dataclass(frozen=True)
+class Member:
+    """One member, read-only: values (M,) in mm in the crowd's measurement order."""
+
+    index: int
+    id: str
+    sex: str
+    population: str
+    rerolls: int
+    sampled: np.ndarray
+    requested: np.ndarray
+    achieved: np.ndarray  # NaN until a mesh was measured
+    norms: NormTable
+
+
+@dataclass(frozen=True)
+class Crowd:
+    spec: CrowdSpec
+    faces: FaceSettings
+    base_mesh: BaseMeshRef
+    measurement_ids: tuple[str, ...]
+    base_values: dict[str, float]  # mm, the base mesh's own values
+    populations: dict[str, dict]  # per population id: label, version, file, age_range, citation
+    norms: dict[str, NormTable]  # per group_key(population, sex)
+    ids: tuple[str, ...]
+    sexes: tuple[str, ...]
+    member_populations: tuple[str, ...]
+    rerolls: np.ndarray  # (N,) int
+    sampled: np.ndarray  # (N, M) mm
+    requested: np.ndarray  # (N, M) mm
+    achieved: np.ndarray  # (N, M) mm, NaN rows where no mesh was measured
+    exports: dict = field(default_factory=dict)  # what the last export wrote (formats, files, accuracy)
+
+    def __post_init__(self):
+        n, m = len(self.ids), len(self.measurement_ids)
+        for name in ("sampled", "requested", "achieved"):
+            array = getattr(self, name)
+            if array.shape != (n, m):
+                raise CrowdfaceError(f"crowd '{self.spec.name}': {name} has shape {array.shape}, expected ({n}, {m})")
+            object.__setattr__(self, name, _frozen(np.asarray(array, dtype=float)))
+        object.__setattr__(self, "rerolls", _frozen(np.asarray(self.rerolls, dtype=int)))
+
+    # ------------------------------------------------------------ reading
+
+    @property
+    def name(self) -> str:
+        return self.spec.name
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    def index_of(self, member_id: str) -> int:
+        try:
+            return self._index[member_id]
+        except KeyError:
+            raise CrowdfaceError(f"no member '{member_id}' in crowd '{self.name}'") from None
+
+    @cached_property
+    def _index(self) -> dict[str, int]:
+        return {mid: i for i, mid in enumerate(self.ids)}
+
+    def member(self, which: int | str) -> Member:
+        i = self.index_of(which) if isinstance(which, str) else int(which)
+        return Member(i, self.ids[i], self.sexes[i], self.member_populations[i], int(self.rerolls[i]),
+                      self.sampled[i], self.requested[i], self.achieved[i], self.norms_of(i))
+
+    def members(self) -> list[Member]:
+        return [self.member(i) for i in range(len(self))]
+
+    def norms_of(self, i: int) -> NormTable:
+        return self.norms[group_key(self.member_populations[i], self.sexes[i])]
+
+    @property
+    def groups(self) -> list[tuple[str, str]]:
+        """(population, sex) per member."""
+        return list(zip(self.member_populations, self.sexes))
+
+    @cached_property
+    def mset(self) -> MeasurementSet:
+        return load_measurement_set()
+
+    @cached_property
+    def engine(self) -> FaceEngine:
+        """The face engine of this crowd's own base mesh: no consumer can pick another."""
+        return self.base_mesh.engine()
+
+    @property
+    def has_achieved(self) -> bool:
+        return bool(np.isfinite(self.achieved).all(axis=1).any())
+
+    def solver_weights(self) -> list[SolverWeights]:
+        return [self.norms_of(i).weights for i in range(len(self))]
+
+    def geometry(self, i: int, requested: np.ndarray | None = None) -> MemberGeometry:
+        """Member i's solved face (for `requested` values instead of its own, if given)."""
+        values = self.requested[i] if requested is None else requested
+        return self.engine.member_geometry(values, self.norms_of(i).weights, self.faces.solver)
+
+    def solve_all(self) -> np.ndarray:
+        """Landmarks (N, L, 3) mm of every member's requested face."""
+        return self.engine.solve_groups(self.requested, self.solver_weights(), self.faces.solver)
+
+    # ------------------------------------------------------------ editing (a new crowd each time)
+
+    def with_member(self, i: int, *, sampled=None, requested=None, achieved=None, rerolls=None) -> "Crowd":
+        changes = {}
+        for name, row in (("sampled", sampled), ("requested", requested), ("achieved", achieved)):
+            if row is not None:
+                array = np.array(getattr(self, name))
+                array[i] = row
+                changes[name] = array
+        if rerolls is not None:
+            counts = np.array(self.rerolls)
+            counts[i] = rerolls
+            changes["rerolls"] = counts
+        return replace(self, **changes)
+
+    def with_achieved(self, achieved: np.ndarray, exports: dict | None = None) -> "Crowd":
+        return replace(self, achieved=stored_array(achieved), exports=self.exports if exports is None else exports)
+
+    # ------------------------------------------------------------ files
+
+    def measurements_csv(self) -> str:
+        """One row per member, one column per measurement (mm): the requested value, and the
+        achieved value on the mesh where meshes exist."""
+        with_achieved = self.has_achieved
+        buffer = io.StringIO()
+        writer = csv.writer(buffer, lineterminator="\n")
+        header = ["id", "sex", "population"] + [f"{mid}_mm" for mid in self.measurement_ids]
+        if with_achieved:
+            header += [f"{mid}_achieved_mm" for mid in self.measurement_ids]
+        writer.writerow(header)
+        for i in range(len(self)):
+            row = [self.ids[i], self.sexes[i], self.member_populations[i]] + [f"{v:.3f}" for v in self.requested[i]]
+            if with_achieved:
+                row += [f"{v:.3f}" if np.isfinite(v) else "" for v in self.achieved[i]]
+            writer.writerow(row)
+        return buffer.getvalue()
+
+    def save(self, directory: Path) -> None:
+        """measurements.csv first, crowd.json last: crowd.json is the source of truth."""
+        directory = Path(directory)
+        doc = self.to_json(directory)
+        atomic_write_text(directory / CSV_FILE, self.measurements_csv())
+        # Compact JSON: a 10,000-member crowd is tens of MB, and the C encoder writes it in a blink.
+        atomic_write_text(directory / CROWD_FILE, json.dumps(doc, separators=(",", ":")) + "\n")
+
+    def to_json(self, directory: Path) -> dict:
+        return {
+            "format": CROWD_FORMAT, "crowdface_version": __version__, "name": self.name, "units": UNITS,
+            "spec": self.spec.as_json(),
+            "faces": {"solver": self.faces.solver, "head_only": self.faces.head_only, **self.exports},
+            "populations": self.populations,
+            "measurement_set": {"file": MEASUREMENT_FILE.name, "version": file_digest(MEASUREMENT_FILE, VERSION_DIGITS),
+                                "ids": list(self.measurement_ids)},
+            "base_mesh": {**_base_mesh_json(self.base_mesh, Path(directory)),
+                          "base_values_mm": {k: stored(v) for k, v in self.base_values.items()}},
+            "norms": {key: table.as_json() for key, table in self.norms.items()},
+            "members": [{"id": self.ids[i], "index": i, "sex": self.sexes[i], "population": self.member_populations[i],
+                         "rerolls": int(self.rerolls[i]), "sampled_mm": self.sampled[i].tolist(),
+                         "requested_mm": self.requested[i].tolist(),
+                         "achieved_mm": self.achieved[i].tolist() if np.isfinite(self.achieved[i]).all() else None}
+                        for i in range(len(self))],
+        }
+
+    @classmethod
+    def load(cls, path: Path) -> "Crowd":
+        path = Path(path)
+        if path.is_dir():
+            path = path / CROWD_FILE
+        try:
+            doc = json.loads(path.read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            raise CrowdfaceError(f"no crowd at {path}") from None
+        except OSError as exc:
+            raise CrowdfaceError(f"cannot read {path}: {exc.strerror}") from exc
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise CrowdfaceError(f"{path} is not a valid crowd file: {exc}") from exc
+        if isinstance(doc, dict) and doc.get("format") == LEGACY_FORMAT_1:
+            doc = migrate_format_1(doc)
+        if not isinstance(doc, dict) or doc.get("format") != CROWD_FORMAT:
+            raise CrowdfaceError(f"{path} is not a crowd file (expected \"format\": \"{CROWD_FORMAT}\")")
+        try:
+            return cls.from_json(doc, path.parent)
+        except (KeyError, TypeError, ValueError, IndexError) as exc:
+            raise CrowdfaceError(f"{path}: malformed crowd file ({type(exc).__name__}: {exc})") from None
+
+    @classmethod
+    def from_json(cls, doc: dict, directory: Path) -> "Crowd":
+        mset = load_measurement_set()
+        file_ids = list(doc["measurement_set"]["ids"])
+        if sorted(file_ids) != sorted(mset.ids):
+            missing = sorted(set(mset.ids) - set(file_ids)) or sorted(set(file_ids) - set(mset.ids))
+            raise CrowdfaceError(f"crowd '{doc.get('name')}' was made with another measurement set "
+                                 f"(differs in {', '.join(missing[:5])})")
+        order = np.array([file_ids.index(mid) for mid in mset.ids])
+        members = doc["members"]
+        if not isinstance(members, list):
+            raise CrowdfaceError("'members' is not a list")
+        m = len(mset.ids)
+
+        def matrix(key: str, optional: bool = False) -> np.ndarray:
+            rows = []
+            for member in members:
+                row = member.get(key)
+                if row is None and optional:
+                    rows.append(np.full(m, np.nan))
+                    continue
+                values = np.asarray(row, dtype=float)
+                if values.shape != (m,) or not (np.isfinite(values).all() and (values > 0).all()):
+                    raise CrowdfaceError(f"member {member.get('id')}: {key} must be {m} positive lengths in mm")
+                rows.append(values[order])
+            return np.array(rows).reshape(len(members), m)
+
+        sexes = tuple(str(member["sex"]) for member in members)
+        pops = tuple(str(member["population"]) for member in members)
+        norms = {key: NormTable.from_json(table, order) for key, table in doc["norms"].items()}
+        for member, sex, pop in zip(members, sexes, pops):
+            if sex not in SEXES:
+                raise CrowdfaceError(f"member {member.get('id')}: sex '{sex}' is not female or male")
+            if group_key(pop, sex) not in norms:
+                raise CrowdfaceError(f"member {member.get('id')}: no norms recorded for {pop} {sex}")
+        faces = doc.get("faces", {})
+        exports = {k: v for k, v in faces.items() if k not in ("solver", "head_only")}
+        return cls(spec=CrowdSpec.from_json(doc["spec"]),
+                   faces=FaceSettings(str(faces.get("solver", "joint")), bool(faces.get("head_only", False))),
+                   base_mesh=_base_mesh_from_json(doc["base_mesh"], Path(directory)),
+                   measurement_ids=tuple(mset.ids),
+                   base_values={k: float(v) for k, v in doc["base_mesh"]["base_values_mm"].items()},
+                   populations=dict(doc["populations"]), norms=norms,
+                   ids=tuple(str(member["id"]) for member in members), sexes=sexes, member_populations=pops,
+                   rerolls=np.array([int(member.get("rerolls", 0)) for member in members], dtype=int),
+                   sampled=matrix("sampled_mm"), requested=matrix("requested_mm"),
+                   achieved=matrix("achieved_mm", optional=True), exports=exports)
+
+
+def population_record(pop: Population) -> dict:
+    return {"label": pop.label, "version": pop.version, "file": pop.path.name, "age_range": pop.age_range,
+            "citation": pop.citation}
+
+
+def norm_tables(groups, base: dict[str, float], mset: MeasurementSet,
+                pops: dict[str, Population]) -> dict[str, NormTable]:
+    """The norms of each (population, sex) group, derived once for the whole crowd."""
+    return {group_key(p, s): NormTable.from_norms(complete_norms(pops[p], s, base, mset, pops), mset.ids)
+            for p, s in sorted(set(groups))}
+
+
+def _base_mesh_json(ref: BaseMeshRef, directory: Path) -> dict:
+    """Default: named by the packages that hold it. Custom: copied beside the crowd, so the
+    crowd folder stays portable, and named relative to it."""
+    if ref.default:
+        return {"default": True, "name": ref.name, "mesh_file": "anny:data/mpfb2/3dobjs/base.obj",
+                "landmark_file": f"crowdface:data/{DEFAULT_LANDMARK_FILE.name}"}
+    out = {"default": False, "name": ref.name}
+    for key, path in (("mesh_file", ref.mesh_path), ("landmark_file", ref.landmark_path)):
+        digest = file_digest(path, VERSION_DIGITS)
+        target = directory / BASE_MESH_DIR / path.name
+        if not (target.exists() and file_digest(target, VERSION_DIGITS) == digest):
+            atomic_write_bytes(target, Path(path).read_bytes())
+        out[key] = f"{BASE_MESH_DIR}/{path.name}"
+        out[key.replace("_file", "_version")] = digest
+    return out
+
+
+def _base_mesh_from_json(doc: dict, directory: Path) -> BaseMeshRef:
+    if doc.get("default", True):
+        return BaseMeshRef()
+    paths = []
+    for key in ("mesh_file", "landmark_file"):
+        path = Path(doc[key])
+        path = path if path.is_absolute() else directory / path
+        if not path.exists():
+            raise CrowdfaceError(f"the crowd's base mesh file {path} is missing ({key} in crowd.json)")
+        paths.append(path.resolve())
+    return BaseMeshRef(*paths)
+
+
+def migrate_format_1(doc: dict) -> dict:
+    """A `crowdface-crowd/1` document as `crowdface-crowd/2`.
+
+    Format 1 kept per member a dict of {sampled, requested, achieved, derived} per measurement,
+    re-derived the norms from the installed populations on every read, and named a custom
+    base mesh by this machine's absolute paths; those paths are used if they still exist.
+    """
+    mset = load_measurement_set()
+    ids = list(doc.get("measurement_set", {}).get("ids") or mset.ids)
+    base = dict(doc["base_mesh"])
+    base_vals = {k: float(v) for k, v in base["base_values_mm"].items()}
+    members = []
     for member in doc["members"]:
-        ms = member["measurements"]
-        row = [member["id"], member["sex"], member["population"]] + [f"{ms[mid]['requested']:.3f}" for mid in mset.ids]
-        if achieved:
-            row += [f"{ms[mid]['achieved']:.3f}" if "achieved" in ms[mid] else "" for mid in mset.ids]
-        writer.writerow(row)
-    return buffer.getvalue()
+        values = member["measurements"]
+        row = {key: [values[mid][key] for mid in ids] for key in ("sampled", "requested")}
+        achieved = [values[mid].get("achieved") for mid in ids]
+        members.append({"id": member["id"], "index": member.get("index", len(members)), "sex": member["sex"],
+                        "population": member["population"], "rerolls": member.get("rerolls", 0),
+                        "sampled_mm": row["sampled"], "requested_mm": row["requested"],
+                        "achieved_mm": achieved if all(a is not None for a in achieved) else None})
+    pops = load_populations()
+    groups = {(m["population"], m["sex"]) for m in members}
+    missing = sorted({p for p, _ in groups if p not in pops})
+    if missing:
+        raise CrowdfaceError(f"this crowd-format-1 file needs population(s) {', '.join(missing)}, not installed here")
+    tables = {key: table.as_json() for key, table in norm_tables(groups, base_vals, mset, pops).items()}
+    reorder = [mset.ids.index(mid) for mid in ids]
+    tables = {key: {k: [v[j] for j in reorder] for k, v in t.items()} for key, t in tables.items()}
+    faces = dict(doc.get("faces", {}))
+    faces.setdefault("solver", "joint")
+    faces["head_only"] = faces.get("region") == "head only"
+    if base.get("default", True):
+        base_json = {"default": True, "base_values_mm": base_vals}
+    else:
+        base_json = {"default": False, "mesh_file": os.fspath(base["mesh_file"]),
+                     "landmark_file": os.fspath(base["landmark_file"]), "base_values_mm": base_vals}
+    return {**doc, "format": CROWD_FORMAT, "measurement_set": {**doc.get("measurement_set", {}), "ids": ids},
+            "faces": faces, "base_mesh": base_json, "norms": tables, "members": members}
 
 
 def check_output_dir(out_dir: Path, force: bool) -> None:
@@ -128,38 +520,3 @@ def check_output_dir(out_dir: Path, force: bool) -> None:
         raise CrowdfaceError(f"output {out_dir} exists and is not a directory")
     if (out_dir / CROWD_FILE).exists() and not force:
         raise CrowdfaceError(f"{out_dir / CROWD_FILE} already exists; use --force to overwrite it")
-
-
-def write_crowd(out_dir: Path, doc: dict) -> None:
-    """measurements.csv first, crowd.json last: crowd.json is the source of truth."""
-    out_dir = Path(out_dir)
-    atomic_write_text(out_dir / CSV_FILE, measurements_csv(doc))
-    # Compact JSON: a 10,000-member crowd is tens of MB, and the C encoder writes it in a blink.
-    atomic_write_text(out_dir / CROWD_FILE, json.dumps(doc, separators=(",", ":")) + "\n")
-
-
-def read_crowd(path: Path) -> dict:
-    path = Path(path)
-    if path.is_dir():
-        path = path / CROWD_FILE
-    try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise CrowdfaceError(f"no crowd at {path}") from None
-    except OSError as exc:
-        raise CrowdfaceError(f"cannot read {path}: {exc.strerror}") from exc
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise CrowdfaceError(f"{path} is not a valid crowd file: {exc}") from exc
-    if not isinstance(doc, dict) or doc.get("format") != CROWD_FORMAT:
-        raise CrowdfaceError(f"{path} is not a crowd file (expected \"format\": \"{CROWD_FORMAT}\")")
-    if not isinstance(doc.get("members"), list):
-        raise CrowdfaceError(f"{path}: 'members' is missing or not a list")
-    return doc
-
-
-def requested_matrix(doc: dict, mset: MeasurementSet | None = None) -> np.ndarray:
-    mset = mset or load_measurement_set()
-    try:
-        return np.array([[m["measurements"][mid]["requested"] for mid in mset.ids] for m in doc["members"]])
-    except KeyError as exc:
-        raise CrowdfaceError(f"crowd file lacks measurement {exc} for a member") from None

@@ -1,134 +1,121 @@
 """Editing one member of a crowd: the operations the studio (and scripts) perform.
 
-Every operation goes through the same engine as `crowdface generate`: the sampler, the
-landmark solver, the rig and the mesh measurement. Values are millimetres.
+Each operation takes a `Crowd` and returns a new one (the old one is never changed), with
+the member's requested values (mm) changed and its achieved values re-measured on the mesh
+the crowd's own engine makes: the same sampler, solver and rig as `crowdface generate`.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from crowdface.errors import CrowdfaceError
-from crowdface.geometry.engine import FaceEngine, face_engine, member_weights, solve_members
-from crowdface.anthropometry.measurements import load_measurement_set
-from crowdface.anthropometry.populations import complete_norms, load_populations
+from crowdface.anthropometry.populations import load_populations
 from crowdface.anthropometry.sampling import MEASURE_STREAM, CrowdSampler
+from crowdface.crowd import Crowd, stored, stored_array
+from crowdface.errors import CrowdfaceError
 
 
-def find_member(doc: dict, member_id: str) -> tuple[int, dict]:
-    for i, m in enumerate(doc["members"]):
-        if m["id"] == member_id:
-            return i, m
-    raise CrowdfaceError(f"no member '{member_id}' in crowd '{doc.get('name')}'")
+def _with_requested(crowd: Crowd, i: int, requested: np.ndarray, **changes) -> Crowd:
+    requested = stored_array(requested)
+    geometry = crowd.geometry(i, requested)
+    return crowd.with_member(i, requested=requested, achieved=stored_array(geometry.achieved), **changes)
 
 
-def _engine_for(doc: dict) -> FaceEngine:
-    base = doc.get("base_mesh", {})
-    if base.get("default", True):
-        return face_engine()
-    return face_engine(base.get("mesh_file") or None, base.get("landmark_file") or None)
+def checked_length(measurement_id: str, value) -> float:
+    """A requested value in mm: a finite positive number that stays positive once stored."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
+        raise CrowdfaceError(f"{measurement_id}: {value!r} is not a length in mm")
+    value = float(value)
+    if not np.isfinite(value) or stored(value) <= 0:
+        raise CrowdfaceError(f"{measurement_id}: {value} is not a positive length in mm")
+    return stored(value)
 
 
-def member_landmarks(doc: dict, member: dict) -> np.ndarray:
-    """The solved landmarks (L, 3) mm of one member's current request."""
-    mset = load_measurement_set()
-    engine = _engine_for(doc)
-    targets = np.array([[member["measurements"][mid]["requested"] for mid in mset.ids]])
-    solver = doc.get("faces", {}).get("solver", "joint")
-    one = {"members": [member], "base_mesh": doc["base_mesh"]}
-    return solve_members(engine, targets, member_weights(one, mset), solver)[0]
-
-
-def member_mesh(doc: dict, member: dict, measure: bool = True) -> np.ndarray:
-    """The member's mesh (V, 3) in mm; with `measure`, the achieved values are re-measured on it."""
-    engine = _engine_for(doc)
-    positions = engine.deform(member_landmarks(doc, member)[None])
-    if not measure:
-        return positions[0]
-    achieved = engine.measure_meshes(positions)[0]
-    for mid, value in zip(engine.mset.ids, achieved):
-        member["measurements"][mid]["achieved"] = round(float(value), 4)
-    return positions[0]
-
-
-def set_requested(doc: dict, member_id: str, values: dict[str, float]) -> dict:
-    """Set requested values (mm) of one member; unknown ids and non-positive values are refused."""
-    mset = load_measurement_set()
-    _i, member = find_member(doc, member_id)
+def requested_row(crowd: Crowd, i: int, values: dict[str, float]) -> np.ndarray:
+    """Member i's requested values with `values` (measurement id -> mm) applied."""
+    row = np.array(crowd.requested[i])
     for mid, value in values.items():
-        mset.get(mid)
-        value = float(value)
-        if not np.isfinite(value) or value <= 0:
-            raise CrowdfaceError(f"{mid}: {value} is not a positive length in mm")
-        member["measurements"][mid]["requested"] = round(value, 4)
-    member_mesh(doc, member)
-    return member
+        crowd.mset.get(mid)
+        row[crowd.measurement_ids.index(mid)] = checked_length(mid, value)
+    return row
 
 
-def reset_member(doc: dict, member_id: str, ids: list[str] | None = None) -> dict:
-    _i, member = find_member(doc, member_id)
-    for mid, m in member["measurements"].items():
-        if ids is None or mid in ids:
-            m["requested"] = m["sampled"]
-    member_mesh(doc, member)
-    return member
+def set_requested(crowd: Crowd, member_id: str, values: dict[str, float]) -> Crowd:
+    """Set requested values (mm) of one member; unknown ids and non-positive values are refused."""
+    i = crowd.index_of(member_id)
+    return _with_requested(crowd, i, requested_row(crowd, i, values))
 
 
-def reroll_member(doc: dict, member_id: str, locked: list[str]) -> dict:
+def reset_member(crowd: Crowd, member_id: str, ids: list[str] | None = None) -> Crowd:
+    """Back to the sampled values: all of them, or those of `ids`."""
+    i = crowd.index_of(member_id)
+    for mid in ids or []:
+        crowd.mset.get(mid)
+    reset = np.ones(len(crowd.measurement_ids), bool) if ids is None else np.isin(crowd.measurement_ids, ids)
+    return _with_requested(crowd, i, np.where(reset, crowd.sampled[i], crowd.requested[i]))
+
+
+def reroll_member(crowd: Crowd, member_id: str, locked: list[str]) -> Crowd:
     """Draw the member anew (a fresh, reproducible stream per re-roll), keeping `locked` values."""
-    index, member = find_member(doc, member_id)
-    spec = doc["spec"]
+    i = crowd.index_of(member_id)
+    for mid in locked:
+        crowd.mset.get(mid)
     pops = load_populations()
-    sampler = CrowdSampler(spec["size"], spec["female_percent"], spec["mix"], spec["seed"], spec["sampler"],
-                           doc["base_mesh"]["base_values_mm"], pops, spec.get("truncate_sd", 3.0))
-    rerolls = int(member.get("rerolls", 0)) + 1
-    draw = sampler.member(index, stream=MEASURE_STREAM + rerolls)
-    for mid, value in zip(sampler.mset.ids, draw.values):
-        if mid in locked:
-            continue
-        m = member["measurements"][mid]
-        m["sampled"] = m["requested"] = round(float(value), 4)
-    member["rerolls"] = rerolls
-    member_mesh(doc, member)
-    return member
+    for pid, record in crowd.populations.items():
+        if pid not in pops:
+            raise CrowdfaceError(f"population '{pid}' is not installed here: cannot re-roll")
+        if pops[pid].version != record["version"]:
+            raise CrowdfaceError(f"population '{pid}' changed since the crowd was made "
+                                 f"({record['version']} -> {pops[pid].version}): cannot re-roll from the same norms")
+    spec = crowd.spec
+    sampler = CrowdSampler(spec.size, spec.female_percent, spec.mix, spec.seed, spec.sampler, crowd.base_values, pops,
+                           spec.truncate_sd)
+    rerolls = int(crowd.rerolls[i]) + 1
+    draw = sampler.member(i, stream=MEASURE_STREAM + rerolls)
+    keep = np.isin(crowd.measurement_ids, locked)
+    sampled = np.where(keep, crowd.sampled[i], stored_array(draw.values))
+    requested = np.where(keep, crowd.requested[i], sampled)
+    return _with_requested(crowd, i, requested, sampled=sampled, rerolls=rerolls)
 
 
-def move_landmark(doc: dict, member_id: str, landmark: str, position_mm: list[float]) -> dict:
+def move_landmark(crowd: Crowd, member_id: str, landmark: str, position_mm) -> Crowd:
     """Direct landmark editing (thesis 3.2): the measurements that use the landmark follow it."""
-    mset = load_measurement_set()
+    mset = crowd.mset
     if landmark not in mset.landmark_index:
         raise CrowdfaceError(f"unknown landmark '{landmark}'")
-    _i, member = find_member(doc, member_id)
-    X = member_landmarks(doc, member)
+    position = np.asarray(position_mm, dtype=float)
+    if position.shape != (3,) or not np.isfinite(position).all():
+        raise CrowdfaceError(f"position of '{landmark}' must be three finite numbers in mm")
+    i = crowd.index_of(member_id)
+    X = np.array(crowd.geometry(i).landmarks)
     k = mset.landmark_index[landmark]
-    X[k] = np.asarray(position_mm, dtype=float)
+    X[k] = position
     if mset.midline[k]:
         X[k, 0] = 0.0
     values = mset.measure(X)
+    row = np.array(crowd.requested[i])
     for j, m in enumerate(mset.measurements):
         if landmark in (m.a, m.b, m.centre):
-            member["measurements"][m.id]["requested"] = round(float(values[j]), 4)
-    member_mesh(doc, member)
-    return member
+            row[crowd.measurement_ids.index(m.id)] = checked_length(m.id, values[j])
+    return _with_requested(crowd, i, row)
 
 
-def member_view(doc: dict, member_id: str) -> dict:
-    """Everything the studio shows for a member: measurements by region with their norms."""
-    mset = load_measurement_set()
-    _i, member = find_member(doc, member_id)
-    pops = load_populations()
-    if member["population"] not in pops:
-        raise CrowdfaceError(f"population '{member['population']}' is not installed")
-    norms = complete_norms(pops[member["population"]], member["sex"], doc["base_mesh"]["base_values_mm"], mset, pops)
-    on_mesh = _engine_for(doc).landmarks_on(member_mesh(doc, member)[None])[0]
+def member_view(crowd: Crowd, member_id: str) -> dict:
+    """Everything the studio shows for a member (mm): measurements by region with their norms,
+    requested and achieved on the member's current mesh, and its landmarks on that mesh."""
+    i = crowd.index_of(member_id)
+    member = crowd.member(i)
+    geometry = crowd.geometry(i)
+    on_mesh = crowd.engine.landmarks_on(geometry.positions[None])[0]
     rows = []
-    for m in mset.measurements:
-        values = member["measurements"][m.id]
-        n = norms[m.id]
+    for k, mid in enumerate(crowd.measurement_ids):
+        m = crowd.mset.get(mid)
         rows.append({"id": m.id, "name": m.name, "region": m.region, "axis": m.axis, "pair": m.pair,
-                     "landmarks": [m.a, m.b], "sampled": values["sampled"], "requested": values["requested"],
-                     "achieved": values.get("achieved"), "derived": values["derived"],
-                     "norm": {"mean": n.mean, "sd": n.sd, "source": n.source}})
-    return {"id": member["id"], "sex": member["sex"], "population": member["population"],
-            "rerolls": member.get("rerolls", 0), "measurements": rows,
-            "landmarks": {lid: [round(float(v), 3) for v in on_mesh[k]] for k, lid in enumerate(mset.landmark_ids)}}
+                     "landmarks": [m.a, m.b], "sampled": float(member.sampled[k]),
+                     "requested": float(member.requested[k]), "achieved": stored(geometry.achieved[k]),
+                     "derived": bool(member.norms.derived[k]),
+                     "norm": {"mean": float(member.norms.mean[k]), "sd": float(member.norms.sd[k]),
+                              "source": member.norms.source[k]}})
+    return {"id": member.id, "sex": member.sex, "population": member.population, "rerolls": member.rerolls,
+            "units": "mm", "measurements": rows,
+            "landmarks": {lid: [round(float(v), 3) for v in on_mesh[k]] for k, lid in enumerate(crowd.mset.landmark_ids)}}

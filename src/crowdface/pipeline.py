@@ -1,64 +1,138 @@
-"""The whole job: request -> demographics -> measurements -> landmarks -> meshes -> exports."""
+"""The whole job, in pipeline order: request -> members' measurements (anthropometry) ->
+landmarks and meshes (geometry) -> files (exchange). The CLI and the studio call these.
+"""
 
 from __future__ import annotations
 
+import json
 import time
 from pathlib import Path
 from typing import Callable
 
-from crowdface.geometry.basemesh import DEFAULT_LANDMARK_FILE, load_base_mesh, read_landmark_file
-from crowdface.crowd import (CrowdSpec, build_crowd_document, check_output_dir, member_record, write_crowd)
-from crowdface.errors import CrowdfaceError
+import numpy as np
+
 from crowdface.anthropometry.measurements import load_measurement_set
 from crowdface.anthropometry.populations import load_populations
 from crowdface.anthropometry.sampling import CrowdSampler
+from crowdface.crowd import (CROWD_FILE, BaseMeshRef, Crowd, CrowdSpec, FaceSettings, check_output_dir, member_id,
+                             norm_tables, population_record, stored_array)
+from crowdface.errors import CrowdfaceError
+from crowdface.exchange.atomic import atomic_write_bytes, atomic_write_text
+from crowdface.exchange.gltf import gallery_glb, member_glb
+from crowdface.exchange.obj import MTL_NAME, mtl_text, obj_text
+from crowdface.exchange.render import render_contact_sheet
+from crowdface.exchange.topology import SKIN_MATERIAL, SKIN_RGBA, landmark_file_for
+from crowdface.geometry.engine import BATCH
 
 FORMATS = ("obj", "glb")
+MESH_DIR = "meshes"
+GALLERY_FILE = "gallery.glb"
+GALLERY_LANDMARK_FILE = "gallery_landmarks.json"
+CONTACT_SHEET_FILE = "contact_sheet.png"
+CONTACT_SHEET_MEMBERS = 16  # a 4 x 4 sheet: enough faces to judge variety at a glance
+UNIT_MM = {"obj": 1.0, "glb": 1000.0}  # mm per file unit: OBJ in millimetres, glTF in metres
+
+Progress = Callable[[str], None]
 
 
-def base_values_for(mesh_path: Path | None, landmark_path: Path | None) -> dict[str, float]:
-    """The base mesh's own measurement values (mm): the thesis's initial values.
+def _quiet(_message: str) -> None:
+    pass
 
-    The default pair records them in its landmark file, so sampling alone needs no mesh.
-    """
+
+def sample_crowd(spec: CrowdSpec, faces: FaceSettings = FaceSettings(),
+                 base_mesh: BaseMeshRef = BaseMeshRef()) -> Crowd:
+    """Every member's sex, population and measurements (mm); no geometry yet."""
+    pops = load_populations()
     mset = load_measurement_set()
-    if mesh_path is None and landmark_path is None:
-        recorded = read_landmark_file(DEFAULT_LANDMARK_FILE).get("base_measurements_mm", {})
-        if all(mid in recorded for mid in mset.ids):
-            return {mid: float(recorded[mid]) for mid in mset.ids}
-    base = load_base_mesh(mesh_path, landmark_path)
-    return base_values_of_mesh(base)
+    base_values = base_mesh.values(mset)
+    sampler = CrowdSampler(spec.size, spec.female_percent, spec.mix, spec.seed, spec.sampler, base_values, pops,
+                           spec.truncate_sd)
+    draws = sampler.members()
+    sampled = stored_array(np.array([d.values for d in draws]).reshape(len(draws), len(mset.ids)))
+    groups = [(d.population, d.sex) for d in draws]
+    return Crowd(spec=spec, faces=faces, base_mesh=base_mesh, measurement_ids=tuple(mset.ids),
+                 base_values=base_values, populations={pid: population_record(pops[pid]) for pid in spec.mix},
+                 norms=norm_tables(groups, base_values, mset, pops),
+                 ids=tuple(member_id(d.index, spec.size) for d in draws), sexes=tuple(d.sex for d in draws),
+                 member_populations=tuple(d.population for d in draws), rerolls=np.zeros(len(draws), int),
+                 sampled=sampled, requested=sampled, achieved=np.full(sampled.shape, np.nan))
 
 
-def base_values_of_mesh(base) -> dict[str, float]:
-    import numpy as np
-
-    mset = load_measurement_set()
-    positions = base.landmark_positions()
-    missing = [lid for lid in mset.landmark_ids if lid not in positions]
-    if missing:
-        raise CrowdfaceError(f"landmark file {base.landmark_file} lacks landmark(s) {', '.join(missing)}")
-    values = mset.measure(np.array([positions[lid] for lid in mset.landmark_ids]))
-    bad = [mid for mid, v in zip(mset.ids, values) if not v > 0]
-    if bad:
-        raise CrowdfaceError(f"base mesh {base.mesh_file}: measurement(s) {', '.join(bad)} are not positive; "
-                             "check the landmark file's orientation (Y up, Z forward, +X the subject's left)")
-    return dict(zip(mset.ids, (float(v) for v in values)))
-
-
-def base_mesh_info(mesh_path: Path | None, landmark_path: Path | None) -> dict:
-    landmark_path = Path(landmark_path) if landmark_path else DEFAULT_LANDMARK_FILE
-    doc = read_landmark_file(landmark_path)
-    return {"name": doc.get("name", ""), "mesh_file": str(mesh_path) if mesh_path else doc.get("mesh", ""),
-            "landmark_file": str(landmark_path), "default": mesh_path is None}
+def export_meshes(crowd: Crowd, out_dir: Path, *, formats: list[str], gallery: bool = True,
+                  contact_sheet: bool = True, progress: Progress = _quiet) -> tuple[Crowd, list[Path]]:
+    """Solve, deform, re-measure and write every member; the crowd with its achieved values
+    and a record of the files comes back (nothing is saved to crowd.json here)."""
+    out_dir = Path(out_dir)
+    started = time.perf_counter()
+    engine = crowd.engine
+    progress(f"base mesh and rig ready in {time.perf_counter() - started:.2f} s")
+    landmarks = crowd.solve_all()
+    bust = engine.bust_topology
+    topology = bust if crowd.faces.head_only else engine.full_topology
+    mesh_dir = out_dir / MESH_DIR
+    written: list[Path] = []
+    gallery_members: list[tuple[str, np.ndarray]] = []
+    sheet_members: list[tuple[str, np.ndarray]] = []
+    n = len(crowd)
+    achieved = np.zeros(crowd.requested.shape)
+    t0 = time.perf_counter()
+    for start in range(0, n, BATCH):
+        positions = engine.deform(landmarks[start:start + BATCH])
+        achieved[start:start + BATCH] = engine.measure_meshes(positions)
+        for k, pos in enumerate(positions):
+            member = crowd.member(start + k)
+            if "obj" in formats:
+                path = mesh_dir / f"{member.id}.obj"
+                atomic_write_text(path, obj_text(topology, pos, member.id))
+                written.append(path)
+            if "glb" in formats:
+                path = mesh_dir / f"{member.id}.glb"
+                atomic_write_bytes(path, member_glb(topology, pos, member.id, engine.ground_mm))
+                written.append(path)
+            if gallery:  # only the bust, in float32: a 10,000-member gallery stays in memory
+                gallery_members.append((member.id, pos[bust.vertices].astype(np.float32)))
+            if contact_sheet and len(sheet_members) < CONTACT_SHEET_MEMBERS:
+                sheet_members.append((f"{member.id}  {member.sex[0].upper()}  {member.population}", pos))
+        done = min(start + BATCH, n)
+        progress(f"faces {done}/{n} ({(time.perf_counter() - t0) / done * 1000:.1f} ms per member, exports included)")
+    if "obj" in formats:
+        atomic_write_text(mesh_dir / MTL_NAME, mtl_text(SKIN_MATERIAL, SKIN_RGBA))
+    files = {}
+    for fmt in FORMATS:
+        if fmt in formats:
+            path = mesh_dir / f"landmarks_{fmt}.json"
+            doc = landmark_file_for(engine.base, topology, UNIT_MM[fmt], f"{MESH_DIR}/<member>.{fmt}")
+            atomic_write_text(path, json.dumps(doc, indent=1) + "\n")
+            files[fmt] = {"unit": "millimetres" if fmt == "obj" else "metres", "mesh_unit_mm": UNIT_MM[fmt],
+                          "landmark_file": str(path.relative_to(out_dir)),
+                          "vertical_offset_mm": 0.0 if fmt == "obj" else -engine.ground_mm}
+    if gallery:
+        path = out_dir / GALLERY_FILE
+        atomic_write_bytes(path, gallery_glb(bust, gallery_members, engine.ground_mm))
+        written.append(path)
+        doc = landmark_file_for(engine.base, bust, UNIT_MM["glb"], f"{GALLERY_FILE} (each mesh)")
+        atomic_write_text(out_dir / GALLERY_LANDMARK_FILE, json.dumps(doc, indent=1) + "\n")
+        files["gallery"] = {"unit": "metres", "mesh_unit_mm": UNIT_MM["glb"], "landmark_file": GALLERY_LANDMARK_FILE,
+                            "layout": "grid of busts", "positions": "quantised (KHR_mesh_quantization): apply each "
+                                                                    "node's scale and translation before re-measuring"}
+    if contact_sheet and sheet_members:
+        path = out_dir / CONTACT_SHEET_FILE
+        render_contact_sheet(engine, sheet_members, path)
+        written.append(path)
+    residual = np.abs(achieved - crowd.requested)
+    exports = {"region": crowd.faces.region, "files": files, "mesh_dir": MESH_DIR, "formats": list(formats),
+               "accuracy_mm": {"mean_abs": round(float(residual.mean()), 4), "max_abs": round(float(residual.max()), 4)}}
+    progress(f"meshes done in {time.perf_counter() - started:.1f} s; |achieved - requested| mean "
+             f"{residual.mean():.3f} mm, max {residual.max():.2f} mm")
+    return crowd.with_achieved(achieved, exports), written
 
 
 def generate_crowd(spec: CrowdSpec, out_dir: Path, *, force: bool = False, meshes: bool = True,
                    formats: list[str] | None = None, solver: str = "joint", gallery: bool = True,
                    contact_sheet: bool = True, head_only: bool = False, mesh_path: Path | None = None,
-                   landmark_path: Path | None = None,
-                   progress: Callable[[str], None] | None = None) -> str:
-    progress = progress or (lambda _msg: None)
+                   landmark_path: Path | None = None, progress: Progress = _quiet) -> tuple[Crowd, str]:
+    """`crowdface generate`: sample, then (with `meshes`) export, then save crowd.json.
+    Returns the crowd and a one-line summary."""
     formats = list(FORMATS) if formats is None else formats
     unknown = [f for f in formats if f not in FORMATS]
     if unknown:
@@ -66,25 +140,13 @@ def generate_crowd(spec: CrowdSpec, out_dir: Path, *, force: bool = False, meshe
     out_dir = Path(out_dir)
     check_output_dir(out_dir, force)
     started = time.perf_counter()
-    pops = load_populations()
-    base_values = base_values_for(mesh_path, landmark_path)
-    sampler = CrowdSampler(spec.size, spec.female_percent, spec.mix, spec.seed, spec.sampler, base_values, pops,
-                           spec.truncate_sd)
-    mset = sampler.mset
-    draws = sampler.members()
-    members = [member_record(d, spec.size, mset) for d in draws]
-    doc = build_crowd_document(spec, sampler, pops, base_mesh_info(mesh_path, landmark_path), members)
-    doc["base_mesh"]["base_values_mm"] = {k: round(v, 4) for k, v in base_values.items()}
-    progress(f"sampled {len(members)} members in {time.perf_counter() - started:.2f} s")
-    written = []
+    crowd = sample_crowd(spec, FaceSettings(solver, head_only), BaseMeshRef(mesh_path, landmark_path))
+    progress(f"sampled {len(crowd)} members in {time.perf_counter() - started:.2f} s")
+    written: list[Path] = []
     if meshes:
-        from crowdface.geometry.engine import build_meshes
-
-        written = build_meshes(doc, out_dir, formats=formats, solver=solver, gallery=gallery,
-                               contact_sheet=contact_sheet, head_only=head_only, mesh_path=mesh_path,
-                               landmark_path=landmark_path, progress=progress)
-    write_crowd(out_dir, doc)
-    elapsed = time.perf_counter() - started
+        crowd, written = export_meshes(crowd, out_dir, formats=formats, gallery=gallery, contact_sheet=contact_sheet,
+                                       progress=progress)
+    crowd.save(out_dir)
     extra = f", {len(written)} mesh files" if written else ""
-    return f"wrote {out_dir / 'crowd.json'} and measurements.csv ({len(members)} members{extra}) in {elapsed:.1f} s"
-
+    return crowd, (f"wrote {out_dir / CROWD_FILE} and measurements.csv ({len(crowd)} members{extra}) in "
+                   f"{time.perf_counter() - started:.1f} s")

@@ -12,16 +12,17 @@ Samplers (values in mm):
 
 from __future__ import annotations
 
-import hashlib
-import json
-import os
 from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import breadth_first_order, connected_components
 
-from crowdface.errors import CrowdfaceError
 from crowdface.anthropometry.measurements import AXES, MeasurementSet, load_measurement_set
+from crowdface.cache import cached_arrays, file_digest, key_of
+from crowdface.data import MEASUREMENT_FILE
+from crowdface.errors import CrowdfaceError
 from crowdface.anthropometry.populations import (Norm, Population, complete_norms, correlation_pairs, general_size_correlation,
                                    nearest_correlation)
 
@@ -192,9 +193,9 @@ def chain_structure(mset: MeasurementSet, variable_of: np.ndarray,
     An axis measure is coordinate(A) - coordinate(B), so the measures along one axis are the
     edges of a graph on landmarks, and each cycle is an identity (v-gn = v-n + n-gn along Y).
     Returns H (n_vars, n_latent) and the latent variables: the variables off any cycle, and
-    for each graph component with cycles the edges of a spanning tree. Every variable is
-    H @ latent, so the identities hold exactly. Left and right measures share a variable,
-    so landmarks are taken without their side (a bilateral width joins two points).
+    for each graph component with cycles the edges of a breadth-first spanning tree. Every
+    variable is H @ latent, so the identities hold exactly. Left and right measures share a
+    variable, so landmarks are taken without their side (a bilateral width joins two points).
     Also returns the variables of components with cycles, and their latent columns.
     """
     def node(m, lid: str) -> str:
@@ -207,49 +208,48 @@ def chain_structure(mset: MeasurementSet, variable_of: np.ndarray,
         for k, m in enumerate(mset.measurements):
             if m.axis == axis:
                 edges[int(variable_of[k])] = (node(m, m.a), node(m, m.b))
-        adjacency: dict[str, list[tuple[str, int, float]]] = {}
+        if not edges:
+            continue
+        names = list(dict.fromkeys(n for pair in edges.values() for n in pair))
+        at = {name: j for j, name in enumerate(names)}
+        edge_var: dict[tuple[int, int], tuple[int, float]] = {}
         for var, (a, b) in edges.items():
-            adjacency.setdefault(a, []).append((b, var, 1.0))
-            adjacency.setdefault(b, []).append((a, var, -1.0))
-        seen: set[str] = set()
-        for root in adjacency:
-            if root in seen:
-                continue
-            # Breadth-first spanning tree; path[n] = coordinate(root) - coordinate(n) in tree edges.
-            path = {root: {}}
-            component_edges, tree_edges = set(), set()
-            queue = [root]
-            seen.add(root)
-            while queue:
-                u = queue.pop(0)
-                for w, var, sign in adjacency[u]:
-                    component_edges.add(var)
-                    if w not in seen:
-                        seen.add(w)
-                        tree_edges.add(var)
-                        step = dict(path[u])
-                        step[var] = step.get(var, 0.0) + sign  # coord(u) - coord(w) = sign * var
-                        path[w] = step
-                        queue.append(w)
-            if len(component_edges) == len(tree_edges):
-                continue  # no cycle: its variables stay free
+            edge_var.setdefault((at[a], at[b]), (var, 1.0))  # coord(a) - coord(b) = +var
+            edge_var.setdefault((at[b], at[a]), (var, -1.0))
+        rows, cols = zip(*edge_var)
+        graph = csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(len(names), len(names)))
+        n_components, label = connected_components(graph, directed=False)
+        for c in range(n_components):
+            members = np.where(label == c)[0]
+            component_edges = {var for var, (a, b) in edges.items() if label[at[a]] == c}
+            if len(component_edges) == len(members) - 1:
+                continue  # a tree: no cycle, its variables stay free
+            order, predecessor = breadth_first_order(graph, int(members[0]), directed=False)
+            # path[n] = coordinate(root) - coordinate(n), as a sum of tree edges.
+            path: dict[int, dict[int, float]] = {int(order[0]): {}}
+            for w in order[1:]:
+                u = int(predecessor[w])
+                var, sign = edge_var[(u, int(w))]
+                step = dict(path[u])
+                step[var] = step.get(var, 0.0) + sign
+                path[int(w)] = step
             in_cycle.update(component_edges)
             for var in component_edges:
                 a, b = edges[var]
                 combo: dict[int, float] = {}
-                for t, c in path[b].items():
-                    combo[t] = combo.get(t, 0.0) + c
-                for t, c in path[a].items():
-                    combo[t] = combo.get(t, 0.0) - c
-                tree_of[var] = [(t, c) for t, c in combo.items() if abs(c) > 1e-12]
+                for t, coef in path[at[b]].items():
+                    combo[t] = combo.get(t, 0.0) + coef
+                for t, coef in path[at[a]].items():
+                    combo[t] = combo.get(t, 0.0) - coef
+                tree_of[var] = [(t, coef) for t, coef in combo.items() if abs(coef) > 1e-12]
     tree_vars = {t for combo in tree_of.values() for t, _ in combo}
     latent = [v for v in range(n_vars) if v not in in_cycle or v in tree_vars]
     col = {v: j for j, v in enumerate(latent)}
     H = np.zeros((n_vars, len(latent)))
     for v in range(n_vars):
         if v in tree_of:
-            for t, c in tree_of[v]:
-                H[v, col[t]] += c
+            for t, coef in tree_of[v]:
+                H[v, col[t]] += coef
         else:
             H[v, col[v]] = 1.0
     return H, latent, sorted(in_cycle), [col[v] for v in sorted(tree_vars)]
@@ -371,23 +371,11 @@ class GaussianModel:
         var_cov = H @ latent_cov @ H.T
         # Paired measures on one cycle share an asymmetry draw, so each side's chain still
         # adds up (os-or = os-ps + ps-pi + pi-or on the left and on the right).
-        parent = list(range(n_vars))
-
-        def find(x: int) -> int:
-            while parent[x] != x:
-                parent[x] = parent[parent[x]]
-                x = parent[x]
-            return x
-        for j in cycle_latent:
-            nz = [int(i) for i in np.nonzero(np.abs(H[:, j]) > 1e-9)[0] if paired[i]]
-            for i in nz[1:]:
-                parent[find(i)] = find(nz[0])
-        roots = sorted({find(v) for v in range(n_vars) if paired[v]})
-        group_of_var = {v: roots.index(find(v)) for v in range(n_vars) if paired[v]}
-        asym_group = np.array([group_of_var.get(int(variable_of[k]), -1) for k in range(len(mset))])
+        asym_group = asymmetry_groups(H, cycle_latent, paired)[variable_of]
+        n_asym_groups = int(asym_group.max()) + 1 if (asym_group >= 0).any() else 0
         # A side may scale its deviation only off the identities, which must add up per side.
         spread[np.isin(variable_of, cycle_vars)] = 1.0
-        return cls(mset, norms, variable_of, offset, spread, side_sign, asym_group, len(roots), H, latent_mean, factor,
+        return cls(mset, norms, variable_of, offset, spread, side_sign, asym_group, n_asym_groups, H, latent_mean, factor,
                    H @ latent_mean, np.sqrt(np.clip(np.diag(var_cov), 0, None)), var_cov, source)
 
     ARRAYS = ("variable_of", "offset", "spread", "side_sign", "asym_group", "H", "latent_mean", "factor", "mean",
@@ -396,34 +384,25 @@ class GaussianModel:
     @classmethod
     def cached(cls, pop: Population, sex: str, base_values: dict[str, float], mset: MeasurementSet,
                pops: dict[str, Population]) -> "GaussianModel":
-        """`build`, through a disk cache keyed by everything the model depends on."""
-        from crowdface.anthropometry.measurements import DATA_FILE
-        from crowdface.geometry.rig import cache_dir
+        """`build`, through the disk cache, keyed by everything the model depends on."""
+        key = key_of({"version": MODEL_VERSION, "pop": pop.id, "sex": sex,
+                      "pops": {p.id: p.version for p in pops.values()},
+                      "base": {k: round(v, 6) for k, v in sorted(base_values.items())},
+                      "measurements": file_digest(MEASUREMENT_FILE)})
+        built: list[GaussianModel] = []
 
-        key_doc = {"version": MODEL_VERSION, "pop": pop.id, "sex": sex, "pops": {p.id: p.version for p in pops.values()},
-                   "base": {k: round(v, 6) for k, v in sorted(base_values.items())},
-                   "measurements": hashlib.sha256(DATA_FILE.read_bytes()).hexdigest()}
-        key = hashlib.sha256(json.dumps(key_doc, sort_keys=True).encode()).hexdigest()[:24]
-        path = cache_dir() / "models" / f"gaussian-{key}.npz"
-        if path.exists():
-            try:
-                z = np.load(path)
-                arrays = {name: z[name] for name in cls.ARRAYS}
-                norms = complete_norms(pop, sex, base_values, mset, pops)
-                return cls(mset, norms, n_asym_groups=int(z["n_asym_groups"]),
-                           correlation_source=str(z["correlation_source"]), **arrays)
-            except (OSError, ValueError, KeyError):
-                pass  # a damaged entry is rebuilt
-        model = cls.build(pop, sex, base_values, mset, pops)
-        try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_name(path.stem + f".{os.getpid()}.tmp.npz")
-            np.savez(tmp, n_asym_groups=model.n_asym_groups, correlation_source=model.correlation_source,
-                     **{name: getattr(model, name) for name in cls.ARRAYS})
-            tmp.replace(path)
-        except OSError:
-            pass  # an unwritable cache only costs a rebuild
-        return model
+        def build() -> dict[str, np.ndarray]:
+            built.append(cls.build(pop, sex, base_values, mset, pops))
+            model = built[0]
+            return {"n_asym_groups": np.array(model.n_asym_groups),
+                    "correlation_source": np.array(model.correlation_source),
+                    **{name: getattr(model, name) for name in cls.ARRAYS}}
+
+        arrays = cached_arrays("models", f"gaussian-{key}", build)
+        if built:
+            return built[0]
+        return cls(mset, complete_norms(pop, sex, base_values, mset, pops), n_asym_groups=int(arrays["n_asym_groups"]),
+                   correlation_source=str(arrays["correlation_source"]), **{name: arrays[name] for name in cls.ARRAYS})
 
     def model_mean(self) -> np.ndarray:
         """Expected value (M,) of each measurement."""
@@ -467,6 +446,24 @@ class GaussianModel:
         centre = self.mean[self.variable_of]
         values = (centre + self.offset + self.spread * (x[self.variable_of] - centre)) * factor
         return bound_asymmetry(values, self.mset.left_rows, self.mset.right_rows)
+
+
+def asymmetry_groups(H: np.ndarray, cycle_latent: list[int], paired: np.ndarray) -> np.ndarray:
+    """Per variable, its asymmetry draw (-1 when unpaired): paired variables that share a
+    latent tree edge are one group, so each side's identity chain still adds up."""
+    n = len(H)
+    rows, cols = [], []
+    for j in cycle_latent:
+        nz = [int(i) for i in np.nonzero(np.abs(H[:, j]) > 1e-9)[0] if paired[i]]
+        rows += nz[:1] * (len(nz) - 1)
+        cols += nz[1:]
+    graph = csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(n, n))
+    _count, label = connected_components(graph, directed=False)
+    # Number the groups of paired variables 0, 1, ... in order of their first variable.
+    first = {}
+    for v in np.where(paired)[0]:
+        first.setdefault(int(label[v]), len(first))
+    return np.array([first[int(label[v])] if paired[v] else -1 for v in range(n)], dtype=int)
 
 
 def bound_asymmetry(values: np.ndarray, left: np.ndarray, right: np.ndarray,

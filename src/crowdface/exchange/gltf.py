@@ -1,8 +1,7 @@
-"""Exports: OBJ (+ one shared MTL) per member, GLB per member, and one gallery GLB.
+"""glTF 2.0 binary (GLB): one file per member, and one gallery of every member's bust.
 
-Units: OBJ positions are millimetres (the header says so); glTF positions are metres,
-Y up, as the glTF 2.0 specification requires. Every member shares the base mesh's
-topology and UV layout, so the static parts (UVs, faces, glTF indices) are built once.
+Units: metres, Y up, as the glTF 2.0 specification requires. Every member shares the base
+mesh's topology and UV layout (exchange.topology), so UVs and indices are built once.
 """
 
 from __future__ import annotations
@@ -10,89 +9,10 @@ from __future__ import annotations
 import json
 import math
 import struct
-from dataclasses import dataclass
 
 import numpy as np
-import scipy.sparse as sp
 
-from crowdface.geometry.basemesh import BaseMesh
-
-MTL_NAME = "crowd.mtl"
-MATERIAL = "crowdface_skin"
-SKIN_RGBA = [0.80, 0.64, 0.55, 1.0]
-
-
-@dataclass
-class Topology:
-    """The static part of an export: which vertices, polygons and UVs it keeps."""
-
-    vertices: np.ndarray  # kept vertex ids (into the base mesh)
-    faces: list[np.ndarray]  # polygons over kept vertices (renumbered)
-    face_uvs: list[np.ndarray]
-    uvs: np.ndarray
-    triangles: np.ndarray  # (T, 3) over kept vertices
-    # glTF wants one UV per vertex: corners are split where a vertex has several UVs.
-    gl_source: np.ndarray  # (G,) kept-vertex index of each glTF vertex
-    gl_uv: np.ndarray  # (G, 2) glTF UVs (V flipped: glTF's origin is top-left)
-    gl_indices: np.ndarray  # (T*3,) uint32
-    obj_static: str  # the vt and f lines, identical for every member
-    corner_sum: object  # sparse (V_kept, T): sums triangle normals into vertex normals
-
-
-def build_topology(base: BaseMesh, keep: np.ndarray | None = None) -> Topology:
-    n_all = len(base.positions)
-    keep_mask = np.ones(n_all, bool) if keep is None else np.isin(np.arange(n_all), keep)
-    faces, face_uvs = [], []
-    for f, t in zip(base.faces, base.face_uvs):
-        if keep_mask[f].all():
-            faces.append(f)
-            face_uvs.append(t)
-    used = np.unique(np.concatenate(faces))
-    new_id = np.full(n_all, -1)
-    new_id[used] = np.arange(len(used))
-    faces = [new_id[f] for f in faces]
-    tris, tri_uv = [], []
-    for f, t in zip(faces, face_uvs):
-        for j in range(1, len(f) - 1):
-            tris.append((f[0], f[j], f[j + 1]))
-            tri_uv.append((t[0], t[j], t[j + 1]) if len(t) == len(f) else (-1, -1, -1))
-    tris = np.asarray(tris, dtype=np.int64)
-    tri_uv = np.asarray(tri_uv, dtype=np.int64)
-    pairs = np.stack([tris.ravel(), tri_uv.ravel()], axis=1)
-    unique, inverse = np.unique(pairs, axis=0, return_inverse=True)
-    uvs = base.uvs
-    gl_uv = np.where(unique[:, 1:2] >= 0, uvs[np.maximum(unique[:, 1], 0)], 0.0)
-    gl_uv = np.c_[gl_uv[:, 0], 1.0 - gl_uv[:, 1]]
-    lines = ["\n".join(f"vt {u:.6f} {v:.6f}" for u, v in uvs), f"usemtl {MATERIAL}", "s 1"]
-    lines.append("\n".join("f " + " ".join(f"{a + 1}/{b + 1}" for a, b in zip(f, t)) for f, t in zip(faces, face_uvs)))
-    corner_sum = sp.csr_matrix((np.ones(tris.size), (tris.ravel(), np.repeat(np.arange(len(tris)), 3))),
-                               shape=(len(used), len(tris)))
-    return Topology(used, faces, face_uvs, uvs, tris, unique[:, 0], gl_uv.astype(np.float32),
-                    inverse.ravel().astype(np.uint32), "\n".join(lines) + "\n", corner_sum)
-
-
-def obj_text(topology: Topology, positions_mm: np.ndarray, name: str) -> str:
-    """OBJ of one member: positions (V, 3) in mm over the whole base mesh."""
-    p = positions_mm[topology.vertices]
-    header = (f"# crowdface member {name}\n# units: millimetres; Y up, Z forward, +X the subject's left\n"
-              f"mtllib {MTL_NAME}\no {name}\n")
-    verts = "\n".join(f"v {x:.4f} {y:.4f} {z:.4f}" for x, y, z in p.tolist())
-    return header + verts + "\n" + topology.obj_static
-
-
-def mtl_text() -> str:
-    r, g, b, _a = SKIN_RGBA
-    return (f"# crowdface shared material: every member uses the base mesh's UV layout\n"
-            f"newmtl {MATERIAL}\nKd {r:.3f} {g:.3f} {b:.3f}\nKa 0 0 0\nKs 0.05 0.05 0.05\nNs 20\nd 1\nillum 2\n")
-
-
-def vertex_normals(positions: np.ndarray, topology: Topology) -> np.ndarray:
-    """Area-weighted vertex normals of the kept vertices."""
-    t = topology.triangles
-    a = positions[t[:, 0]]
-    fn = np.cross(positions[t[:, 1]] - a, positions[t[:, 2]] - a)
-    n = topology.corner_sum @ fn
-    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+from crowdface.exchange.topology import SKIN_MATERIAL, SKIN_RGBA, Topology
 
 
 class _GlbBuilder:
@@ -149,7 +69,7 @@ ARRAY_BUFFER, ELEMENT_ARRAY_BUFFER = 34962, 34963
 
 
 def _material() -> list[dict]:
-    return [{"name": MATERIAL, "pbrMetallicRoughness": {"baseColorFactor": SKIN_RGBA, "metallicFactor": 0.0,
+    return [{"name": SKIN_MATERIAL, "pbrMetallicRoughness": {"baseColorFactor": SKIN_RGBA, "metallicFactor": 0.0,
                                                           "roughnessFactor": 0.6}}]
 
 
@@ -158,7 +78,7 @@ def _member_attributes(builder: _GlbBuilder, topology: Topology, positions_mm: n
     """POSITION and NORMAL accessors; `positions_mm` covers the whole base mesh, or only the
     topology's kept vertices (as the gallery keeps them)."""
     kept = positions_mm if len(positions_mm) == len(topology.vertices) else positions_mm[topology.vertices]
-    normals = vertex_normals(kept, topology)[topology.gl_source].astype(np.float32)
+    normals = topology.vertex_normals(kept)[topology.gl_source].astype(np.float32)
     pos = ((kept[topology.gl_source] - np.array([0.0, ground_mm, 0.0])) / 1000.0).astype(np.float32)
     return {"POSITION": builder.add(pos, FLOAT, "VEC3", ARRAY_BUFFER, minmax=True),
             "NORMAL": builder.add(normals, FLOAT, "VEC3", ARRAY_BUFFER)}
@@ -184,7 +104,7 @@ def _quantized_attributes(builder: _GlbBuilder, topology: Topology, positions_mm
     node's translation and uniform scale undo it; 5 um steps), normals as normalised int8.
     A third of the float32 size, which matters for a gallery of thousands."""
     kept = positions_mm if len(positions_mm) == len(topology.vertices) else positions_mm[topology.vertices]
-    normals = vertex_normals(kept, topology)[topology.gl_source]
+    normals = topology.vertex_normals(kept)[topology.gl_source]
     pos = (kept[topology.gl_source] - np.array([0.0, ground_mm, 0.0])) / 1000.0
     lo, hi = pos.min(axis=0), pos.max(axis=0)
     centre = (lo + hi) / 2

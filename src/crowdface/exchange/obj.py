@@ -1,6 +1,6 @@
 """Wavefront OBJ reading and writing (positions, UVs, polygon faces, groups).
 
-Only what a base mesh needs: `v`, `vt`, `f` with `v/vt` or `v` indices, and `g`
+Reading: only what a base mesh needs: `v`, `vt`, `f` with `v/vt` or `v` indices, and `g`
 groups. Faces keep their original arity (MakeHuman's base mesh is quads) so an
 export can hand the artist the same polygons they started from.
 """
@@ -79,3 +79,22 @@ def read_obj(path: Path) -> ObjMesh:
         names[gid] = name
     return ObjMesh(pos, np.asarray(uvs, dtype=np.float64).reshape(-1, 2), faces, face_uvs,
                    np.asarray(face_groups, dtype=np.int64), names)
+
+
+MTL_NAME = "crowd.mtl"
+
+
+def obj_text(topology, positions_mm: np.ndarray, name: str) -> str:
+    """OBJ of one member (an exchange.topology.Topology): positions (V, 3) in mm over the whole base mesh."""
+    p = positions_mm[topology.vertices]
+    header = (f"# crowdface member {name}\n# units: millimetres; Y up, Z forward, +X the subject's left\n"
+              f"mtllib {MTL_NAME}\no {name}\n")
+    verts = "\n".join(f"v {x:.4f} {y:.4f} {z:.4f}" for x, y, z in p.tolist())
+    return header + verts + "\n" + topology.obj_static
+
+
+def mtl_text(material: str, rgba: list[float]) -> str:
+    r, g, b, _a = rgba
+    return (f"# crowdface shared material: every member uses the base mesh's UV layout\n"
+            f"newmtl {material}\nKd {r:.3f} {g:.3f} {b:.3f}\nKa 0 0 0\nKs 0.05 0.05 0.05\nNs 20\nd 1\nillum 2\n")
+

@@ -55,35 +55,7 @@ def render_view(positions: np.ndarray, triangles: np.ndarray, yaw_degrees: float
     fill /= np.linalg.norm(fill)
     shade = 0.18 + 0.62 * np.clip(normals @ key, 0, 1) + 0.25 * np.clip(normals @ fill, 0, 1)
 
-    zbuf = np.full((size, size), -np.inf)
-    image = np.full((size, size), 0.93)
-    x0, y0, x1, y1 = sx[tri[:, 0]], sy[tri[:, 0]], sx[tri[:, 1]], sy[tri[:, 1]]
-    x2, y2 = sx[tri[:, 2]], sy[tri[:, 2]]
-    xmin = np.clip(np.floor(np.minimum(np.minimum(x0, x1), x2)), 0, size - 1).astype(int)
-    xmax = np.clip(np.ceil(np.maximum(np.maximum(x0, x1), x2)), 0, size - 1).astype(int)
-    ymin = np.clip(np.floor(np.minimum(np.minimum(y0, y1), y2)), 0, size - 1).astype(int)
-    ymax = np.clip(np.ceil(np.maximum(np.maximum(y0, y1), y2)), 0, size - 1).astype(int)
-    z0, z1, z2 = depth[tri[:, 0]], depth[tri[:, 1]], depth[tri[:, 2]]
-    for i in range(len(tri)):
-        if xmax[i] < xmin[i] or ymax[i] < ymin[i]:
-            continue
-        gx, gy = np.meshgrid(np.arange(xmin[i], xmax[i] + 1) + 0.5, np.arange(ymin[i], ymax[i] + 1) + 0.5)
-        d = (y1[i] - y2[i]) * (x0[i] - x2[i]) + (x2[i] - x1[i]) * (y0[i] - y2[i])
-        if abs(d) < 1e-12:
-            continue
-        w0 = ((y1[i] - y2[i]) * (gx - x2[i]) + (x2[i] - x1[i]) * (gy - y2[i])) / d
-        w1 = ((y2[i] - y0[i]) * (gx - x2[i]) + (x0[i] - x2[i]) * (gy - y2[i])) / d
-        w2 = 1 - w0 - w1
-        inside = (w0 >= -1e-6) & (w1 >= -1e-6) & (w2 >= -1e-6)
-        if not inside.any():
-            continue
-        z = w0 * z0[i] + w1 * z1[i] + w2 * z2[i]
-        rows = gy.astype(int)
-        cols = gx.astype(int)
-        region = zbuf[rows, cols]
-        win = inside & (z > region)
-        zbuf[rows[win], cols[win]] = z[win]
-        image[rows[win], cols[win]] = shade[i]
+    zbuf, image = _rasterise(sx, sy, depth, tri, shade, size)
     rgb = np.stack([image * 0.95, image * 0.86, image * 0.80], axis=-1)
     img = Image.fromarray((np.clip(rgb, 0, 1) * 255).astype(np.uint8), "RGB")
     if markers is not None and len(markers):
@@ -97,6 +69,89 @@ def render_view(positions: np.ndarray, triangles: np.ndarray, yaw_degrees: float
             draw.ellipse([px - r, py - r, px + r, py + r],
                          fill=(220, 30, 30) if visible else None, outline=(220, 30, 30))
     return img
+
+
+# Upper bound on (triangle, pixel) candidate pairs held at once: about a dozen
+# float64/int64 arrays of this length, i.e. tens of MB whatever the mesh or view size.
+_PAIR_CHUNK = 1 << 18
+
+
+def _rasterise(sx: np.ndarray, sy: np.ndarray, depth: np.ndarray, tri: np.ndarray,
+               shade: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
+    """Z-buffer `tri` (already culled) into a (size, size) depth buffer and shade image.
+
+    Hand-written on purpose: no maintained pure-numpy rasteriser fits, and the usual
+    renderers (pyrender, moderngl, Open3D) need OpenGL or a display, which headless
+    CI and report generation do not have.
+
+    Every triangle's bounding box is flattened into one sequence of candidate pairs in
+    triangle order, processed in fixed-size chunks so memory does not grow with the
+    mesh or the image. The arithmetic is the same expression, in the same order, as the
+    per-triangle loop this replaces, so the output is bit-identical to it.
+    """
+    zbuf = np.full(size * size, -np.inf)
+    image = np.full(size * size, 0.93)
+    x0, y0, x1, y1 = sx[tri[:, 0]], sy[tri[:, 0]], sx[tri[:, 1]], sy[tri[:, 1]]
+    x2, y2 = sx[tri[:, 2]], sy[tri[:, 2]]
+    d = (y1 - y2) * (x0 - x2) + (x2 - x1) * (y0 - y2)
+    ok = np.abs(d) >= 1e-12  # degenerate in screen space: nothing to draw, and w would divide by ~0
+    x0, y0, x1, y1, x2, y2, d = x0[ok], y0[ok], x1[ok], y1[ok], x2[ok], y2[ok], d[ok]
+    z0, z1, z2 = depth[tri[ok, 0]], depth[tri[ok, 1]], depth[tri[ok, 2]]
+    shade = shade[ok]
+    if not len(d):
+        return zbuf.reshape(size, size), image.reshape(size, size)
+    xmin = np.clip(np.floor(np.minimum(np.minimum(x0, x1), x2)), 0, size - 1).astype(np.int64)
+    xmax = np.clip(np.ceil(np.maximum(np.maximum(x0, x1), x2)), 0, size - 1).astype(np.int64)
+    ymin = np.clip(np.floor(np.minimum(np.minimum(y0, y1), y2)), 0, size - 1).astype(np.int64)
+    ymax = np.clip(np.ceil(np.maximum(np.maximum(y0, y1), y2)), 0, size - 1).astype(np.int64)
+    width = xmax - xmin + 1
+    area = width * (ymax - ymin + 1)
+    ends = np.cumsum(area)
+    begins = ends - area
+    # Per-triangle edge coefficients, the same subtractions the loop did as scalars.
+    a0, b0 = y1 - y2, x2 - x1
+    a1, b1 = y2 - y0, x0 - x2
+    total = int(ends[-1])
+    for lo in range(0, total, _PAIR_CHUNK):
+        hi = min(lo + _PAIR_CHUNK, total)
+        first = int(np.searchsorted(ends, lo, side="right"))
+        last = int(np.searchsorted(ends, hi - 1, side="right"))
+        counts = area[first:last + 1].copy()
+        counts[0] -= lo - begins[first]
+        counts[-1] -= ends[last] - hi
+        t = np.repeat(np.arange(first, last + 1), counts)
+        local = np.arange(lo, hi) - begins[t]
+        row = ymin[t] + local // width[t]
+        col = xmin[t] + local % width[t]
+        gx = col + 0.5
+        gy = row + 0.5
+        dx, dy = gx - x2[t], gy - y2[t]
+        dt = d[t]
+        w0 = (a0[t] * dx + b0[t] * dy) / dt
+        w1 = (a1[t] * dx + b1[t] * dy) / dt
+        w2 = 1 - w0 - w1
+        inside = (w0 >= -1e-6) & (w1 >= -1e-6) & (w2 >= -1e-6)
+        if not inside.any():
+            continue
+        t, w0, w1, w2 = t[inside], w0[inside], w1[inside], w2[inside]
+        z = w0 * z0[t] + w1 * z1[t] + w2 * z2[t]
+        pix = row[inside] * size + col[inside]
+        # The loop let a triangle win only on strictly greater depth, so per pixel the
+        # nearest z wins and, on an exact tie, the earliest triangle. lexsort is stable and
+        # pairs arrive in triangle order, so the first entry of each pixel run is that winner;
+        # NaN depths sort last and then fail the > test below, as they did in the loop.
+        order = np.lexsort((-z, pix))
+        pix_sorted = pix[order]
+        head = np.empty(len(order), dtype=bool)
+        head[0] = True
+        np.not_equal(pix_sorted[1:], pix_sorted[:-1], out=head[1:])
+        best = order[head]
+        pix_best, z_best = pix[best], z[best]
+        # Chunks are in triangle order too, so a later chunk must beat earlier ones strictly.
+        win = z_best > zbuf[pix_best]
+        zbuf[pix_best[win]] = z_best[win]
+        image[pix_best[win]] = shade[t[best[win]]]
+    return zbuf.reshape(size, size), image.reshape(size, size)
 
 
 def contact_sheet(tiles: list[tuple[str, list[Image.Image]]], columns: int = 4) -> Image.Image:

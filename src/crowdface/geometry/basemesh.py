@@ -12,7 +12,6 @@ wheel, and `data/makehuman_landmarks.json`.
 
 from __future__ import annotations
 
-import hashlib
 import importlib.util
 import json
 from dataclasses import dataclass
@@ -21,10 +20,11 @@ from pathlib import Path
 
 import numpy as np
 
+from crowdface.cache import bytes_digest, file_digest
+from crowdface.data import DEFAULT_LANDMARK_FILE
 from crowdface.errors import CrowdfaceError
 from crowdface.exchange.obj import read_obj
-
-from crowdface.data import DEFAULT_LANDMARK_FILE
+from crowdface.geometry.mesh import fan_triangulate
 
 LANDMARK_FORMAT = "crowdface-landmarks/1"
 
@@ -68,23 +68,22 @@ class BaseMesh:
     mesh_file: Path
     mesh_unit_mm: float
     fingerprint: str  # changes when mesh or landmark file changes; keys the rig cache
+    obj_vertex: np.ndarray  # (V,) each kept vertex's 0-based index in the OBJ file
 
     def landmark_positions(self, positions: np.ndarray | None = None) -> dict[str, np.ndarray]:
         pos = self.positions if positions is None else positions
         return {k: (pos[lm.vertices] * lm.weights[:, None]).sum(0) for k, lm in self.landmarks.items()}
 
+    def require_landmarks(self, landmark_ids) -> None:
+        """Refuse a base mesh whose landmark file lacks any of `landmark_ids`."""
+        missing = [lid for lid in landmark_ids if lid not in self.landmarks]
+        if missing:
+            raise CrowdfaceError(f"landmark file {self.landmark_file} lacks landmark(s) {', '.join(missing)}")
+
     @property
     def skin_triangles(self) -> np.ndarray:
         n = self.skin_vertex_count
         return self.triangles[(self.triangles < n).all(axis=1)]
-
-
-def _triangulate(faces: list[np.ndarray]) -> np.ndarray:
-    return np.asarray([(f[0], f[j], f[j + 1]) for f in faces for j in range(1, len(f) - 1)], dtype=np.int64)
-
-
-def _sha(path: Path) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
 def read_landmark_file(path: Path) -> dict:
@@ -158,7 +157,7 @@ def _load_cached(mesh_path_s: str, landmark_path_s: str) -> BaseMesh:
     face_uvs = [new_uv[t] if len(t) else t for t in face_uvs]
     scale = float(doc["mesh_unit_mm"])
     positions = obj.positions[old_ids] * scale
-    triangles = _triangulate(faces)
+    triangles = fan_triangulate(faces)
 
     landmarks: dict[str, Landmark] = {}
     for lid, spec in doc["landmarks"].items():
@@ -176,10 +175,33 @@ def _load_cached(mesh_path_s: str, landmark_path_s: str) -> BaseMesh:
         landmarks[lid] = Landmark(lid, new_of_old[verts], weights)
 
     rigid = {name: new_of_old[part_old[name]] for name in doc.get("rigid_groups", []) if name in part_old}
-    fingerprint = hashlib.sha256((_sha(mesh_path) + _sha(landmark_path)).encode()).hexdigest()[:16]
+    fingerprint = bytes_digest((file_digest(mesh_path) + file_digest(landmark_path)).encode(), 16)
     return BaseMesh(
         name=doc.get("name", mesh_path.stem), positions=positions, uvs=obj.uvs[uv_ids], faces=faces,
         face_uvs=face_uvs, triangles=triangles, skin_vertex_count=len(skin), rigid_parts=rigid,
         rigid_follow={k: list(v) for k, v in doc.get("rigid_follow", {}).items()}, landmarks=landmarks,
         landmark_file=landmark_path,
-        mesh_file=mesh_path, mesh_unit_mm=scale, fingerprint=fingerprint)
+        mesh_file=mesh_path, mesh_unit_mm=scale, fingerprint=fingerprint, obj_vertex=old_ids)
+
+
+def base_values(mesh_path: Path | None, landmark_path: Path | None, mset) -> dict[str, float]:
+    """The base mesh's own measurement values (mm): the thesis's initial values.
+
+    The default pair records them in its landmark file, so sampling alone needs no mesh."""
+    if mesh_path is None and landmark_path is None:
+        recorded = read_landmark_file(DEFAULT_LANDMARK_FILE).get("base_measurements_mm", {})
+        if all(mid in recorded for mid in mset.ids):
+            return {mid: float(recorded[mid]) for mid in mset.ids}
+    return measure_base_mesh(load_base_mesh(mesh_path, landmark_path), mset)
+
+
+def measure_base_mesh(base: BaseMesh, mset) -> dict[str, float]:
+    base.require_landmarks(mset.landmark_ids)
+    positions = base.landmark_positions()
+    values = mset.measure(np.array([positions[lid] for lid in mset.landmark_ids]))
+    bad = [mid for mid, v in zip(mset.ids, values) if not v > 0]
+    if bad:
+        raise CrowdfaceError(f"base mesh {base.mesh_file}: measurement(s) {', '.join(bad)} are not positive; "
+                             "check the landmark file's orientation (Y up, Z forward, +X the subject's left)")
+    return dict(zip(mset.ids, (float(v) for v in values)))
+

@@ -1,16 +1,18 @@
 """The deformation rig: landmark displacements (mm) -> vertex displacements (mm), one linear map.
 
 The thesis blends three Maya deformers (joints for eyes and mouth, a local and a global
-harmonic cage). crowdface builds the same behaviour as one operator computed once per
-base mesh and cached on disk, so it runs anywhere numpy runs:
+harmonic cage). crowdface replaces them with one linear operator computed once per base
+mesh and cached on disk, so it runs anywhere numpy runs:
 
-1. Global part (the thesis's global cage): the least-squares affine map of the landmark
-   displacements, applied to the whole head, so head-size measures move the whole head.
-   It fades to zero down the neck with a smoothstep, and the body below stays unchanged.
-2. Local part (the thesis's local cage and joints): the rest of each landmark's
+1. Global part, in place of the thesis's global cage: the least-squares affine map of the
+   landmark displacements, applied to the whole head, so head-size measures move the whole
+   head. A cage could also bend the head; an affine map cannot, and what it leaves is the
+   local part's job. It fades to zero down the neck with a smoothstep, and the body below
+   stays unchanged.
+2. Local part, in place of the thesis's local cage and joints: the rest of each landmark's
    displacement, spread over the skin by biharmonic interpolation on the mesh (cotangent
-   Laplacian, lumped Voronoi mass; Jacobson et al. 2010/2011 "bounded biharmonic weights"
-   without the bounds). It minimises the surface's bending, so the skin stays smooth
+   Laplacian with barycentric lumped mass; Jacobson et al. 2010/2011 "bounded biharmonic
+   weights" without the bounds). It minimises the surface's bending, so the skin stays smooth
    around each landmark; it follows the surface, not space, so the upper and lower lids
    and lips (close in space, far apart on the surface) move independently; and it is
    exact: each landmark's own vertices (or barycentric point) land where the solver put
@@ -29,27 +31,26 @@ there) and are one sparse factorisation per mesh.
 
 from __future__ import annotations
 
-import hashlib
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.linalg import splu
 from scipy.spatial import cKDTree
 
-from crowdface.geometry.basemesh import BaseMesh
+from crowdface.cache import cached_arrays, key_of
 from crowdface.errors import CrowdfaceError
+from crowdface.geometry.basemesh import BaseMesh
+from crowdface.geometry.mesh import cotangent_laplacian
 
-RIG_VERSION = "rig-2"
-
-
-def cache_dir() -> Path:
-    import os
-
-    root = os.environ.get("CROWDFACE_CACHE") or os.path.join(
-        os.environ.get("XDG_CACHE_HOME", os.path.join(Path.home(), ".cache")), "crowdface")
-    return Path(root)
+RIG_VERSION = "rig-2"  # part of the cache key: bump when build_rig computes something else
+# Neck levels as fractions of the vertex-gnathion height (v-gn), so they scale with any
+# base mesh: nothing moves below NECK_FIXED_FRACTION under gnathion (on MakeHuman's mesh:
+# the neck just above the shoulders, where a collar would hide the seam), and the band
+# NECK_HELD_FRACTION above that is held in value and slope, so the neck joins the still
+# body with a continuous tangent.
+NECK_FIXED_FRACTION = 0.18
+NECK_HELD_FRACTION = 0.02
 
 
 @dataclass
@@ -83,36 +84,14 @@ class Rig:
         return out
 
 
-def cotangent_laplacian(positions: np.ndarray, triangles: np.ndarray, n: int) -> tuple[sp.csr_matrix, np.ndarray]:
-    """Cotangent Laplacian (negative semi-definite) and lumped (one third of area) mass."""
-    a, b, c = (positions[triangles[:, k]] for k in range(3))
-    rows, cols, vals = [], [], []
-    for (i, j, k), (p, q, r) in (((0, 1, 2), (a, b, c)), ((1, 2, 0), (b, c, a)), ((2, 0, 1), (c, a, b))):
-        # angle at p, opposite edge q-r
-        u, v = q - p, r - p
-        cross = np.linalg.norm(np.cross(u, v), axis=1)
-        cot = np.einsum("ij,ij->i", u, v) / np.maximum(cross, 1e-12)
-        cot = np.clip(cot, -10, 10) / 2
-        qi, ri = triangles[:, j], triangles[:, k]
-        rows += [qi, ri]
-        cols += [ri, qi]
-        vals += [cot, cot]
-    rows, cols, vals = np.concatenate(rows), np.concatenate(cols), np.concatenate(vals)
-    off = sp.coo_matrix((vals, (rows, cols)), shape=(n, n)).tocsr()
-    lap = off - sp.diags(np.asarray(off.sum(axis=1)).ravel())
-    area = np.linalg.norm(np.cross(b - a, c - a), axis=1) / 2
-    mass = np.bincount(triangles.ravel(), weights=np.repeat(area / 3, 3), minlength=n)
-    return lap, mass
-
-
 def neck_levels(base: BaseMesh, landmark_positions: dict[str, np.ndarray]) -> tuple[float, float]:
     """Below `fixed` nothing moves; between `fixed` and `full` the head's motion fades in.
 
-    Rule (any base mesh): full = gnathion's height; fixed = 18 % of the vertex-gnathion
-    height below it (on MakeHuman's mesh: the neck just above the shoulders).
+    Rule (any base mesh): full = gnathion's height; fixed = NECK_FIXED_FRACTION of the
+    vertex-gnathion height below it.
     """
     gn, v = landmark_positions["gn"][1], landmark_positions["v"][1]
-    return gn - 0.18 * (v - gn), gn
+    return gn - NECK_FIXED_FRACTION * (v - gn), gn
 
 
 def smoothstep(t: np.ndarray) -> np.ndarray:
@@ -128,9 +107,7 @@ def build_rig(base: BaseMesh, landmark_ids: list[str], handles: set[str] | None 
     the skin between them; it is carried along with the skin instead."""
     positions = base.positions
     lm = base.landmark_positions()
-    missing = [lid for lid in landmark_ids if lid not in lm]
-    if missing:
-        raise CrowdfaceError(f"landmark file {base.landmark_file} lacks {', '.join(missing)}")
+    base.require_landmarks(landmark_ids)
     fixed_y, full_y = neck_levels(base, lm)
     n_skin = base.skin_vertex_count
     skin_y = positions[:n_skin, 1]
@@ -146,7 +123,7 @@ def build_rig(base: BaseMesh, landmark_ids: list[str], handles: set[str] | None 
     Q = (lap.T @ sp.diags(1.0 / mass) @ lap).tocsc()
 
     # The bottom of the domain and one ring above it are held still (value and slope).
-    band = np.where(skin_y[domain] < fixed_y + 0.02 * (lm["v"][1] - lm["gn"][1]))[0]
+    band = np.where(skin_y[domain] < fixed_y + NECK_HELD_FRACTION * (lm["v"][1] - lm["gn"][1]))[0]
     held = np.zeros(n, bool)
     held[band] = True
     held[np.unique(lap[band].indices)] = True
@@ -210,27 +187,16 @@ def build_rig(base: BaseMesh, landmark_ids: list[str], handles: set[str] | None 
     return Rig(list(landmark_ids), base_lm, moving, weights, fade, anchor, affine_fit, positions.copy())
 
 
+RIG_ARRAYS = ("base_landmarks", "moving", "weights", "fade", "anchor", "affine_fit", "base_positions")
+
+
 def load_rig(base: BaseMesh, landmark_ids: list[str], handles: set[str] | None = None) -> Rig:
     """The rig for this base mesh, from the disk cache when it was built before."""
-    handle_key = ",".join(sorted(handles)) if handles is not None else "*"
-    key = hashlib.sha256((RIG_VERSION + base.fingerprint + ",".join(landmark_ids) + "|" + handle_key).encode()
-                         ).hexdigest()[:20]
-    path = cache_dir() / f"rig-{key}.npz"
-    if path.exists():
-        try:
-            z = np.load(path)
-            if len(z["base_positions"]) == len(base.positions):
-                return Rig(list(landmark_ids), z["base_landmarks"], z["moving"], z["weights"], z["fade"],
-                           z["anchor"], z["affine_fit"], z["base_positions"])
-        except (OSError, ValueError, KeyError):
-            pass  # a damaged cache entry is rebuilt below
-    rig = build_rig(base, landmark_ids, handles)
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp.npz")
-        np.savez(tmp, base_landmarks=rig.base_landmarks, moving=rig.moving, weights=rig.weights, fade=rig.fade,
-                 anchor=rig.anchor, affine_fit=rig.affine_fit, base_positions=rig.base_positions)
-        tmp.replace(path)
-    except OSError:
-        pass  # an unwritable cache only costs the rebuild next time
-    return rig
+    key = key_of([RIG_VERSION, base.fingerprint, list(landmark_ids), sorted(handles) if handles is not None else "*"])
+
+    def build() -> dict[str, np.ndarray]:
+        rig = build_rig(base, landmark_ids, handles)
+        return {name: getattr(rig, name) for name in RIG_ARRAYS}
+
+    arrays = cached_arrays("rigs", key, build, valid=lambda a: len(a["base_positions"]) == len(base.positions))
+    return Rig(list(landmark_ids), **{name: arrays[name] for name in RIG_ARRAYS})

@@ -1,15 +1,15 @@
 """crowdface studio: the thesis's user interface (Figures E.1, E.2) as a local web app.
 
-A small FastAPI app over the same engine functions as the CLI (crowdface.pipeline,
-crowdface.edit, crowdface.exchange.gltf): no rule is implemented twice. The front end
-(TypeScript + three.js, built by Vite from studio/web/) is served from
-crowdface/studio_static/. Crowds live in the studio's root directory, one folder each;
-every edit is written to that crowd's crowd.json atomically.
+A thin FastAPI shell over the typed crowd (`crowdface.crowd.Crowd`) and the engine
+functions the CLI uses (`crowdface.pipeline`, `crowdface.edit`): no rule is implemented
+twice. Request bodies are pydantic models (`studio.models`). The front end (TypeScript +
+three.js, built by Vite from studio/web/) is served from crowdface/studio/static/. Crowds
+live in the studio's root directory, one folder each; every edit is saved to that crowd's
+crowd.json atomically. Reads never change a crowd. Geometry crosses the wire in mm.
 """
 
 from __future__ import annotations
 
-import copy
 import re
 import threading
 import uuid
@@ -17,11 +17,19 @@ from pathlib import Path
 
 import numpy as np
 
-from crowdface.crowd import CROWD_FILE, CrowdSpec, read_crowd, write_crowd
+from crowdface.crowd import CROWD_FILE, Crowd, CrowdSpec, check_output_dir
 from crowdface.errors import CrowdfaceError
+# At module level: FastAPI reads the (postponed) annotations of the routes from these globals.
+from crowdface.studio.models import (CrowdRequest, DirectionRequest, ExportRequest, LandmarkRequest, RerollRequest,
+                                     ResetRequest, ValuesRequest, field_errors)
 
 STATIC_DIR = Path(__file__).parent / "static"
-STUDIO_MAX_SIZE = 5000  # members per crowd generated from the page
+STUDIO_MAX_SIZE = 5000  # members per crowd generated from the page: a few minutes on 2 cores
+# The slider's blend shape is a finite difference of the exact solve: 0.5 mm is well inside
+# the solver's linear range (faces stay within 0.05 mm of the exact solve per 1 mm step) and
+# far above its 1e-4 mm convergence, so the difference is not noise.
+DIRECTION_STEP_MM = 0.5
+CROWD_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]{0,63}")
 
 
 class Studio:
@@ -32,42 +40,41 @@ class Studio:
         self.root.mkdir(parents=True, exist_ok=True)
         self.jobs: dict[str, dict] = {}
         self.lock = threading.Lock()
-        self._docs: dict[str, tuple[int | None, dict]] = {}
+        self._crowds: dict[str, tuple[int | None, Crowd]] = {}
 
     def crowd_dir(self, name: str) -> Path:
-        if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_-]{0,63}", name or ""):
+        if not CROWD_NAME.fullmatch(name or ""):
             raise CrowdfaceError(f"'{name}' is not a crowd name (letters, digits, - and _)")
         return self.root / name
 
     def crowds(self) -> list[str]:
         return sorted(p.parent.name for p in self.root.glob(f"*/{CROWD_FILE}"))
 
-    def load(self, name: str) -> dict:
-        """The crowd's document, re-read only when crowd.json changed on disk."""
+    def _stamp(self, name: str) -> int | None:
         path = self.crowd_dir(name) / CROWD_FILE
-        stamp = path.stat().st_mtime_ns if path.exists() else None
-        cached = self._docs.get(name)
+        return path.stat().st_mtime_ns if path.exists() else None
+
+    def load(self, name: str) -> Crowd:
+        """The crowd, re-read only when crowd.json changed on disk."""
+        stamp = self._stamp(name)
+        cached = self._crowds.get(name)
         if cached is None or cached[0] != stamp:
-            cached = (stamp, read_crowd(self.crowd_dir(name)))
-            self._docs[name] = cached
+            cached = (stamp, Crowd.load(self.crowd_dir(name)))
+            self._crowds[name] = cached
         return cached[1]
 
-    def save(self, name: str, doc: dict) -> None:
-        write_crowd(self.crowd_dir(name), doc)
-        self._docs.pop(name, None)
+    def save(self, name: str, crowd: Crowd) -> None:
+        crowd.save(self.crowd_dir(name))
+        self._crowds[name] = (self._stamp(name), crowd)
 
     def start_generation(self, spec: CrowdSpec) -> str:
+        from crowdface.anthropometry.populations import load_populations
+        from crowdface.anthropometry.sampling import validate_request
         from crowdface.pipeline import generate_crowd
 
         out = self.crowd_dir(spec.name)
-        from crowdface.crowd import check_output_dir
-        from crowdface.anthropometry.populations import load_populations
-        from crowdface.anthropometry.sampling import SAMPLERS, validate_request
-
         check_output_dir(out, force=False)
         validate_request(spec.size, spec.female_percent, spec.mix, load_populations(), max_size=STUDIO_MAX_SIZE)
-        if spec.sampler not in SAMPLERS:
-            raise CrowdfaceError(f"unknown sampler '{spec.sampler}'")
         job = uuid.uuid4().hex[:12]
         self.jobs[job] = {"state": "running", "messages": [], "crowd": spec.name}
 
@@ -84,17 +91,19 @@ class Studio:
 
 
 def create_app(root: Path):
-    from fastapi import Body, FastAPI, HTTPException, Request
+    from fastapi import FastAPI, HTTPException, Request
+    from fastapi.exceptions import RequestValidationError
     from fastapi.responses import FileResponse, JSONResponse, Response
     from fastapi.staticfiles import StaticFiles
 
     from crowdface import edit
-    from crowdface.crowd import parse_mix
-    from crowdface.exchange.gltf import gallery_glb
-    from crowdface.geometry.engine import face_engine
     from crowdface.anthropometry.measurements import load_measurement_set
     from crowdface.anthropometry.populations import load_populations
     from crowdface.anthropometry.sampling import request_errors
+    from crowdface.exchange.atomic import atomic_write_bytes
+    from crowdface.exchange.gltf import gallery_glb
+    from crowdface.geometry.engine import BATCH
+    from crowdface.pipeline import GALLERY_FILE, export_meshes
 
     studio = Studio(root)
     app = FastAPI(title="crowdface studio")
@@ -104,9 +113,15 @@ def create_app(root: Path):
     async def crowdface_error(_request: Request, exc: CrowdfaceError):
         return JSONResponse(status_code=400, content={"error": str(exc)})
 
-    def bust():
-        engine = face_engine()
-        return engine, engine.bust_topology
+    @app.exception_handler(RequestValidationError)
+    async def invalid_body(_request: Request, exc: RequestValidationError):
+        errors = field_errors(exc.errors())
+        return JSONResponse(status_code=422, content={"error": "; ".join(f"{k}: {v}" for k, v in errors.items()),
+                                                      "errors": errors})
+
+    def mesh_response(positions_mm: np.ndarray, units: str = "mm") -> Response:
+        return Response(np.ascontiguousarray(positions_mm, dtype=np.float32).tobytes(),
+                        media_type="application/octet-stream", headers={"X-Units": units, "Cache-Control": "no-store"})
 
     @app.get("/api/state")
     def state():
@@ -120,48 +135,23 @@ def create_app(root: Path):
     def measurements():
         return load_measurement_set().as_json()
 
-    @app.get("/api/topology")
-    def topology():
-        """The bust every member shares: triangles over its vertices (mm positions come per member)."""
-        engine, top = bust()
-        return {"vertex_count": int(len(top.vertices)), "indices": top.triangles.ravel().tolist(), "units": "mm"}
-
     @app.post("/api/crowds")
-    def new_crowd(body: dict = Body(...)):
+    def new_crowd(body: CrowdRequest):
         errors = {}
-        name = str(body.get("name", "")).strip()
+        name = body.name.strip()
         try:
             studio.crowd_dir(name)
         except CrowdfaceError as exc:
             errors["name"] = str(exc)
-        try:
-            size = int(body.get("size", 0))
-        except (TypeError, ValueError):
-            errors["size"] = "size must be a whole number"
-            size = 0
-        try:
-            female = float(body.get("female", 50))
-        except (TypeError, ValueError):
-            errors["female"] = "the share of women must be a number"
-            female = 50.0
-        mix = body.get("mix") or {}
-        try:
-            mix = {str(k): float(v) for k, v in mix.items() if float(v) != 0} if isinstance(mix, dict) else parse_mix(mix)
-        except (TypeError, ValueError, CrowdfaceError):
-            errors["mix"] = "each population share must be a number"
-            mix = {}
+        mix = {pid: float(v) for pid, v in body.mix.items() if v != 0}
         # The same rules as the command line, reported per field.
-        for field, message in request_errors(size, female, mix, load_populations(), STUDIO_MAX_SIZE).items():
+        for field, message in request_errors(body.size, float(body.female), mix, load_populations(),
+                                             STUDIO_MAX_SIZE).items():
             errors.setdefault(field, message)
-        sampler = str(body.get("sampler", "gaussian"))
-        try:
-            seed = int(body.get("seed", 0))
-        except (TypeError, ValueError):
-            errors["seed"] = "the seed must be a whole number"
-            seed = 0
         if errors:
             return JSONResponse(status_code=422, content={"errors": errors})
-        spec = CrowdSpec(name=name, size=size, female_percent=female, mix=mix, seed=seed, sampler=sampler)
+        spec = CrowdSpec(name=name, size=body.size, female_percent=float(body.female), mix=mix, seed=body.seed,
+                         sampler=body.sampler)
         try:
             job = studio.start_generation(spec)
         except CrowdfaceError as exc:
@@ -177,106 +167,98 @@ def create_app(root: Path):
         return studio.jobs[job]
 
     @app.get("/api/crowds/{name}")
-    def crowd(name: str):
-        doc = studio.load(name)
-        return {"name": doc["name"], "spec": doc["spec"], "populations": doc["populations"],
-                "members": [{"id": m["id"], "sex": m["sex"], "population": m["population"]} for m in doc["members"]],
-                "faces": doc.get("faces", {})}
+    def crowd_summary(name: str):
+        crowd = studio.load(name)
+        return {"name": crowd.name, "spec": crowd.spec.as_json(), "populations": crowd.populations,
+                "faces": {"solver": crowd.faces.solver, "head_only": crowd.faces.head_only, **crowd.exports},
+                "base_mesh": crowd.base_mesh.name,
+                "members": [{"id": mid, "sex": sex, "population": pop}
+                            for mid, sex, pop in zip(crowd.ids, crowd.sexes, crowd.member_populations)]}
+
+    @app.get("/api/crowds/{name}/topology")
+    def topology(name: str):
+        """The bust every member of this crowd shares: triangles over its vertices (mm positions come per member)."""
+        top = studio.load(name).engine.bust_topology
+        return {"vertex_count": int(len(top.vertices)), "indices": top.triangles.ravel().tolist(), "units": "mm"}
+
+    def bust(crowd: Crowd, positions: np.ndarray) -> np.ndarray:
+        return positions[crowd.engine.bust_topology.vertices]
 
     @app.get("/api/crowds/{name}/members/{member_id}")
     def member(name: str, member_id: str):
         return edit.member_view(studio.load(name), member_id)
 
-    def mesh_response(doc: dict, member_record: dict) -> Response:
-        engine, top = bust()
-        positions = edit.member_mesh(doc, member_record, measure=False)[top.vertices].astype(np.float32)
-        return Response(positions.tobytes(), media_type="application/octet-stream",
-                        headers={"X-Units": "mm", "Cache-Control": "no-store"})
-
     @app.get("/api/crowds/{name}/members/{member_id}/mesh")
     def member_mesh(name: str, member_id: str):
-        doc = studio.load(name)
-        return mesh_response(doc, edit.find_member(doc, member_id)[1])
+        crowd = studio.load(name)
+        return mesh_response(bust(crowd, crowd.geometry(crowd.index_of(member_id)).positions))
 
     @app.post("/api/crowds/{name}/members/{member_id}/preview")
-    def preview(name: str, member_id: str, body: dict = Body(...)):
+    def preview(name: str, member_id: str, body: ValuesRequest):
         """The mesh for unsaved slider values (mm): nothing is written."""
-        doc = studio.load(name)
-        record = copy.deepcopy(edit.find_member(doc, member_id)[1])
-        values = body.get("values", {})
-        for mid, value in values.items():
-            load_measurement_set().get(mid)
-            if not float(value) > 0:
-                raise CrowdfaceError(f"{mid}: {value} is not a positive length in mm")
-            record["measurements"][mid]["requested"] = float(value)
-        return mesh_response(doc, record)
+        crowd = studio.load(name)
+        i = crowd.index_of(member_id)
+        return mesh_response(bust(crowd, crowd.geometry(i, edit.requested_row(crowd, i, body.values)).positions))
 
     @app.post("/api/crowds/{name}/members/{member_id}/direction")
-    def direction(name: str, member_id: str, body: dict = Body(...)):
+    def direction(name: str, member_id: str, body: DirectionRequest):
         """A slider as a blend shape: the bust's vertex motion per mm of the given measures
         (finite difference of the full solve + rig at the current values), float32 mm/mm."""
-        engine, top = bust()
-        doc = studio.load(name)
-        record = copy.deepcopy(edit.find_member(doc, member_id)[1])
-        measures = [str(m) for m in body.get("measures", [])]
-        for mid in measures:
-            load_measurement_set().get(mid)
-        for mid, value in body.get("values", {}).items():
-            record["measurements"][load_measurement_set().get(mid).id]["requested"] = float(value)
-        base = edit.member_mesh(doc, record, measure=False)[top.vertices]
-        step = 0.5
-        for mid in measures:
-            record["measurements"][mid]["requested"] += step
-        moved = edit.member_mesh(doc, record, measure=False)[top.vertices]
-        return Response(((moved - base) / step).astype(np.float32).tobytes(), media_type="application/octet-stream",
-                        headers={"X-Units": "mm per mm", "Cache-Control": "no-store"})
+        crowd = studio.load(name)
+        i = crowd.index_of(member_id)
+        at = edit.requested_row(crowd, i, body.values)
+        moved = np.array(at)
+        for mid in body.measures:
+            crowd.mset.get(mid)
+            moved[crowd.measurement_ids.index(mid)] += DIRECTION_STEP_MM
+        base = crowd.geometry(i, at).positions
+        shifted = crowd.geometry(i, moved).positions
+        return mesh_response(bust(crowd, (shifted - base) / DIRECTION_STEP_MM), units="mm per mm")
 
-    def saved(name: str, fn) -> dict:
+    def saved(name: str, member_id: str, change) -> dict:
         with studio.lock:
-            doc = copy.deepcopy(studio.load(name))
-            member_id = fn(doc)
-            studio.save(name, doc)
-        return edit.member_view(doc, member_id)
+            crowd = change(studio.load(name))
+            studio.save(name, crowd)
+        return edit.member_view(crowd, member_id)
 
     @app.put("/api/crowds/{name}/members/{member_id}")
-    def save_member(name: str, member_id: str, body: dict = Body(...)):
-        return saved(name, lambda doc: edit.set_requested(doc, member_id, body.get("values", {}))["id"])
+    def save_member(name: str, member_id: str, body: ValuesRequest):
+        return saved(name, member_id, lambda crowd: edit.set_requested(crowd, member_id, body.values))
 
     @app.post("/api/crowds/{name}/members/{member_id}/reset")
-    def reset(name: str, member_id: str, body: dict = Body(default={})):
-        return saved(name, lambda doc: edit.reset_member(doc, member_id, body.get("ids"))["id"])
+    def reset(name: str, member_id: str, body: ResetRequest = ResetRequest()):
+        return saved(name, member_id, lambda crowd: edit.reset_member(crowd, member_id, body.ids))
 
     @app.post("/api/crowds/{name}/members/{member_id}/reroll")
-    def reroll(name: str, member_id: str, body: dict = Body(default={})):
-        return saved(name, lambda doc: edit.reroll_member(doc, member_id, list(body.get("locked", [])))["id"])
+    def reroll(name: str, member_id: str, body: RerollRequest = RerollRequest()):
+        return saved(name, member_id, lambda crowd: edit.reroll_member(crowd, member_id, body.locked))
 
     @app.post("/api/crowds/{name}/members/{member_id}/landmark")
-    def landmark(name: str, member_id: str, body: dict = Body(...)):
-        return saved(name, lambda doc: edit.move_landmark(doc, member_id, body["landmark"], body["position"])["id"])
+    def landmark(name: str, member_id: str, body: LandmarkRequest):
+        return saved(name, member_id, lambda crowd: edit.move_landmark(crowd, member_id, body.landmark, body.position))
 
     @app.get("/api/crowds/{name}/gallery.glb")
     def gallery(name: str):
-        path = studio.crowd_dir(name) / "gallery.glb"
-        doc = studio.load(name)
+        """The crowd's gallery; rebuilt (a derived file, never the crowd's data) when crowd.json is newer."""
+        path = studio.crowd_dir(name) / GALLERY_FILE
+        crowd = studio.load(name)
         if not path.exists() or path.stat().st_mtime < (studio.crowd_dir(name) / CROWD_FILE).stat().st_mtime:
-            engine, top = bust()
-            members = [(m["id"], edit.member_mesh(doc, m)[top.vertices]) for m in doc["members"]]
-            from crowdface.exchange.atomic import atomic_write_bytes
-
-            atomic_write_bytes(path, gallery_glb(top, members, float(engine.base.positions[:, 1].min())))
+            engine = crowd.engine
+            landmarks = crowd.solve_all()
+            members = []
+            for start in range(0, len(crowd), BATCH):
+                for k, positions in enumerate(engine.deform(landmarks[start:start + BATCH])):
+                    members.append((crowd.ids[start + k], bust(crowd, positions)))
+            atomic_write_bytes(path, gallery_glb(engine.bust_topology, members, engine.ground_mm))
         return FileResponse(path, media_type="model/gltf-binary")
 
     @app.post("/api/crowds/{name}/export")
-    def export(name: str, body: dict = Body(default={})):
-        from crowdface.geometry.engine import build_meshes
-
-        formats = [f for f in body.get("formats", ["obj", "glb"]) if f in ("obj", "glb")]
-        if not formats:
-            raise CrowdfaceError("choose at least one format: obj, glb")
+    def export(name: str, body: ExportRequest = ExportRequest()):
+        """Every member in the chosen formats, with the crowd's own solver, region and base mesh."""
         with studio.lock:
-            doc = studio.load(name)
-            written = build_meshes(doc, studio.crowd_dir(name), formats=formats, gallery=True, contact_sheet=True)
-            studio.save(name, doc)
+            crowd, written = export_meshes(studio.load(name), studio.crowd_dir(name), formats=list(body.formats),
+                                           gallery=True, contact_sheet=True)
+            studio.save(name, crowd)
         return {"written": [str(p.relative_to(studio.root)) for p in written]}
 
     if STATIC_DIR.is_dir():

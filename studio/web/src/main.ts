@@ -153,8 +153,9 @@ $("#view-profile").addEventListener("click", () => viewFrom(90));
 $<HTMLInputElement>("#toggle-wire").addEventListener("change", (e) => { material.wireframe = (e.target as HTMLInputElement).checked; render(); });
 $<HTMLInputElement>("#toggle-landmarks").addEventListener("change", (e) => { landmarkGroup.visible = (e.target as HTMLInputElement).checked; render(); });
 
-async function loadTopology() {
-  const topo = await api<{ vertex_count: number; indices: number[] }>("/api/topology");
+// Each crowd has its own base mesh, so its own bust topology.
+async function loadTopology(name: string) {
+  const topo = await api<{ vertex_count: number; indices: number[] }>(`/api/crowds/${name}/topology`);
   geometry.setIndex(topo.indices);
   geometry.setAttribute("position", new THREE.BufferAttribute(new Float32Array(topo.vertex_count * 3), 3));
 }
@@ -184,6 +185,7 @@ const redoStack: Record<string, number>[] = [];
 async function openCrowd(name: string) {
   currentCrowd = name;
   crowd = await api<CrowdSummary>(`/api/crowds/${name}`);
+  await loadTopology(name);
   renderMemberList();
   if (crowd.members.length) await openMember(crowd.members[0].id);
 }
@@ -487,7 +489,7 @@ async function loadGallery() {
 
 // ------------------------------------------------------------------ start
 (async () => {
-  await Promise.all([buildForm(), loadTopology()]);
+  await buildForm();
   resizeViewer();
   viewFrom(0);
   await refreshCrowds();

@@ -1,0 +1,188 @@
+"""The report's files: plots (matplotlib), report.md, report.json and index.html."""
+
+from __future__ import annotations
+
+import html
+import io
+import json
+from pathlib import Path
+
+import numpy as np
+from scipy import stats
+
+from crowdface.anthropometry.populations import correlation_pairs, load_populations
+from crowdface.crowd import Crowd
+from crowdface.exchange.atomic import atomic_write_bytes, atomic_write_text
+from crowdface.pipeline import CONTACT_SHEET_FILE, CONTACT_SHEET_MEMBERS
+from crowdface.report.analysis import MAIN_MEASURES, CrowdData, build_report
+
+PLOT_DPI = 90  # plots stay legible at 100 % zoom and the whole report under ~2 MB
+
+
+def write_report(crowd_dir: Path, progress=None) -> Path:
+    """Write CROWD_DIR/report/: index.html, report.md, report.json and the PNG plots."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from crowdface.exchange.render import contact_sheet, render_contact_sheet, render_view, save_png
+
+    crowd_dir = Path(crowd_dir)
+    crowd = Crowd.load(crowd_dir)
+    report = build_report(crowd, progress)
+    arrays = report.pop("_arrays")
+    out = crowd_dir / "report"
+    out.mkdir(parents=True, exist_ok=True)
+    data: CrowdData = arrays["data"]
+    images = []
+
+    def savefig(fig, name: str) -> None:
+        buffer = io.BytesIO()
+        fig.savefig(buffer, format="png", dpi=PLOT_DPI, bbox_inches="tight")
+        plt.close(fig)
+        atomic_write_bytes(out / name, buffer.getvalue())
+        images.append(name)
+
+    acc = report["accuracy"]
+    fig, ax = plt.subplots(figsize=(12, 3.5))
+    ax.bar(range(len(acc)), [a["mean_abs_mm"] for a in acc], label="mean |achieved - requested|")
+    ax.plot(range(len(acc)), [a["max_abs_mm"] for a in acc], "r.", label="max")
+    ax.set_xticks(range(len(acc)), [a["measure"] for a in acc], rotation=90, fontsize=6)
+    ax.set_ylabel("mm")
+    ax.set_yscale("symlog", linthresh=0.1)
+    ax.legend()
+    ax.set_title("Measurement accuracy on the mesh")
+    savefig(fig, "accuracy.png")
+
+    groups = sorted(data.norms)
+    fig, axes = plt.subplots(len(groups), len(MAIN_MEASURES), figsize=(2.2 * len(MAIN_MEASURES), 2.3 * len(groups)),
+                             squeeze=False)
+    for r, g in enumerate(groups):
+        idx = [i for i, gg in enumerate(data.groups) if gg == g]
+        for c, mid in enumerate(MAIN_MEASURES):
+            ax = axes[r][c]
+            k = data.mset.ids.index(mid)
+            mean, sd, derived = data.norms[g].mean[k], data.norms[g].sd[k], data.norms[g].derived[k]
+            ax.hist(data.requested[idx, k], bins=20, density=True, alpha=0.6)
+            xs = np.linspace(mean - 4 * sd, mean + 4 * sd, 200)
+            ax.plot(xs, stats.norm.pdf(xs, mean, sd), "k-", lw=1)
+            ax.set_title(f"{mid} {'(derived)' if derived else ''}", fontsize=7)
+            ax.tick_params(labelsize=6)
+            if c == 0:
+                ax.set_ylabel(f"{g[0]}\n{g[1]}", fontsize=7)
+    fig.suptitle("Crowd histograms (mm) with the norm's density")
+    fig.tight_layout(rect=(0, 0, 1, 0.97))
+    savefig(fig, "histograms.png")
+
+    # Correlation matrices: the crowd's against the population's, for the largest group
+    # whose population has them (individual records, or borrowed).
+    pops = load_populations()
+    sizes = sorted(((sum(g == gg for gg in data.groups), g) for g in groups), reverse=True)
+    for count, g in sizes:
+        pairs, source = correlation_pairs(pops[g[0]], g[1], pops)
+        if count < 10 or not pairs:
+            continue
+        ids = sorted({a for a, _ in pairs}, key=data.mset.ids.index)
+        cols = [data.mset.ids.index(i) for i in ids]
+        idx = [i for i, gg in enumerate(data.groups) if gg == g]
+        crowd_corr = np.corrcoef(data.requested[idx][:, cols], rowvar=False)
+        pop_corr = np.array([[1.0 if a == b else pairs.get((a, b), np.nan) for b in ids] for a in ids])
+        fig, axes = plt.subplots(1, 2, figsize=(11, 4.8))
+        for ax, mat, title in ((axes[0], crowd_corr, f"crowd ({count} {g[0]} {g[1]})"),
+                               (axes[1], pop_corr, f"population ({source})")):
+            im = ax.imshow(mat, vmin=-1, vmax=1, cmap="RdBu_r")
+            ax.set_xticks(range(len(ids)), ids, rotation=90, fontsize=6)
+            ax.set_yticks(range(len(ids)), ids, fontsize=6)
+            ax.set_title(title, fontsize=8)
+        fig.colorbar(im, ax=axes, shrink=0.8)
+        savefig(fig, "correlations.png")
+        break
+
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    ax.hist(arrays["nn_z"], bins=30, alpha=0.6, label=report["crowd"]["sampler"])
+    if arrays["other_nn_z"] is not None:
+        ax.hist(arrays["other_nn_z"], bins=30, alpha=0.6, label=arrays["other"])
+    ax.set_xlabel("nearest-neighbour distance in measurement z-space")
+    ax.legend()
+    savefig(fig, "diversity_z.png")
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    ax.hist(arrays["nn_mm"], bins=30)
+    ax.set_xlabel("nearest-neighbour RMS distance over the head (mm)")
+    savefig(fig, "diversity_mm.png")
+
+    engine, positions = arrays["engine"], arrays["positions"]
+    pair = report["diversity"]["closest_pair"]
+    if pair:
+        ids = list(crowd.ids)
+        tris, centre, extent = engine.head_frame
+        tiles = [(f"{mid} (closest pair, {report['diversity']['closest_pair_rms_mm']:.2f} mm RMS)",
+                  [render_view(positions[ids.index(mid)], tris, yaw, size=240, centre=centre, extent=extent)
+                   for yaw in (0.0, 90.0)]) for mid in pair]
+        save_png(contact_sheet(tiles, columns=2), out / "closest_pair.png")
+        images.append("closest_pair.png")
+    sheet = crowd_dir / CONTACT_SHEET_FILE
+    if not sheet.exists():
+        members = [(mid, positions[i]) for i, mid in enumerate(crowd.ids[:CONTACT_SHEET_MEMBERS])]
+        render_contact_sheet(engine, members, out / "contact_sheet.png")
+        sheet_rel = "contact_sheet.png"
+    else:
+        sheet_rel = "../contact_sheet.png"
+
+    atomic_write_text(out / "report.json", json.dumps(report, indent=1) + "\n")
+    md = render_markdown(report, images, sheet_rel)
+    atomic_write_text(out / "report.md", md)
+    atomic_write_text(out / "index.html", render_html(report, images, sheet_rel))
+    return out / "index.html"
+
+
+def _worst(rows: list[dict], key: str, n: int = 12) -> list[dict]:
+    return sorted(rows, key=lambda r: -abs(r[key]))[:n]
+
+
+def render_markdown(report: dict, images: list[str], sheet: str) -> str:
+    c, p, d = report["crowd"], report["plausibility"], report["diversity"]
+    acc = report["accuracy"]
+    lines = [f"# crowdface report: {c['name']}", "",
+             f"{c['members']} members, sampler `{c['sampler']}`, solver `{c['solver']}`. Values in mm.", "",
+             "## Measurement accuracy (requested vs achieved on the mesh)", "",
+             f"Mean |error| over all measures {np.mean([a['mean_abs_mm'] for a in acc]):.3f} mm; "
+             f"worst max {max(a['max_abs_mm'] for a in acc):.2f} mm.", "",
+             "| measure | mean abs mm | max abs mm |", "|---|---|---|"]
+    lines += [f"| {a['measure']} | {a['mean_abs_mm']:.3f} | {a['max_abs_mm']:.2f} |" for a in _worst(acc, "mean_abs_mm")]
+    lines += ["", "## Population fidelity (worst mean differences)", "",
+              "| population | sex | measure | derived | n | mean diff (SD) | SD ratio | KS |", "|---|---|---|---|---|---|---|---|"]
+    lines += [f"| {r['population']} | {r['sex']} | {r['measure']} | {r['derived']} | {r['n']} | {r['mean_diff_sd']:+.2f} | "
+              f"{r['sd_ratio']:.2f} | {r['ks']:.3f} |" for r in _worst(report["fidelity"], "mean_diff_sd")]
+    lines += ["", "| population | sex | n | correlation source | pairs | mean abs diff | max abs diff |",
+              "|---|---|---|---|---|---|---|"]
+    lines += [f"| {r['population']} | {r['sex']} | {r['n']} | {r['source']} | {r['pairs']} | {r['mean_abs_diff']:.3f} | "
+              f"{r['max_abs_diff']:.3f} |" for r in report["correlations"]]
+    lines += ["", "## Plausibility", "",
+              f"- members with every measure within +/- 3 SD: {100 * p['share_within_3sd']:.1f} %",
+              f"- members flagged: {p['members_flagged']}; with flipped triangles: {p['members_with_flips']}; "
+              f"worst eyeball-lid penetration: {p['max_eyeball_penetration_mm']:.2f} mm", ""]
+    flagged = [m for m in report["members"] if m["reasons"]]
+    lines += [f"- {m['id']} ({m['population']}, {m['sex']}): " + "; ".join(m["reasons"]) for m in flagged[:50]]
+    lines += ["", "## Diversity", "",
+              f"- nearest neighbour in z-space: median {d['z_space_nn'].get('median', 0):.2f}, "
+              f"min {d['z_space_nn'].get('min', 0):.2f}",
+              f"- nearest neighbour over the head: median {d['mm_nn_rms'].get('median', 0):.2f} mm RMS, "
+              f"closest pair {', '.join(d['closest_pair'])} at {d['closest_pair_rms_mm']:.2f} mm"]
+    for name, s in d["samplers"].items():
+        lines.append(f"- sampler {name}: z-space nearest neighbour median {s['z_space_nn'].get('median', 0):.2f}, "
+                     f"within +/- 3 SD {100 * s['share_within_3sd']:.1f} %")
+    lines += [""] + [f"![{img}]({img})" for img in images] + [f"![contact sheet]({sheet})", ""]
+    return "\n".join(lines)
+
+
+def render_html(report: dict, images: list[str], sheet: str) -> str:
+    """The markdown report as one HTML page (markdown-it-py, CommonMark with tables)."""
+    from markdown_it import MarkdownIt
+
+    body = MarkdownIt("commonmark", {"html": False}).enable("table").render(render_markdown(report, images, sheet))
+    style = ("body{font-family:sans-serif;max-width:1200px;margin:2em auto;color:#222}"
+             "table{border-collapse:collapse;margin:1em 0;font-size:13px}td,th{border:1px solid #ccc;padding:2px 6px}"
+             "img{max-width:100%;display:block;margin:1em 0}")
+    return (f"<!doctype html><html><head><meta charset='utf-8'><title>crowdface report: "
+            f"{html.escape(report['crowd']['name'])}</title><style>{style}</style></head><body>{body}</body></html>\n")

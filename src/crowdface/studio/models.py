@@ -1,0 +1,78 @@
+"""The studio's request bodies (pydantic): types are checked here, rules in the engine.
+
+Lengths are millimetres. A JSON `true` is not a length, nor is a string: lengths are strict
+numbers (ints or floats); whether they are finite and positive is the engine's rule
+(`crowdface.edit.checked_length`), so the CLI, scripts and the studio share it.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal, Optional, Union
+
+from pydantic import BaseModel, ConfigDict, Field, StrictFloat, StrictInt
+
+Length = Union[StrictInt, StrictFloat]  # mm
+
+
+class Body(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class CrowdRequest(Body):
+    name: str
+    size: StrictInt
+    female: Length = 50.0  # percent
+    mix: dict[str, Length]  # percent per population id
+    sampler: Literal["gaussian", "thesis"] = "gaussian"
+    seed: StrictInt = 0
+
+
+class ValuesRequest(Body):
+    values: dict[str, Length]
+
+
+class ResetRequest(Body):
+    ids: Optional[list[str]] = None
+
+
+class RerollRequest(Body):
+    locked: list[str] = []
+
+
+class LandmarkRequest(Body):
+    landmark: str
+    position: Annotated[list[Length], Field(min_length=3, max_length=3)]
+
+
+class DirectionRequest(Body):
+    measures: Annotated[list[str], Field(min_length=1)]
+    values: dict[str, Length] = {}
+
+
+class ExportRequest(Body):
+    formats: Annotated[list[Literal["obj", "glb"]], Field(min_length=1)] = ["obj", "glb"]
+
+
+FIELD_MESSAGES = {
+    "name": "the crowd needs a name",
+    "size": "the size must be a whole number of members",
+    "female": "the share of women must be a number (percent)",
+    "mix": "each population share must be a number (percent)",
+    "sampler": "the sampler is gaussian or thesis",
+    "seed": "the seed must be a whole number",
+    "formats": "choose at least one format: obj, glb",
+    "values": "each value must be a number in mm",
+    "position": "the position must be three numbers in mm",
+}
+
+
+def field_errors(errors: list[dict]) -> dict[str, str]:
+    """pydantic's errors as one message per top-level field, in the studio's words."""
+    out: dict[str, str] = {}
+    for error in errors:
+        loc = [str(part) for part in error.get("loc", ()) if part != "body"]
+        field = loc[0] if loc else "body"
+        detail = ".".join(loc[1:])
+        message = FIELD_MESSAGES.get(field, error.get("msg", "invalid value"))
+        out.setdefault(field, f"{message} ({detail})" if detail and field in ("values", "mix") else message)
+    return out
