@@ -99,14 +99,22 @@ test("create a crowd, edit a member, export, restart and find the edit", { timeo
     await page.click("#export-glb");
     await page.waitForFunction(() => document.querySelector("#status").textContent.startsWith("exported"), null, { timeout: 60_000 });
     const doc = JSON.parse(readFileSync(join(root, "e2e", "crowd.json"), "utf8"));
-    const saved = doc.members.find((m) => m.id === memberId).measurements["ch-ch"].requested;
+    const saved = doc.members.find((m) => m.id === memberId).requested_mm[doc.measurement_set.ids.indexOf("ch-ch")];
     assert.ok(Math.abs(saved - shown) < 0.15, `crowd.json has ${saved}, the page showed ${shown}`);
     assert.ok(doc.faces.files.glb, "GLB export recorded");
 
-    // Gallery.
+    // Gallery: every member stands in it, and clicking a face opens that member.
     await page.click('button[data-tab="gallery"]');
-    await page.waitForTimeout(1500);
+    await page.waitForFunction(() => window.__crowdface.galleryMembers.length > 0, null, { timeout: 60_000 });
+    const members = await page.locator("#member-list li").evaluateAll((lis) => lis.map((li) => li.dataset.id));
+    assert.deepEqual([...(await page.evaluate(() => window.__crowdface.galleryMembers))].sort(), [...members].sort());
     await page.screenshot({ path: join(artifacts, "studio-gallery.png") });
+    const pick = members[1];  // front row: nothing stands before it
+    const point = await page.evaluate((id) => window.__crowdface.galleryPoint(id), pick);
+    assert.ok(point, `no bust for ${pick} in the gallery`);
+    await page.mouse.click(point.x, point.y);
+    await page.waitForFunction((id) => !document.querySelector("#tab-browser").hidden
+      && document.querySelector("#member-list li.selected")?.dataset.id === id, pick, { timeout: 30_000 });
 
     // Restart the studio: the edit persisted.
     await stop(studio);

@@ -14,7 +14,12 @@ const $ = <T extends HTMLElement>(sel: string): T => document.querySelector(sel)
 const status = (msg: string) => { $("#status").textContent = msg; };
 
 // Test and diagnostics hooks (read by the browser tests).
-const hooks = { meshVersion: 0, lastUpdateMs: NaN, lastRenderMs: NaN, positionsSum: 0, ready: false, blendShapes: 0 };
+const hooks = {
+  meshVersion: 0, lastUpdateMs: NaN, lastRenderMs: NaN, positionsSum: 0, ready: false, blendShapes: 0,
+  galleryMembers: [] as string[],
+  // Where a member's bust appears on the page (client pixels), so a test can click it.
+  galleryPoint: (_name: string): { x: number; y: number } | null => null,
+};
 (window as unknown as { __crowdface: typeof hooks }).__crowdface = hooks;
 
 async function api<T>(path: string, init?: RequestInit): Promise<T> {
@@ -475,6 +480,15 @@ async function loadGallery() {
   const draw = () => gRenderer.render(gScene, gCamera);
   gControls.addEventListener("change", draw);
   draw();
+  const busts = [...gltf.scene.children];  // one top-level node per member, named by its id
+  hooks.galleryMembers = busts.map((o) => o.name);
+  hooks.galleryPoint = (name: string) => {
+    const node = busts.find((o) => o.name === name);
+    if (!node) return null;
+    const p = new THREE.Box3().setFromObject(node).getCenter(new THREE.Vector3()).project(gCamera);
+    const rect = gRenderer.domElement.getBoundingClientRect();
+    return { x: rect.left + ((p.x + 1) / 2) * rect.width, y: rect.top + ((1 - p.y) / 2) * rect.height };
+  };
   gRenderer.domElement.onclick = async (e: MouseEvent) => {
     const rect = gRenderer.domElement.getBoundingClientRect();
     const ray = new THREE.Raycaster();

@@ -1,0 +1,151 @@
+"""The typed crowd: its file format, the format-1 migration, read-only reads, and a custom
+base mesh carried through generate, report, studio and edit."""
+
+import json
+import shutil
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from crowdface import edit
+from crowdface.anthropometry.measurements import load_measurement_set
+from crowdface.crowd import CROWD_FORMAT, BaseMeshRef, Crowd, CrowdSpec
+from crowdface.errors import CrowdfaceError
+from crowdface.exchange.obj import read_obj
+from crowdface.geometry.engine import face_engine
+from crowdface.pipeline import generate_crowd
+from crowdface.report.analysis import build_report
+from crowdface.studio.app import create_app
+
+from conftest import write_obj
+
+FIXTURES = Path(__file__).parent / "fixtures"
+MSET = load_measurement_set()
+
+
+def test_format_1_crowds_load_through_the_migration(tmp_path):
+    legacy_dir = tmp_path / "legacy"
+    shutil.copytree(FIXTURES / "crowd_format_1", legacy_dir)
+    legacy = json.loads((legacy_dir / "crowd.json").read_text())
+    assert legacy["format"] == "crowdface-crowd/1"
+    crowd = Crowd.load(legacy_dir)
+    for i, member in enumerate(legacy["members"]):
+        assert crowd.ids[i] == member["id"] and crowd.sexes[i] == member["sex"]
+        for k, mid in enumerate(MSET.ids):
+            assert crowd.sampled[i, k] == member["measurements"][mid]["sampled"]
+            assert crowd.requested[i, k] == member["measurements"][mid]["requested"]
+            assert crowd.achieved[i, k] == member["measurements"][mid]["achieved"]
+    # The migrated crowd rebuilds the faces the old release measured.
+    for i in range(len(crowd)):
+        np.testing.assert_allclose(crowd.geometry(i).achieved, crowd.achieved[i], atol=1e-3)
+    assert crowd.faces.solver == "joint" and not crowd.faces.head_only and crowd.base_mesh.default
+    # Saved again, it is format 2, with no path of this machine in it.
+    crowd.save(legacy_dir)
+    text = (legacy_dir / "crowd.json").read_text()
+    assert json.loads(text)["format"] == CROWD_FORMAT and "/tmp/" not in text and str(tmp_path) not in text
+    again = Crowd.load(legacy_dir)
+    for name in ("sampled", "requested", "achieved"):
+        assert np.array_equal(getattr(again, name), getattr(crowd, name))
+    assert again.norms.keys() == crowd.norms.keys()
+
+
+def test_reads_are_read_only_and_edits_return_a_new_crowd(small_crowd):
+    _out, crowd = small_crowd
+    with pytest.raises(ValueError):
+        crowd.requested[0, 0] = 1.0
+    before = np.array(crowd.requested)
+    view = edit.member_view(crowd, crowd.ids[0])
+    assert np.array_equal(crowd.requested, before)
+    k = MSET.ids.index("ch-ch")
+    edited = edit.set_requested(crowd, crowd.ids[0], {"ch-ch": view["measurements"][k]["requested"] + 3.0})
+    assert np.array_equal(crowd.requested, before)  # the original is untouched
+    assert edited.requested[0, k] == pytest.approx(before[0, k] + 3.0)
+    assert np.array_equal(edited.requested[1:], before[1:])
+    assert edited.achieved[0, k] > crowd.achieved[0, k] + 2.0  # re-measured on the new mesh
+
+
+@pytest.mark.parametrize("damage, message", [
+    (lambda d: d["members"][1].__setitem__("requested_mm", [float("nan")] * len(MSET.ids)), "crowd_0002"),
+    (lambda d: d["members"][0].__setitem__("sex", "robot"), "robot"),
+    (lambda d: d["measurement_set"].__setitem__("ids", d["measurement_set"]["ids"][:-1]), "measurement set"),
+    (lambda d: d.pop("norms"), "norms"),
+    (lambda d: d.__setitem__("format", "crowdface-crowd/99"), "format"),
+])
+def test_damaged_crowd_files_are_refused_with_their_reason(small_crowd, tmp_path, damage, message):
+    out, _crowd = small_crowd
+    doc = json.loads((out / "crowd.json").read_text())
+    damage(doc)
+    (tmp_path / "crowd.json").write_text(json.dumps(doc))
+    with pytest.raises(CrowdfaceError, match=message):
+        Crowd.load(tmp_path)
+
+
+@pytest.fixture(scope="module")
+def permuted_pair(tmp_path_factory):
+    """The default base mesh with its OBJ vertices in another order, and its landmark file renumbered."""
+    folder = tmp_path_factory.mktemp("permuted")
+    base = face_engine().base
+    obj = read_obj(base.mesh_file)
+    order = np.random.default_rng(5).permutation(len(obj.positions))  # new vertex j is old vertex order[j]
+    new_of_old = np.empty_like(order)
+    new_of_old[order] = np.arange(len(order))
+    mesh = folder / "shuffled.obj"
+    write_obj(mesh, obj, obj.positions[order], faces=[new_of_old[f] for f in obj.faces])
+    doc = json.loads(base.landmark_file.read_text())
+    for spec in doc["landmarks"].values():
+        if "vertex" in spec:
+            spec["vertex"] = int(new_of_old[spec["vertex"]])
+        else:
+            spec["vertices"] = [int(new_of_old[v]) for v in spec["vertices"]]
+    doc.pop("base_measurements_mm")
+    landmarks = folder / "shuffled_landmarks.json"
+    landmarks.write_text(json.dumps(doc))
+    return mesh, landmarks, order
+
+
+def test_a_custom_base_mesh_is_used_by_generate_report_studio_and_edit(tmp_path, permuted_pair):
+    mesh, landmarks, order = permuted_pair
+    spec = CrowdSpec(name="custom", size=3, female_percent=50, mix={"3dfn-eur": 50, "ansur2-white": 50}, seed=13)
+    custom, _ = generate_crowd(spec, tmp_path / "studio" / "custom", formats=["obj"], gallery=False,
+                               contact_sheet=False, mesh_path=mesh, landmark_path=landmarks)
+    # The same members on the default mesh, for comparison.
+    default = replace(custom, base_mesh=BaseMeshRef())
+    # generate: the same faces, vertex for vertex, in the custom mesh's own numbering.
+    c_base, d_base = custom.engine.base, default.engine.base
+    assert not np.array_equal(c_base.obj_vertex, d_base.obj_vertex)
+    d_row = {int(v): k for k, v in enumerate(d_base.obj_vertex)}
+    to_default = np.array([d_row[int(order[v])] for v in c_base.obj_vertex])  # custom kept -> default kept
+    for i in range(len(custom)):
+        np.testing.assert_allclose(custom.geometry(i).positions, default.geometry(i).positions[to_default], atol=1e-6)
+    exported = read_obj(tmp_path / "studio" / "custom" / "meshes" / f"{custom.ids[0]}.obj").positions
+    np.testing.assert_allclose(exported, custom.geometry(0).positions, atol=1e-3)
+    # report: built on the crowd's own mesh (it would raise or disagree on the default mesh's vertex ids).
+    loaded = Crowd.load(tmp_path / "studio" / "custom")
+    assert loaded.engine.base.mesh_file != d_base.mesh_file
+    report = build_report(loaded)
+    report.pop("_arrays")
+    assert np.mean([a["mean_abs_mm"] for a in report["accuracy"]]) == pytest.approx(
+        np.abs(custom.achieved - custom.requested).mean(), abs=1e-3)
+    # studio and edit: the page's bust is the custom mesh's, and a save re-measures on it.
+    client = TestClient(create_app(tmp_path / "studio"))
+    top = loaded.engine.bust_topology
+    assert client.get("/api/crowds/custom/topology").json()["vertex_count"] == len(top.vertices)
+    shown = np.frombuffer(client.get(f"/api/crowds/custom/members/{custom.ids[1]}/mesh").content, np.float32)
+    np.testing.assert_allclose(shown.reshape(-1, 3), custom.geometry(1).positions[top.vertices], atol=1e-3)
+    k = MSET.ids.index("al-al")
+    wider = float(custom.requested[1, k]) + 2.0
+    view = client.put(f"/api/crowds/custom/members/{custom.ids[1]}", json={"values": {"al-al": wider}}).json()
+    row = {r["id"]: r for r in view["measurements"]}["al-al"]
+    assert row["requested"] == pytest.approx(wider) and row["achieved"] == pytest.approx(wider, abs=0.05)
+    on_default = edit.set_requested(default, default.ids[1], {"al-al": wider})
+    assert Crowd.load(tmp_path / "studio" / "custom").achieved[1, k] == pytest.approx(on_default.achieved[1, k], abs=1e-3)
+    # The crowd folder is portable: moved elsewhere, it still finds its base mesh beside it.
+    moved = tmp_path / "elsewhere" / "custom"
+    shutil.copytree(tmp_path / "studio" / "custom", moved)
+    shutil.rmtree(tmp_path / "studio" / "custom")
+    far = Crowd.load(moved)
+    assert far.engine.base.mesh_file.is_relative_to(moved.resolve())
+    np.testing.assert_allclose(far.geometry(0).positions, custom.geometry(0).positions, atol=1e-6)
