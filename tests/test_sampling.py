@@ -148,7 +148,12 @@ def test_model_is_positive_definite_for_every_population(pops, base):
     for pop in pops.values():
         for sex in pop.sexes:
             m = GaussianModel.build(pop, sex, base, MSET, pops)
-            assert np.all(m.model_sd() > 0) and np.all(m.model_mean() > 0)
+            latent = m.factor @ m.factor.T
+            w = np.linalg.eigvalsh(latent)
+            assert w.min() > 0, (pop.id, sex)  # every latent direction has variance: a proper normal
+            assert np.allclose(m.cov, m.H @ latent @ m.H.T)  # the measures' covariance is its image
+            assert np.linalg.eigvalsh(m.cov).min() > -1e-9 * w.max()  # PSD (singular along the identities)
+            assert np.all(m.model_mean() > 0) and np.all(m.model_sd() > 0)
 
 
 def test_model_cache_returns_the_same_model(pops, base):
@@ -157,6 +162,8 @@ def test_model_cache_returns_the_same_model(pops, base):
     built = GaussianModel.build(pops["ansur2-white"], "female", base, MSET, pops)
     for name in GaussianModel.ARRAYS:
         assert np.array_equal(getattr(first, name), getattr(again, name))
-        assert np.allclose(getattr(first, name), getattr(built, name))
+        if name != "factor":  # its basis inside the eigenvalue floor's degenerate space is arbitrary
+            assert np.allclose(getattr(first, name), getattr(built, name)), name
+    assert np.allclose(first.factor @ first.factor.T, built.factor @ built.factor.T)
     rng_a, rng_b = np.random.default_rng(1), np.random.default_rng(1)
-    assert np.array_equal(again.sample(rng_a, 3.0), built.sample(rng_b, 3.0))
+    np.testing.assert_allclose(again.sample(rng_a, 3.0), built.sample(rng_b, 3.0), atol=1e-6)

@@ -157,9 +157,5 @@ def studio(crowd_dir: Path = typer.Argument(Path("crowds"), help="The studio's c
     serve(root, host=host, port=port)
 
 
-def main() -> None:  # pragma: no cover - console entry point
-    app()
-
-
 if __name__ == "__main__":  # pragma: no cover
     sys.exit(app())

@@ -182,7 +182,7 @@ class NormTable:
         return SolverWeights(self.sd, self.derived, guessed)
 
     def as_json(self) -> dict:
-        return {"mean_mm": [round(float(v), 6) for v in self.mean], "sd_mm": [round(float(v), 6) for v in self.sd],
+        return {"mean_mm": [float(v) for v in self.mean], "sd_mm": [float(v) for v in self.sd],
                 "derived": [bool(v) for v in self.derived], "method": list(self.method), "source": list(self.source)}
 
     @classmethod

@@ -137,7 +137,6 @@ class ThesisModel:
     mset: MeasurementSet
     low: np.ndarray
     high: np.ndarray
-    derived: np.ndarray
 
     @classmethod
     def build(cls, pop: Population, sex: str, base_values: dict[str, float], mset: MeasurementSet) -> "ThesisModel":
@@ -145,19 +144,17 @@ class ThesisModel:
         region_of = {m.id: m.region for m in mset.measurements}
         pim = {i: (n.mean + n.sd) / n.mean for i, n in measured.items()}
         pdm = {i: (n.mean - n.sd) / n.mean for i, n in measured.items()}
-        low, high, derived = [], [], []
+        low, high = [], []
         for m in mset.measurements:
             if m.id in measured:
                 n = measured[m.id]
                 low.append(n.mean - n.sd)
                 high.append(n.mean + n.sd)
-                derived.append(False)
             else:
                 ids = [i for i in measured if region_of[i] == m.region] or list(measured)
                 low.append(base_values[m.id] * float(np.mean([pdm[i] for i in ids])))
                 high.append(base_values[m.id] * float(np.mean([pim[i] for i in ids])))
-                derived.append(True)
-        return cls(mset, np.array(low), np.array(high), np.array(derived))
+        return cls(mset, np.array(low), np.array(high))
 
     def sample(self, rng: np.random.Generator) -> np.ndarray:
         # Thesis 3.1.4.3.1: split each range in three, pick one (2/9, 5/9, 2/9), uniform inside.
@@ -415,12 +412,6 @@ class GaussianModel:
         e = np.where(self.side_sign != 0, ASYMMETRY_SECOND_MOMENT / 4, 0.0)
         return np.sqrt(s**2 * (1 + e) + mu**2 * e)
 
-    def model_correlation(self) -> np.ndarray:
-        """Correlation (M, M) of the measurements before asymmetry."""
-        d = np.sqrt(np.clip(np.diag(self.cov), 1e-12, None))
-        c = self.cov / np.outer(d, d)
-        return c[np.ix_(self.variable_of, self.variable_of)]
-
     def sample(self, rng: np.random.Generator, truncate_sd: float) -> np.ndarray:
         # Truncation at +/- k SD along every principal axis of the distribution: each
         # independent normal is redrawn until it lies within k. Unlike rejecting whole
@@ -436,7 +427,9 @@ class GaussianModel:
         else:
             raise CrowdfaceError(f"could not draw a member within +/- {truncate_sd} SD; use a larger --truncate")
         x = self.H @ (self.latent_mean + self.factor @ z)
-        # Per region of asymmetry: PAR = [lo, hi] with lo < 0 < hi inside +/- 5 %, a draw inside it.
+        # Per asymmetry group (a pair, or the pairs on one identity cycle; the thesis uses one
+        # per facial region): PAR = [lo, hi] with lo < 0 < hi inside +/- 5 %, a draw a inside
+        # it, split +a/2 and -a/2 between the sides (the thesis scales one side by all of a).
         lo = -ASYMMETRY_LIMIT * rng.random(self.n_asym_groups)
         hi = ASYMMETRY_LIMIT * rng.random(self.n_asym_groups)
         a = lo + (hi - lo) * rng.random(self.n_asym_groups)
@@ -513,7 +506,6 @@ class MemberDraw:
     sex: str
     population: str
     values: np.ndarray  # (M,) mm, in measurement-set order
-    derived: np.ndarray  # (M,) bool
 
 
 class CrowdSampler:
@@ -551,12 +543,8 @@ class CrowdSampler:
         sex, pop_id = self.table[index]
         model = self.model(pop_id, sex)
         rng = member_rng(self.seed, index, stream)
-        if isinstance(model, ThesisModel):
-            values, derived = model.sample(rng), model.derived
-        else:
-            values = model.sample(rng, self.truncate_sd)
-            derived = np.array([model.norms[i].derived for i in self.mset.ids])
-        return MemberDraw(index, sex, pop_id, values, derived)
+        values = model.sample(rng) if isinstance(model, ThesisModel) else model.sample(rng, self.truncate_sd)
+        return MemberDraw(index, sex, pop_id, values)
 
     def members(self, indices=None) -> list[MemberDraw]:
         indices = range(len(self.table)) if indices is None else indices

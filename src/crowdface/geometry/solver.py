@@ -25,14 +25,33 @@ from crowdface.errors import CrowdfaceError
 from crowdface.anthropometry.measurements import AXES, MeasurementSet
 
 SOLVERS = ("joint", "thesis")
-MU = 1e-6  # exact measurement weight: 1/(sd^2 MU) against a unit smoothness term
-MU_SOFT = 1e-2  # first, soft pass for 3D distances
+# A measurement met "exactly" weighs 1/(sd^2 MU) against the unit prior: at MU = 1e-6 a
+# residual of 1e-3 SD costs as much as a 1 mm^2 departure from the prior, so a consistent
+# request is met to ~1e-4 mm (README: MAE 7e-5 mm) while the prior decides the free coordinates.
+MU = 1e-6
+# The first, soft pass weighs 3D distances and derived measures 1e4 times less: a residual
+# of 0.1 SD then costs what 1 mm^2 of prior does, so conflicting distances (six pin tragion)
+# are traded against each other instead of distorting the face to meet them all.
+MU_SOFT = 1e-2
+# The values below were chosen by hand, not tuned; each with the reason it has that size.
+# The exact pass is kept unless it moves some landmark this much further than the soft one:
+# a move of centimetres to meet a contradictory request would tear the face.
 FEASIBLE_MOVE_MM = 15.0
+# The smoothness graph links each landmark to its nearest 6: enough that a landmark of a lid,
+# lip or ala has neighbours on both sides of its feature, few enough to keep the prior local.
 NEIGHBOURS = 6
+# Continuation: the targets are approached in STAGES stages of STEPS_PER_STAGE Gauss-Newton
+# steps, then FINAL_STEPS at the goal, so the 3D distances' linearisation stays valid for
+# faces far from the base mesh.
 STAGES = 2
 STEPS_PER_STAGE = 2
 FINAL_STEPS = 2
+# A unit cost per mm^2 of departure from per-axis scaling: the same unit as the smoothness
+# term (its Laplacian is normalised to a unit mean diagonal), so neither dominates.
 STIFFNESS = 1.0
+# The smoothness Laplacian is singular (any common translation is free); a ridge of 1e-4 of
+# its mean diagonal makes the system invertible while weighing next to nothing in it.
+RIDGE = 1e-4
 
 
 @dataclass
@@ -63,7 +82,7 @@ class JointSolver:
         # size and proportions), a unit cost per mm^2 of each landmark's departure from that
         # motion (so the head cannot rotate or shear its way to a fit), a smoothness cost
         # between neighbours, and a whisper of stiffness for what is left.
-        smooth = np.kron(lap.T @ lap + 1e-4 * np.eye(L), np.eye(3))
+        smooth = np.kron(lap.T @ lap + RIDGE * np.eye(L), np.eye(3))
         for c in range(3):
             aug = np.c_[base_landmarks[:, c], np.ones(L)]
             off_scaling = np.eye(L) - aug @ np.linalg.pinv(aug)

@@ -39,6 +39,9 @@ PENETRATION_TOLERANCE_MM = 0.2
 LID_BAND_MM = 2.5
 # Members beyond this many SD in any measure are flagged, as the thesis's own plausibility bound.
 FLAG_SD = 3.0
+# Below 10 members a sample correlation's standard error (~1/sqrt(n-3) > 0.37) swamps the
+# differences worth reporting, so smaller groups are left out of the correlation check.
+CORRELATION_MIN_MEMBERS = 10
 
 
 @dataclass
@@ -87,7 +90,7 @@ def correlation_fidelity(data: CrowdData) -> list[dict]:
     for group in data.norms:
         idx = [i for i, g in enumerate(data.groups) if g == group]
         pairs, source = correlation_pairs(pops[group[0]], group[1], pops)
-        if len(idx) < 10 or not pairs:
+        if len(idx) < CORRELATION_MIN_MEMBERS or not pairs:
             continue
         corr = np.corrcoef(data.requested[idx], rowvar=False)
         diffs = [abs(corr[data.mset.ids.index(a), data.mset.ids.index(b)] - r) for (a, b), r in pairs.items()

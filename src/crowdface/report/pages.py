@@ -14,7 +14,7 @@ from crowdface.anthropometry.populations import correlation_pairs, load_populati
 from crowdface.crowd import Crowd
 from crowdface.exchange.atomic import atomic_write_bytes, atomic_write_text
 from crowdface.pipeline import CONTACT_SHEET_FILE, CONTACT_SHEET_MEMBERS
-from crowdface.report.analysis import MAIN_MEASURES, CrowdData, build_report
+from crowdface.report.analysis import CORRELATION_MIN_MEMBERS, MAIN_MEASURES, CrowdData, build_report
 
 PLOT_DPI = 90  # plots stay legible at 100 % zoom and the whole report under ~2 MB
 
@@ -81,7 +81,7 @@ def write_report(crowd_dir: Path, progress=None) -> Path:
     sizes = sorted(((sum(g == gg for gg in data.groups), g) for g in groups), reverse=True)
     for count, g in sizes:
         pairs, source = correlation_pairs(pops[g[0]], g[1], pops)
-        if count < 10 or not pairs:
+        if count < CORRELATION_MIN_MEMBERS or not pairs:
             continue
         ids = sorted({a for a, _ in pairs}, key=data.mset.ids.index)
         cols = [data.mset.ids.index(i) for i in ids]
@@ -154,10 +154,14 @@ def render_markdown(report: dict, images: list[str], sheet: str) -> str:
               "| population | sex | measure | derived | n | mean diff (SD) | SD ratio | KS |", "|---|---|---|---|---|---|---|---|"]
     lines += [f"| {r['population']} | {r['sex']} | {r['measure']} | {r['derived']} | {r['n']} | {r['mean_diff_sd']:+.2f} | "
               f"{r['sd_ratio']:.2f} | {r['ks']:.3f} |" for r in _worst(report["fidelity"], "mean_diff_sd")]
-    lines += ["", "| population | sex | n | correlation source | pairs | mean abs diff | max abs diff |",
-              "|---|---|---|---|---|---|---|"]
-    lines += [f"| {r['population']} | {r['sex']} | {r['n']} | {r['source']} | {r['pairs']} | {r['mean_abs_diff']:.3f} | "
-              f"{r['max_abs_diff']:.3f} |" for r in report["correlations"]]
+    if report["correlations"]:
+        lines += ["", "| population | sex | n | correlation source | pairs | mean abs diff | max abs diff |",
+                  "|---|---|---|---|---|---|---|"]
+        lines += [f"| {r['population']} | {r['sex']} | {r['n']} | {r['source']} | {r['pairs']} | "
+                  f"{r['mean_abs_diff']:.3f} | {r['max_abs_diff']:.3f} |" for r in report["correlations"]]
+    else:
+        lines += ["", f"Correlations are compared for groups of at least {CORRELATION_MIN_MEMBERS} members with "
+                      "known correlations; this crowd has none."]
     lines += ["", "## Plausibility", "",
               f"- members with every measure within +/- 3 SD: {100 * p['share_within_3sd']:.1f} %",
               f"- members flagged: {p['members_flagged']}; with flipped triangles: {p['members_with_flips']}; "
