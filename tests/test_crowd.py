@@ -124,6 +124,7 @@ def test_a_custom_base_mesh_is_used_by_generate_report_studio_and_edit(tmp_path,
     np.testing.assert_allclose(exported, custom.geometry(0).positions, atol=1e-3)
     # report: built on the crowd's own mesh (it would raise or disagree on the default mesh's vertex ids).
     loaded = Crowd.load(tmp_path / "studio" / "custom")
+    assert loaded.base_values == custom.base_values  # to the bit: a re-roll draws from the same model
     assert loaded.engine.base.mesh_file != d_base.mesh_file
     report = build_report(loaded)
     report.pop("_arrays")

@@ -133,7 +133,7 @@ def test_exports_share_topology_and_remeasure(small_crowd, engine):
             assert all(np.array_equal(a, b) for a, b in zip(obj.faces, first.faces))
             assert np.array_equal(obj.uvs, first.uvs)
         # Re-measure the exported OBJ (mm) with the exported landmark file: equals crowd.json.
-        landmarks = json.loads((out / doc.exports["files"]["obj"]["landmark_file"]).read_text())["landmarks"]
+        landmarks = json.loads((out / doc.exports.files["obj"].landmark_file).read_text())["landmarks"]
         pos = np.array([obj.positions[landmarks[lid]["vertex"]] if "vertex" in landmarks[lid] else
                         (obj.positions[landmarks[lid]["vertices"]] * np.array(landmarks[lid]["weights"])[:, None]).sum(0)
                         for lid in MSET.landmark_ids])
@@ -175,7 +175,7 @@ def test_crowd_records_what_its_meshes_measure(small_crowd):
         assert np.allclose([float(row[f"{mid}_mm"]) for mid in MSET.ids], requested, atol=5e-4)
         assert np.allclose([float(row[f"{mid}_achieved_mm"]) for mid in MSET.ids], achieved, atol=5e-4)
     residual = np.abs(crowd.achieved - crowd.requested)
-    assert crowd.exports["accuracy_mm"]["mean_abs"] == pytest.approx(residual.mean(), abs=1e-4)
+    assert crowd.exports.mean_abs_error_mm == pytest.approx(residual.mean(), abs=1e-4)
     assert residual.mean() < 1.5  # sampled requests conflict a little; see the README
     # The contact sheet: 12 members in a 4-column grid of front + profile tiles, each tile with a face on it.
     sheet = np.asarray(Image.open(out / "contact_sheet.png").convert("L"), dtype=float)

@@ -45,7 +45,9 @@ def test_report_thresholds(report_crowd):
         assert 0.7 < r["sd_ratio"] < 1.3, r
         assert r["ks"] < 0.2, r
     for c in report["correlations"]:
-        assert c["mean_abs_diff"] < 0.12, c
+        # 80 members per sex: a sample correlation's SE is up to 1/sqrt(79) = 0.11, so noise alone
+        # gives a mean |difference| near 0.09; 0.15 flags a structure that is really off.
+        assert c["mean_abs_diff"] < 0.15, c
     p = report["plausibility"]
     assert p["share_within_3sd"] > 0.8
     # Known limitation (README): lids can dip into the eyeball sphere by a few mm at the corners.

@@ -29,7 +29,7 @@ import csv
 import io
 import json
 import os
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, replace
 from functools import cached_property
 from pathlib import Path
 
@@ -192,6 +192,66 @@ class NormTable:
                    tuple(doc["source"][k] for k in order))
 
 
+@dataclass(frozen=True)
+class PopulationRecord:
+    """Which population file a crowd was drawn from (its version is the file's digest)."""
+
+    label: str
+    version: str
+    file: str
+    age_range: str
+    citation: str
+
+    @classmethod
+    def of(cls, pop: Population) -> "PopulationRecord":
+        return cls(pop.label, pop.version, pop.path.name, pop.age_range, pop.citation)
+
+    @classmethod
+    def from_json(cls, doc: dict) -> "PopulationRecord":
+        return cls(str(doc["label"]), str(doc["version"]), str(doc["file"]), str(doc.get("age_range", "")),
+                   str(doc.get("citation", "")))
+
+
+@dataclass(frozen=True)
+class ExportedFiles:
+    """One kind of exported mesh file: its unit, its landmark file (relative to the crowd) and,
+    for per-member files, the offset (mm) from the base mesh's frame to the file's frame."""
+
+    unit: str
+    mesh_unit_mm: float
+    landmark_file: str
+    vertical_offset_mm: float | None = None
+    layout: str | None = None
+    positions: str | None = None
+
+    def as_json(self) -> dict:
+        return {k: v for k, v in asdict(self).items() if v is not None}
+
+
+@dataclass(frozen=True)
+class ExportRecord:
+    """What the last export wrote, and how close its meshes came to the requests (mm)."""
+
+    formats: tuple[str, ...]
+    mesh_dir: str
+    files: dict[str, ExportedFiles]
+    mean_abs_error_mm: float
+    max_abs_error_mm: float
+
+    def as_json(self) -> dict:
+        return {"mesh_dir": self.mesh_dir, "formats": list(self.formats),
+                "files": {k: f.as_json() for k, f in self.files.items()},
+                "accuracy_mm": {"mean_abs": self.mean_abs_error_mm, "max_abs": self.max_abs_error_mm}}
+
+    @classmethod
+    def from_json(cls, doc: dict) -> "ExportRecord | None":
+        if "files" not in doc:
+            return None
+        return cls(tuple(doc.get("formats", ())), str(doc.get("mesh_dir", "meshes")),
+                   {k: ExportedFiles(**f) for k, f in doc["files"].items()},
+                   float(doc["accuracy_mm"]["mean_abs"]), float(doc["accuracy_mm"]["max_abs"]))
+
+
 def group_key(population: str, sex: str) -> str:
     return f"{population}/{sex}"
 
@@ -218,7 +278,7 @@ class Crowd:
     base_mesh: BaseMeshRef
     measurement_ids: tuple[str, ...]
     base_values: dict[str, float]  # mm, the base mesh's own values
-    populations: dict[str, dict]  # per population id: label, version, file, age_range, citation
+    populations: dict[str, PopulationRecord]
     norms: dict[str, NormTable]  # per group_key(population, sex)
     ids: tuple[str, ...]
     sexes: tuple[str, ...]
@@ -227,7 +287,7 @@ class Crowd:
     sampled: np.ndarray  # (N, M) mm
     requested: np.ndarray  # (N, M) mm
     achieved: np.ndarray  # (N, M) mm, NaN rows where no mesh was measured
-    exports: dict = field(default_factory=dict)  # what the last export wrote (formats, files, accuracy)
+    exports: ExportRecord | None = None  # what the last export wrote
 
     def __post_init__(self):
         n, m = len(self.ids), len(self.measurement_ids)
@@ -313,7 +373,7 @@ class Crowd:
             changes["rerolls"] = counts
         return replace(self, **changes)
 
-    def with_achieved(self, achieved: np.ndarray, exports: dict | None = None) -> "Crowd":
+    def with_achieved(self, achieved: np.ndarray, exports: ExportRecord | None = None) -> "Crowd":
         return replace(self, achieved=stored_array(achieved), exports=self.exports if exports is None else exports)
 
     # ------------------------------------------------------------ files
@@ -347,12 +407,12 @@ class Crowd:
         return {
             "format": CROWD_FORMAT, "crowdface_version": __version__, "name": self.name, "units": UNITS,
             "spec": self.spec.as_json(),
-            "faces": {"solver": self.faces.solver, "head_only": self.faces.head_only, **self.exports},
-            "populations": self.populations,
+            "faces": self.faces_json(),
+            "populations": {pid: asdict(record) for pid, record in self.populations.items()},
             "measurement_set": {"file": MEASUREMENT_FILE.name, "version": file_digest(MEASUREMENT_FILE, VERSION_DIGITS),
                                 "ids": list(self.measurement_ids)},
             "base_mesh": {**_base_mesh_json(self.base_mesh, Path(directory)),
-                          "base_values_mm": {k: stored(v) for k, v in self.base_values.items()}},
+                          "base_values_mm": {k: float(v) for k, v in self.base_values.items()}},
             "norms": {key: table.as_json() for key, table in self.norms.items()},
             "members": [{"id": self.ids[i], "index": i, "sex": self.sexes[i], "population": self.member_populations[i],
                          "rerolls": int(self.rerolls[i]), "sampled_mm": self.sampled[i].tolist(),
@@ -360,6 +420,10 @@ class Crowd:
                          "achieved_mm": self.achieved[i].tolist() if np.isfinite(self.achieved[i]).all() else None}
                         for i in range(len(self))],
         }
+
+    def faces_json(self) -> dict:
+        out = {"solver": self.faces.solver, "head_only": self.faces.head_only, "region": self.faces.region}
+        return {**out, **self.exports.as_json()} if self.exports else out
 
     @classmethod
     def load(cls, path: Path) -> "Crowd":
@@ -419,22 +483,17 @@ class Crowd:
             if group_key(pop, sex) not in norms:
                 raise CrowdfaceError(f"member {member.get('id')}: no norms recorded for {pop} {sex}")
         faces = doc.get("faces", {})
-        exports = {k: v for k, v in faces.items() if k not in ("solver", "head_only")}
         return cls(spec=CrowdSpec.from_json(doc["spec"]),
                    faces=FaceSettings(str(faces.get("solver", "joint")), bool(faces.get("head_only", False))),
                    base_mesh=_base_mesh_from_json(doc["base_mesh"], Path(directory)),
                    measurement_ids=tuple(mset.ids),
                    base_values={k: float(v) for k, v in doc["base_mesh"]["base_values_mm"].items()},
-                   populations=dict(doc["populations"]), norms=norms,
+                   populations={pid: PopulationRecord.from_json(r) for pid, r in doc["populations"].items()},
+                   norms=norms,
                    ids=tuple(str(member["id"]) for member in members), sexes=sexes, member_populations=pops,
                    rerolls=np.array([int(member.get("rerolls", 0)) for member in members], dtype=int),
                    sampled=matrix("sampled_mm"), requested=matrix("requested_mm"),
-                   achieved=matrix("achieved_mm", optional=True), exports=exports)
-
-
-def population_record(pop: Population) -> dict:
-    return {"label": pop.label, "version": pop.version, "file": pop.path.name, "age_range": pop.age_range,
-            "citation": pop.citation}
+                   achieved=matrix("achieved_mm", optional=True), exports=ExportRecord.from_json(faces))
 
 
 def norm_tables(groups, base: dict[str, float], mset: MeasurementSet,

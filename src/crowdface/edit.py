@@ -64,9 +64,9 @@ def reroll_member(crowd: Crowd, member_id: str, locked: list[str]) -> Crowd:
     for pid, record in crowd.populations.items():
         if pid not in pops:
             raise CrowdfaceError(f"population '{pid}' is not installed here: cannot re-roll")
-        if pops[pid].version != record["version"]:
+        if pops[pid].version != record.version:
             raise CrowdfaceError(f"population '{pid}' changed since the crowd was made "
-                                 f"({record['version']} -> {pops[pid].version}): cannot re-roll from the same norms")
+                                 f"({record.version} -> {pops[pid].version}): cannot re-roll from the same norms")
     spec = crowd.spec
     sampler = CrowdSampler(spec.size, spec.female_percent, spec.mix, spec.seed, spec.sampler, crowd.base_values, pops,
                            spec.truncate_sd)

@@ -14,8 +14,8 @@ import numpy as np
 from crowdface.anthropometry.measurements import load_measurement_set
 from crowdface.anthropometry.populations import load_populations
 from crowdface.anthropometry.sampling import CrowdSampler
-from crowdface.crowd import (CROWD_FILE, BaseMeshRef, Crowd, CrowdSpec, FaceSettings, check_output_dir, member_id,
-                             norm_tables, population_record, stored_array)
+from crowdface.crowd import (CROWD_FILE, BaseMeshRef, Crowd, CrowdSpec, ExportedFiles, ExportRecord, FaceSettings,
+                             PopulationRecord, check_output_dir, member_id, norm_tables, stored_array)
 from crowdface.errors import CrowdfaceError
 from crowdface.exchange.atomic import atomic_write_bytes, atomic_write_text
 from crowdface.exchange.gltf import gallery_glb, member_glb
@@ -51,7 +51,7 @@ def sample_crowd(spec: CrowdSpec, faces: FaceSettings = FaceSettings(),
     sampled = stored_array(np.array([d.values for d in draws]).reshape(len(draws), len(mset.ids)))
     groups = [(d.population, d.sex) for d in draws]
     return Crowd(spec=spec, faces=faces, base_mesh=base_mesh, measurement_ids=tuple(mset.ids),
-                 base_values=base_values, populations={pid: population_record(pops[pid]) for pid in spec.mix},
+                 base_values=base_values, populations={pid: PopulationRecord.of(pops[pid]) for pid in spec.mix},
                  norms=norm_tables(groups, base_values, mset, pops),
                  ids=tuple(member_id(d.index, spec.size) for d in draws), sexes=tuple(d.sex for d in draws),
                  member_populations=tuple(d.population for d in draws), rerolls=np.zeros(len(draws), int),
@@ -103,25 +103,24 @@ def export_meshes(crowd: Crowd, out_dir: Path, *, formats: list[str], gallery: b
             path = mesh_dir / f"landmarks_{fmt}.json"
             doc = landmark_file_for(engine.base, topology, UNIT_MM[fmt], f"{MESH_DIR}/<member>.{fmt}")
             atomic_write_text(path, json.dumps(doc, indent=1) + "\n")
-            files[fmt] = {"unit": "millimetres" if fmt == "obj" else "metres", "mesh_unit_mm": UNIT_MM[fmt],
-                          "landmark_file": str(path.relative_to(out_dir)),
-                          "vertical_offset_mm": 0.0 if fmt == "obj" else -engine.ground_mm}
+            files[fmt] = ExportedFiles("millimetres" if fmt == "obj" else "metres", UNIT_MM[fmt],
+                                       str(path.relative_to(out_dir)), 0.0 if fmt == "obj" else -engine.ground_mm)
     if gallery:
         path = out_dir / GALLERY_FILE
         atomic_write_bytes(path, gallery_glb(bust, gallery_members, engine.ground_mm))
         written.append(path)
         doc = landmark_file_for(engine.base, bust, UNIT_MM["glb"], f"{GALLERY_FILE} (each mesh)")
         atomic_write_text(out_dir / GALLERY_LANDMARK_FILE, json.dumps(doc, indent=1) + "\n")
-        files["gallery"] = {"unit": "metres", "mesh_unit_mm": UNIT_MM["glb"], "landmark_file": GALLERY_LANDMARK_FILE,
-                            "layout": "grid of busts", "positions": "quantised (KHR_mesh_quantization): apply each "
-                                                                    "node's scale and translation before re-measuring"}
+        files["gallery"] = ExportedFiles("metres", UNIT_MM["glb"], GALLERY_LANDMARK_FILE, layout="grid of busts",
+                                         positions="quantised (KHR_mesh_quantization): apply each node's scale "
+                                                   "and translation before re-measuring")
     if contact_sheet and sheet_members:
         path = out_dir / CONTACT_SHEET_FILE
         render_contact_sheet(engine, sheet_members, path)
         written.append(path)
     residual = np.abs(achieved - crowd.requested)
-    exports = {"region": crowd.faces.region, "files": files, "mesh_dir": MESH_DIR, "formats": list(formats),
-               "accuracy_mm": {"mean_abs": round(float(residual.mean()), 4), "max_abs": round(float(residual.max()), 4)}}
+    exports = ExportRecord(tuple(formats), MESH_DIR, files, round(float(residual.mean()), 4),
+                           round(float(residual.max()), 4))
     progress(f"meshes done in {time.perf_counter() - started:.1f} s; |achieved - requested| mean "
              f"{residual.mean():.3f} mm, max {residual.max():.2f} mm")
     return crowd.with_achieved(achieved, exports), written

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import re
 import threading
+from dataclasses import asdict
 import uuid
 from pathlib import Path
 
@@ -169,8 +170,9 @@ def create_app(root: Path):
     @app.get("/api/crowds/{name}")
     def crowd_summary(name: str):
         crowd = studio.load(name)
-        return {"name": crowd.name, "spec": crowd.spec.as_json(), "populations": crowd.populations,
-                "faces": {"solver": crowd.faces.solver, "head_only": crowd.faces.head_only, **crowd.exports},
+        return {"name": crowd.name, "spec": crowd.spec.as_json(),
+                "populations": {pid: asdict(record) for pid, record in crowd.populations.items()},
+                "faces": crowd.faces_json(),
                 "base_mesh": crowd.base_mesh.name,
                 "members": [{"id": mid, "sex": sex, "population": pop}
                             for mid, sex, pop in zip(crowd.ids, crowd.sexes, crowd.member_populations)]}
