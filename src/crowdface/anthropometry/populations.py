@@ -34,7 +34,6 @@ Correlations ("a stated structure elsewhere"):
 from __future__ import annotations
 
 import csv
-import hashlib
 import json
 import os
 from dataclasses import dataclass, field
@@ -44,6 +43,7 @@ from pathlib import Path
 import numpy as np
 
 from crowdface.exchange.atomic import atomic_write_text
+from crowdface.cache import VERSION_DIGITS, bytes_digest
 from crowdface.data import POPULATION_DIR
 from crowdface.errors import CrowdfaceError
 from crowdface.anthropometry.measurements import MeasurementSet, load_measurement_set
@@ -156,7 +156,7 @@ def read_population(path: Path) -> Population:
         raise CrowdfaceError(f"population file {path} is not valid JSON: {exc}") from exc
     _validate_population(doc, path, load_measurement_set())
     return Population(doc["id"], doc["label"], doc.get("group", ""), doc.get("age_range", "unknown"),
-                      doc.get("citation", ""), path, hashlib.sha256(raw).hexdigest()[:16], doc["sexes"], doc)
+                      doc.get("citation", ""), path, bytes_digest(raw, VERSION_DIGITS), doc["sexes"], doc)
 
 
 def load_populations() -> dict[str, Population]:

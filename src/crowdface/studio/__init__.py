@@ -1,0 +1,1 @@
+"""`crowdface studio`: a local web app (FastAPI routes over the typed crowd, pydantic bodies)."""
