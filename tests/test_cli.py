@@ -67,6 +67,8 @@ def test_thesis_sampler_from_the_cli(tmp_path):
     (["--size", "50000000"], "absurd"),
     (["--female", "140"], "between 0 and 100"),
     (["--mix", "3dfn-eur"], "POPULATION=PERCENT"),
+    (["--mix", "3dfn-eur=nan"], "no valid share"),
+    (["--mix", "3dfn-eur=nan,ansur2-white=100"], "no valid share"),
     (["--sampler", "magic"], "unknown sampler"),
     (["--formats", "fbx"], "unknown format"),
     (["--truncate", "0"], "--truncate"),

@@ -83,6 +83,16 @@ def test_damaged_crowd_files_are_refused_with_their_reason(small_crowd, tmp_path
         Crowd.load(tmp_path)
 
 
+def test_a_torn_mesh_measured_negative_still_loads(small_crowd, tmp_path):
+    """Achieved values are measurements of a mesh: a torn face may measure negative along an
+    axis, and the crowd must still load to be repaired (requests stay positive lengths)."""
+    out, crowd = small_crowd
+    doc = json.loads((out / "crowd.json").read_text())
+    doc["members"][0]["achieved_mm"][0] = -3.5
+    (tmp_path / "crowd.json").write_text(json.dumps(doc))
+    assert Crowd.load(tmp_path).achieved[0, doc["measurement_set"]["ids"].index(MSET.ids[0])] == -3.5
+
+
 @pytest.fixture(scope="module")
 def permuted_pair(tmp_path_factory):
     """The default base mesh with its OBJ vertices in another order, and its landmark file renumbered."""

@@ -148,5 +148,11 @@ def test_bad_bodies_name_their_field_and_save_nothing(studio):
     assert r.status_code == 422 and "position" in r.json()["errors"]
     r = client.post("/api/crowds", json={"name": "half", "size": 2.5, "female": 50, "mix": {"3dfn-eur": 100}})
     assert r.status_code == 422 and "size" in r.json()["errors"]
+    huge = b'{"values": {"en-en": 1' + b"0" * 400 + b"}}"  # valid JSON, no float can hold it
+    r = client.put(f"/api/crowds/plaza/members/{member_id}", content=huge, headers={"Content-Type": "application/json"})
+    assert r.status_code == 422 and "values" in r.json()["errors"]
+    r = client.post("/api/crowds", content=b'{"name": "nan", "size": 3, "mix": {"3dfn-eur": NaN}}',
+                    headers={"Content-Type": "application/json"})
+    assert r.status_code == 422 and "mix" in r.json()["errors"] and r.json()["error"]
     assert path.read_bytes() == before
-    assert not (root / "half").exists()
+    assert not (root / "half").exists() and not (root / "nan").exists()

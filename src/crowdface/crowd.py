@@ -461,16 +461,19 @@ class Crowd:
             raise CrowdfaceError("'members' is not a list")
         m = len(mset.ids)
 
-        def matrix(key: str, optional: bool = False) -> np.ndarray:
+        def matrix(key: str, measured: bool = False) -> np.ndarray:
+            """Requests must be positive lengths; a value measured on a mesh only finite (a
+            torn face can measure negative along an axis, and says so)."""
             rows = []
             for member in members:
                 row = member.get(key)
-                if row is None and optional:
+                if row is None and measured:
                     rows.append(np.full(m, np.nan))
                     continue
                 values = np.asarray(row, dtype=float)
-                if values.shape != (m,) or not (np.isfinite(values).all() and (values > 0).all()):
-                    raise CrowdfaceError(f"member {member.get('id')}: {key} must be {m} positive lengths in mm")
+                if values.shape != (m,) or not np.isfinite(values).all() or not (measured or (values > 0).all()):
+                    kind = "finite values" if measured else "positive lengths"
+                    raise CrowdfaceError(f"member {member.get('id')}: {key} must be {m} {kind} in mm")
                 rows.append(values[order])
             return np.array(rows).reshape(len(members), m)
 
@@ -493,7 +496,7 @@ class Crowd:
                    ids=tuple(str(member["id"]) for member in members), sexes=sexes, member_populations=pops,
                    rerolls=np.array([int(member.get("rerolls", 0)) for member in members], dtype=int),
                    sampled=matrix("sampled_mm"), requested=matrix("requested_mm"),
-                   achieved=matrix("achieved_mm", optional=True), exports=ExportRecord.from_json(faces))
+                   achieved=matrix("achieved_mm", measured=True), exports=ExportRecord.from_json(faces))
 
 
 def norm_tables(groups, base: dict[str, float], mset: MeasurementSet,

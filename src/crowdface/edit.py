@@ -25,7 +25,10 @@ def checked_length(measurement_id: str, value) -> float:
     """A requested value in mm: a finite positive number that stays positive once stored."""
     if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
         raise CrowdfaceError(f"{measurement_id}: {value!r} is not a length in mm")
-    value = float(value)
+    try:
+        value = float(value)
+    except OverflowError:
+        raise CrowdfaceError(f"{measurement_id}: {value:.3g} is not a length in mm") from None
     if not np.isfinite(value) or stored(value) <= 0:
         raise CrowdfaceError(f"{measurement_id}: {value} is not a positive length in mm")
     return stored(value)
@@ -83,7 +86,10 @@ def move_landmark(crowd: Crowd, member_id: str, landmark: str, position_mm) -> C
     mset = crowd.mset
     if landmark not in mset.landmark_index:
         raise CrowdfaceError(f"unknown landmark '{landmark}'")
-    position = np.asarray(position_mm, dtype=float)
+    try:
+        position = np.asarray(position_mm, dtype=float)
+    except (OverflowError, TypeError, ValueError):
+        position = np.full(0, np.nan)
     if position.shape != (3,) or not np.isfinite(position).all():
         raise CrowdfaceError(f"position of '{landmark}' must be three finite numbers in mm")
     i = crowd.index_of(member_id)

@@ -63,6 +63,7 @@ def export_meshes(crowd: Crowd, out_dir: Path, *, formats: list[str], gallery: b
     """Solve, deform, re-measure and write every member; the crowd with its achieved values
     and a record of the files comes back (nothing is saved to crowd.json here)."""
     out_dir = Path(out_dir)
+    formats = list(dict.fromkeys(formats))
     started = time.perf_counter()
     engine = crowd.engine
     progress(f"base mesh and rig ready in {time.perf_counter() - started:.2f} s")
@@ -132,7 +133,7 @@ def generate_crowd(spec: CrowdSpec, out_dir: Path, *, force: bool = False, meshe
                    landmark_path: Path | None = None, progress: Progress = _quiet) -> tuple[Crowd, str]:
     """`crowdface generate`: sample, then (with `meshes`) export, then save crowd.json.
     Returns the crowd and a one-line summary."""
-    formats = list(FORMATS) if formats is None else formats
+    formats = list(FORMATS) if formats is None else list(dict.fromkeys(formats))
     unknown = [f for f in formats if f not in FORMATS]
     if unknown:
         raise CrowdfaceError(f"unknown format(s) {', '.join(unknown)} (use {', '.join(FORMATS)})")

@@ -72,10 +72,12 @@ def request_errors(size: int, female_percent: float, mix: dict[str, float], pops
     for pop_id, pct in mix.items():
         if pop_id not in pops:
             mix_errors.append(f"unknown population '{pop_id}' (known: {', '.join(sorted(pops))})")
+        elif not np.isfinite(pct):
+            mix_errors.append(f"population '{pop_id}' has no valid share ({pct} %)")
         elif pct < 0:
             mix_errors.append(f"population '{pop_id}' has a negative share ({pct} %)")
     total = sum(mix.values())
-    if mix and abs(total - 100) > 1e-6:
+    if mix and not mix_errors and abs(total - 100) > 1e-6:
         mix_errors.append(f"the population mix sums to {total:g} %, not 100 %")
     if not mix_errors and "female" not in errors:
         for pop_id, pct in mix.items():

@@ -74,10 +74,13 @@ class Studio:
         from crowdface.pipeline import generate_crowd
 
         out = self.crowd_dir(spec.name)
-        check_output_dir(out, force=False)
         validate_request(spec.size, spec.female_percent, spec.mix, load_populations(), max_size=STUDIO_MAX_SIZE)
         job = uuid.uuid4().hex[:12]
-        self.jobs[job] = {"state": "running", "messages": [], "crowd": spec.name}
+        with self.lock:  # two requests for one name: the second is refused, not silently lost
+            check_output_dir(out, force=False)
+            if any(j["state"] == "running" and j["crowd"] == spec.name for j in self.jobs.values()):
+                raise CrowdfaceError(f"crowd '{spec.name}' is already being generated")
+            self.jobs[job] = {"state": "running", "messages": [], "crowd": spec.name}
 
         def work() -> None:
             try:
@@ -150,15 +153,17 @@ def create_app(root: Path):
                                              STUDIO_MAX_SIZE).items():
             errors.setdefault(field, message)
         if errors:
-            return JSONResponse(status_code=422, content={"errors": errors})
+            return JSONResponse(status_code=422, content={"error": "; ".join(f"{k}: {v}" for k, v in errors.items()),
+                                                          "errors": errors})
         spec = CrowdSpec(name=name, size=body.size, female_percent=float(body.female), mix=mix, seed=body.seed,
                          sampler=body.sampler)
         try:
             job = studio.start_generation(spec)
         except CrowdfaceError as exc:
             message = str(exc)
-            field = "name" if "exists" in message else "mix" if "population" in message else "size"
-            return JSONResponse(status_code=422, content={"errors": {field: message}})
+            field = "name" if "exists" in message or "being generated" in message else \
+                "mix" if "population" in message else "size"
+            return JSONResponse(status_code=422, content={"error": f"{field}: {message}", "errors": {field: message}})
         return {"job": job}
 
     @app.get("/api/jobs/{job}")

@@ -11,7 +11,8 @@ from typing import Annotated, Literal, Optional, Union
 
 from pydantic import BaseModel, ConfigDict, Field, StrictFloat, StrictInt
 
-Length = Union[StrictInt, StrictFloat]  # mm
+# Numbers JSON can carry but a float cannot (a 400-digit integer) are refused here.
+Length = Annotated[Union[StrictInt, StrictFloat], Field(ge=-1e300, le=1e300)]  # mm
 
 
 class Body(BaseModel):
@@ -24,7 +25,7 @@ class CrowdRequest(Body):
     female: Length = 50.0  # percent
     mix: dict[str, Length]  # percent per population id
     sampler: Literal["gaussian", "thesis"] = "gaussian"
-    seed: StrictInt = 0
+    seed: Annotated[StrictInt, Field(ge=0, lt=2**63)] = 0  # numpy's SeedSequence takes non-negative seeds
 
 
 class ValuesRequest(Body):
@@ -59,7 +60,7 @@ FIELD_MESSAGES = {
     "female": "the share of women must be a number (percent)",
     "mix": "each population share must be a number (percent)",
     "sampler": "the sampler is gaussian or thesis",
-    "seed": "the seed must be a whole number",
+    "seed": "the seed must be a whole number, 0 or more",
     "formats": "choose at least one format: obj, glb",
     "values": "each value must be a number in mm",
     "position": "the position must be three numbers in mm",
