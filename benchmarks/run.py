@@ -47,13 +47,14 @@ def case_sampling(n: int, sampler: str) -> dict:
 def case_faces(n: int, sampler: str, solver: str) -> dict:
     from crowdface.crowd import CrowdSpec, FaceSettings
     from crowdface.exchange.gltf import gallery_glb
+    from crowdface.exchange.topology import bust_topology
     from crowdface.geometry.engine import BATCH
     from crowdface.pipeline import sample_crowd
 
     crowd = sample_crowd(CrowdSpec(name="bench", size=n, female_percent=50, mix=MIX, seed=2, sampler=sampler),
                          FaceSettings(solver=solver))
     engine = crowd.engine
-    bust = engine.bust_topology
+    bust = bust_topology(engine)
     t0 = time.perf_counter()
     landmarks = crowd.solve_all()
     t1 = time.perf_counter()

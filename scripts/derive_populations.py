@@ -162,7 +162,7 @@ def derive_3dfn(data: Path, fields: dict[str, tuple[str, str]] = TDFN_FIELDS) ->
         "data_file": {"path": "3dfn/tdfnsummary.csv", "sha256": sha256(path)},
         "sexes": sexes,
         "correlation_note": "3DFN publishes summary statistics only: no correlations. crowdface uses the stated "
-                            "structure of crowdface.anthropometry.populations (NIOSH White within-sex correlations for the "
+                            "structure of crowdface.populations (NIOSH White within-sex correlations for the "
                             "measures NIOSH covers, by landmark pair, and the general-size rule elsewhere).",
         "borrow_correlation_from": "niosh2003-white",
     }

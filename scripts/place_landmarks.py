@@ -27,7 +27,7 @@ sys.path.insert(0, str(ROOT / "src"))
 
 from crowdface.geometry.basemesh import LANDMARK_FORMAT, anny_data_dir  # noqa: E402
 from crowdface.anthropometry.measurements import load_measurement_set  # noqa: E402
-from crowdface.exchange.obj import read_obj  # noqa: E402
+from crowdface.geometry.objfile import read_obj  # noqa: E402
 
 MM = 100.0  # hm08 is in decimetres
 

@@ -14,7 +14,8 @@ from crowdface import edit
 from crowdface.anthropometry.measurements import load_measurement_set
 from crowdface.crowd import CROWD_FORMAT, BaseMeshRef, Crowd, CrowdSpec
 from crowdface.errors import CrowdfaceError
-from crowdface.exchange.obj import read_obj
+from crowdface.exchange.topology import bust_topology
+from crowdface.geometry.objfile import read_obj
 from crowdface.geometry.engine import face_engine
 from crowdface.pipeline import generate_crowd
 from crowdface.report.analysis import build_report
@@ -142,7 +143,7 @@ def test_a_custom_base_mesh_is_used_by_generate_report_studio_and_edit(tmp_path,
         np.abs(custom.achieved - custom.requested).mean(), abs=1e-3)
     # studio and edit: the page's bust is the custom mesh's, and a save re-measures on it.
     client = TestClient(create_app(tmp_path / "studio"))
-    top = loaded.engine.bust_topology
+    top = bust_topology(loaded.engine)
     assert client.get("/api/crowds/custom/topology").json()["vertex_count"] == len(top.vertices)
     shown = np.frombuffer(client.get(f"/api/crowds/custom/members/{custom.ids[1]}/mesh").content, np.float32)
     np.testing.assert_allclose(shown.reshape(-1, 3), custom.geometry(1).positions[top.vertices], atol=1e-3)
@@ -160,3 +161,8 @@ def test_a_custom_base_mesh_is_used_by_generate_report_studio_and_edit(tmp_path,
     far = Crowd.load(moved)
     assert far.engine.base.mesh_file.is_relative_to(moved.resolve())
     np.testing.assert_allclose(far.geometry(0).positions, custom.geometry(0).positions, atol=1e-6)
+    # ... and refuses a base mesh that changed under it, rather than giving its members other faces.
+    copied = moved / "base_mesh" / mesh.name
+    copied.write_text(copied.read_text() + "# edited\n")
+    with pytest.raises(CrowdfaceError, match="changed since the crowd was made"):
+        Crowd.load(moved)

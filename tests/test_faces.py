@@ -8,7 +8,7 @@ from crowdface.errors import CrowdfaceError
 from crowdface.exchange.gltf import glb_accessor, read_glb
 from crowdface.geometry.engine import SolverWeights, face_engine
 from crowdface.anthropometry.measurements import load_measurement_set
-from crowdface.exchange.obj import read_obj
+from crowdface.geometry.objfile import read_obj
 
 from conftest import write_obj
 

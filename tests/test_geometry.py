@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from scipy.spatial import Delaunay
 
-from crowdface.exchange.obj import read_obj
+from crowdface.geometry.objfile import read_obj
 from crowdface.exchange.topology import build_topology
 from crowdface.geometry.engine import face_engine
 from crowdface.geometry.mesh import cotangent_laplacian, fan_triangulate, triangle_normals

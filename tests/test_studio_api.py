@@ -156,3 +156,20 @@ def test_bad_bodies_name_their_field_and_save_nothing(studio):
     assert r.status_code == 422 and "mix" in r.json()["errors"] and r.json()["error"]
     assert path.read_bytes() == before
     assert not (root / "half").exists() and not (root / "nan").exists()
+
+
+def test_a_new_crowds_gallery_is_served_as_written_and_rebuilt_after_an_edit(studio):
+    from crowdface.crowd import CrowdSpec
+    from crowdface.pipeline import generate_crowd
+
+    root, client = studio
+    generate_crowd(CrowdSpec(name="fresh", size=2, female_percent=50, mix={"3dfn-eur": 100}, seed=2), root / "fresh",
+                   formats=[], contact_sheet=False)
+    gallery = root / "fresh" / "gallery.glb"
+    before = (gallery.read_bytes(), gallery.stat().st_mtime_ns)
+    assert client.get("/api/crowds/fresh/gallery.glb").content == before[0]
+    assert gallery.stat().st_mtime_ns == before[1]  # current: not rebuilt
+    member_id = client.get("/api/crowds/fresh").json()["members"][0]["id"]
+    client.put(f"/api/crowds/fresh/members/{member_id}", json={"values": {"al-al": 40.0}})
+    assert client.get("/api/crowds/fresh/gallery.glb").content != before[0]  # the edit shows in the gallery
+

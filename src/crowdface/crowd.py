@@ -10,11 +10,12 @@ of `measurement_ids`). Its arrays are read-only: a read never changes a crowd, a
 
 crowd.json, format `crowdface-crowd/2` (`crowdface-crowd/1` files load through a migration):
 - `spec`: name, size, female_percent, mix (percent), seed, sampler, truncate_sd;
-- `faces`: solver and head_only, and once meshes are exported: region, mesh_dir, formats,
+- `faces`: solver, head_only and region, and once meshes are exported: mesh_dir, formats,
   per format its unit, landmark file and vertical offset (mm), and the accuracy (mm);
 - `base_mesh`: `default: true` (MakeHuman's mesh in the installed anny wheel and the landmark
   file shipped in crowdface's data), or `mesh_file` and `landmark_file` relative to the
-  crowd's folder (a custom pair is copied into `base_mesh/` there), with their digests;
+  crowd's folder (a custom pair is copied into `base_mesh/` there), with their digests,
+  checked on load;
   and the base mesh's own measurement values (mm);
 - `populations` (label, file version, ages, citation), `measurement_set` (file, version, ids);
 - `norms`: per "population/sex" the mean and SD (mm), derived flag, method and source of
@@ -36,14 +37,13 @@ from pathlib import Path
 import numpy as np
 
 from crowdface import __version__
-from crowdface.anthropometry.measurements import DATA_FILE as MEASUREMENT_FILE
 from crowdface.anthropometry.measurements import MeasurementSet, load_measurement_set
 from crowdface.anthropometry.populations import SEXES, Norm, Population, complete_norms, load_populations
 from crowdface.cache import VERSION_DIGITS, file_digest
-from crowdface.data import DEFAULT_LANDMARK_FILE
+from crowdface.data import DEFAULT_LANDMARK_FILE, MEASUREMENT_FILE
 from crowdface.errors import CrowdfaceError
-from crowdface.exchange.atomic import atomic_write_bytes, atomic_write_text
-from crowdface.geometry.basemesh import base_values, read_landmark_file
+from crowdface.atomic import atomic_write_bytes, atomic_write_text
+from crowdface.geometry.basemesh import DEFAULT_MESH_IN_ANNY, base_values, read_landmark_file
 from crowdface.geometry.engine import FaceEngine, MemberGeometry, SolverWeights, face_engine
 from crowdface.geometry.solver import SOLVERS
 
@@ -160,7 +160,7 @@ class BaseMeshRef:
         return base_values(self.mesh_path, self.landmark_path, mset)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class NormTable:
     """The norms of one population and sex, per measurement (M,), as the crowd was drawn from them."""
 
@@ -271,7 +271,7 @@ class Member:
     norms: NormTable
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Crowd:
     spec: CrowdSpec
     faces: FaceSettings
@@ -288,6 +288,7 @@ class Crowd:
     requested: np.ndarray  # (N, M) mm
     achieved: np.ndarray  # (N, M) mm, NaN rows where no mesh was measured
     exports: ExportRecord | None = None  # what the last export wrote
+    measurement_set_version: str | None = None  # digest of the measurement file it was made with (None: this one)
 
     def __post_init__(self):
         n, m = len(self.ids), len(self.measurement_ids)
@@ -396,8 +397,10 @@ class Crowd:
         return buffer.getvalue()
 
     def save(self, directory: Path) -> None:
-        """measurements.csv first, crowd.json last: crowd.json is the source of truth."""
+        """A custom base mesh first (copied beside the crowd), then measurements.csv, and
+        crowd.json last: crowd.json is the source of truth."""
         directory = Path(directory)
+        _copy_base_mesh(self.base_mesh, directory)
         doc = self.to_json(directory)
         atomic_write_text(directory / CSV_FILE, self.measurements_csv())
         # Compact JSON: a 10,000-member crowd is tens of MB, and the C encoder writes it in a blink.
@@ -409,7 +412,8 @@ class Crowd:
             "spec": self.spec.as_json(),
             "faces": self.faces_json(),
             "populations": {pid: asdict(record) for pid, record in self.populations.items()},
-            "measurement_set": {"file": MEASUREMENT_FILE.name, "version": file_digest(MEASUREMENT_FILE, VERSION_DIGITS),
+            "measurement_set": {"file": MEASUREMENT_FILE.name,
+                                "version": self.measurement_set_version or file_digest(MEASUREMENT_FILE, VERSION_DIGITS),
                                 "ids": list(self.measurement_ids)},
             "base_mesh": {**_base_mesh_json(self.base_mesh, Path(directory)),
                           "base_values_mm": {k: float(v) for k, v in self.base_values.items()}},
@@ -438,14 +442,17 @@ class Crowd:
             raise CrowdfaceError(f"cannot read {path}: {exc.strerror}") from exc
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise CrowdfaceError(f"{path} is not a valid crowd file: {exc}") from exc
-        if isinstance(doc, dict) and doc.get("format") == LEGACY_FORMAT_1:
-            doc = migrate_format_1(doc)
-        if not isinstance(doc, dict) or doc.get("format") != CROWD_FORMAT:
+        if not isinstance(doc, dict) or doc.get("format") not in (CROWD_FORMAT, LEGACY_FORMAT_1):
             raise CrowdfaceError(f"{path} is not a crowd file (expected \"format\": \"{CROWD_FORMAT}\")")
+        if not isinstance(doc.get("members"), list):
+            raise CrowdfaceError(f"{path}: 'members' is missing or not a list")
         try:
+            if doc["format"] == LEGACY_FORMAT_1:
+                doc = migrate_format_1(doc)
             return cls.from_json(doc, path.parent)
-        except (KeyError, TypeError, ValueError, IndexError) as exc:
-            raise CrowdfaceError(f"{path}: malformed crowd file ({type(exc).__name__}: {exc})") from None
+        except (KeyError, TypeError, ValueError, IndexError, AttributeError) as exc:
+            what = f"missing field {exc}" if isinstance(exc, KeyError) else f"{type(exc).__name__}: {exc}"
+            raise CrowdfaceError(f"{path}: malformed crowd file ({what})") from None
 
     @classmethod
     def from_json(cls, doc: dict, directory: Path) -> "Crowd":
@@ -496,7 +503,8 @@ class Crowd:
                    ids=tuple(str(member["id"]) for member in members), sexes=sexes, member_populations=pops,
                    rerolls=np.array([int(member.get("rerolls", 0)) for member in members], dtype=int),
                    sampled=matrix("sampled_mm"), requested=matrix("requested_mm"),
-                   achieved=matrix("achieved_mm", measured=True), exports=ExportRecord.from_json(faces))
+                   achieved=matrix("achieved_mm", measured=True), exports=ExportRecord.from_json(faces),
+                   measurement_set_version=doc["measurement_set"].get("version"))
 
 
 def norm_tables(groups, base: dict[str, float], mset: MeasurementSet,
@@ -507,31 +515,45 @@ def norm_tables(groups, base: dict[str, float], mset: MeasurementSet,
 
 
 def _base_mesh_json(ref: BaseMeshRef, directory: Path) -> dict:
-    """Default: named by the packages that hold it. Custom: copied beside the crowd, so the
-    crowd folder stays portable, and named relative to it."""
+    """Default: named by the packages that hold it. Custom: the copy beside the crowd
+    (`_copy_base_mesh`), named relative to the crowd's folder, with its digests."""
     if ref.default:
-        return {"default": True, "name": ref.name, "mesh_file": "anny:data/mpfb2/3dobjs/base.obj",
+        return {"default": True, "name": ref.name,
+                "mesh_file": f"anny:data/{DEFAULT_MESH_IN_ANNY}",
                 "landmark_file": f"crowdface:data/{DEFAULT_LANDMARK_FILE.name}"}
     out = {"default": False, "name": ref.name}
     for key, path in (("mesh_file", ref.mesh_path), ("landmark_file", ref.landmark_path)):
-        digest = file_digest(path, VERSION_DIGITS)
-        target = directory / BASE_MESH_DIR / path.name
-        if not (target.exists() and file_digest(target, VERSION_DIGITS) == digest):
-            atomic_write_bytes(target, Path(path).read_bytes())
         out[key] = f"{BASE_MESH_DIR}/{path.name}"
-        out[key.replace("_file", "_version")] = digest
+        out[key.replace("_file", "_version")] = file_digest(path, VERSION_DIGITS)
     return out
 
 
+def _copy_base_mesh(ref: BaseMeshRef, directory: Path) -> None:
+    """A custom pair travels with its crowd: copied into BASE_MESH_DIR unless already there."""
+    if ref.default:
+        return
+    for path in (ref.mesh_path, ref.landmark_path):
+        target = directory / BASE_MESH_DIR / path.name
+        if not (target.exists() and file_digest(target) == file_digest(path)):
+            atomic_write_bytes(target, Path(path).read_bytes())
+
+
 def _base_mesh_from_json(doc: dict, directory: Path) -> BaseMeshRef:
-    if doc.get("default", True):
+    default = doc.get("default")
+    if default is True:
         return BaseMeshRef()
+    if default is not False:
+        raise CrowdfaceError("base_mesh.default must be true or false")
     paths = []
     for key in ("mesh_file", "landmark_file"):
         path = Path(doc[key])
         path = path if path.is_absolute() else directory / path
         if not path.exists():
             raise CrowdfaceError(f"the crowd's base mesh file {path} is missing ({key} in crowd.json)")
+        recorded = doc.get(key.replace("_file", "_version"))
+        if recorded and file_digest(path, VERSION_DIGITS) != recorded:
+            raise CrowdfaceError(f"the crowd's base mesh file {path} changed since the crowd was made "
+                                 f"(digest {recorded}): its members' faces would not be theirs")
         paths.append(path.resolve())
     return BaseMeshRef(*paths)
 
@@ -541,7 +563,8 @@ def migrate_format_1(doc: dict) -> dict:
 
     Format 1 kept per member a dict of {sampled, requested, achieved, derived} per measurement,
     re-derived the norms from the installed populations on every read, and named a custom
-    base mesh by this machine's absolute paths; those paths are used if they still exist.
+    base mesh by the paths as typed on the command line (absolute, or relative to where the
+    command ran): those are used if they exist from here, else looked up beside the crowd.
     """
     mset = load_measurement_set()
     ids = list(doc.get("measurement_set", {}).get("ids") or mset.ids)
@@ -570,8 +593,9 @@ def migrate_format_1(doc: dict) -> dict:
     if base.get("default", True):
         base_json = {"default": True, "base_values_mm": base_vals}
     else:
-        base_json = {"default": False, "mesh_file": os.fspath(base["mesh_file"]),
-                     "landmark_file": os.fspath(base["landmark_file"]), "base_values_mm": base_vals}
+        as_typed = {key: Path(base[key]) for key in ("mesh_file", "landmark_file")}
+        base_json = {"default": False, "base_values_mm": base_vals,
+                     **{key: os.fspath(path.resolve() if path.exists() else path) for key, path in as_typed.items()}}
     return {**doc, "format": CROWD_FORMAT, "measurement_set": {**doc.get("measurement_set", {}), "ids": ids},
             "faces": faces, "base_mesh": base_json, "norms": tables, "members": members}
 

@@ -9,9 +9,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from crowdface.anthropometry.populations import load_populations
+from crowdface.anthropometry.populations import complete_norms, load_populations
 from crowdface.anthropometry.sampling import MEASURE_STREAM, CrowdSampler
-from crowdface.crowd import Crowd, stored, stored_array
+from crowdface.crowd import Crowd, NormTable, stored, stored_array
 from crowdface.errors import CrowdfaceError
 
 
@@ -64,12 +64,15 @@ def reroll_member(crowd: Crowd, member_id: str, locked: list[str]) -> Crowd:
     for mid in locked:
         crowd.mset.get(mid)
     pops = load_populations()
-    for pid, record in crowd.populations.items():
-        if pid not in pops:
-            raise CrowdfaceError(f"population '{pid}' is not installed here: cannot re-roll")
-        if pops[pid].version != record.version:
-            raise CrowdfaceError(f"population '{pid}' changed since the crowd was made "
-                                 f"({record.version} -> {pops[pid].version}): cannot re-roll from the same norms")
+    missing = sorted(pid for pid in crowd.populations if pid not in pops)
+    if missing:
+        raise CrowdfaceError(f"population(s) {', '.join(missing)} not installed here: cannot re-roll")
+    population, sex = crowd.member_populations[i], crowd.sexes[i]
+    now = NormTable.from_norms(complete_norms(pops[population], sex, crowd.base_values, crowd.mset, pops),
+                               list(crowd.measurement_ids))
+    if not (np.allclose(now.mean, crowd.norms_of(i).mean) and np.allclose(now.sd, crowd.norms_of(i).sd)):
+        raise CrowdfaceError(f"the norms of {population} ({sex}) changed since the crowd was made: "
+                             "a re-roll would draw from other norms than its crowd")
     spec = crowd.spec
     sampler = CrowdSampler(spec.size, spec.female_percent, spec.mix, spec.seed, spec.sampler, crowd.base_values, pops,
                            spec.truncate_sd)

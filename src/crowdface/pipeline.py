@@ -5,6 +5,7 @@ landmarks and meshes (geometry) -> files (exchange). The CLI and the studio call
 from __future__ import annotations
 
 import json
+import os
 import time
 from pathlib import Path
 from typing import Callable
@@ -17,11 +18,11 @@ from crowdface.anthropometry.sampling import CrowdSampler
 from crowdface.crowd import (CROWD_FILE, BaseMeshRef, Crowd, CrowdSpec, ExportedFiles, ExportRecord, FaceSettings,
                              PopulationRecord, check_output_dir, member_id, norm_tables, stored_array)
 from crowdface.errors import CrowdfaceError
-from crowdface.exchange.atomic import atomic_write_bytes, atomic_write_text
+from crowdface.atomic import atomic_write_bytes, atomic_write_text
 from crowdface.exchange.gltf import gallery_glb, member_glb
 from crowdface.exchange.obj import MTL_NAME, mtl_text, obj_text
 from crowdface.exchange.render import render_contact_sheet
-from crowdface.exchange.topology import SKIN_MATERIAL, SKIN_RGBA, landmark_file_for
+from crowdface.exchange.topology import SKIN_MATERIAL, SKIN_RGBA, bust_topology, full_topology, landmark_file_for
 from crowdface.geometry.engine import BATCH
 
 FORMATS = ("obj", "glb")
@@ -68,8 +69,8 @@ def export_meshes(crowd: Crowd, out_dir: Path, *, formats: list[str], gallery: b
     engine = crowd.engine
     progress(f"base mesh and rig ready in {time.perf_counter() - started:.2f} s")
     landmarks = crowd.solve_all()
-    bust = engine.bust_topology
-    topology = bust if crowd.faces.head_only else engine.full_topology
+    bust = bust_topology(engine)
+    topology = bust if crowd.faces.head_only else full_topology(engine)
     mesh_dir = out_dir / MESH_DIR
     written: list[Path] = []
     gallery_members: list[tuple[str, np.ndarray]] = []
@@ -127,6 +128,15 @@ def export_meshes(crowd: Crowd, out_dir: Path, *, formats: list[str], gallery: b
     return crowd.with_achieved(achieved, exports), written
 
 
+def save_with_exports(crowd: Crowd, out_dir: Path) -> None:
+    """Save the crowd; a gallery written for it (before crowd.json, the source of truth, by
+    design) is then marked as current, so the studio does not rebuild it as stale."""
+    crowd.save(out_dir)
+    gallery = Path(out_dir) / GALLERY_FILE
+    if crowd.exports and gallery.exists():
+        os.utime(gallery)
+
+
 def generate_crowd(spec: CrowdSpec, out_dir: Path, *, force: bool = False, meshes: bool = True,
                    formats: list[str] | None = None, solver: str = "joint", gallery: bool = True,
                    contact_sheet: bool = True, head_only: bool = False, mesh_path: Path | None = None,
@@ -146,7 +156,7 @@ def generate_crowd(spec: CrowdSpec, out_dir: Path, *, force: bool = False, meshe
     if meshes:
         crowd, written = export_meshes(crowd, out_dir, formats=formats, gallery=gallery, contact_sheet=contact_sheet,
                                        progress=progress)
-    crowd.save(out_dir)
+    save_with_exports(crowd, out_dir)
     extra = f", {len(written)} mesh files" if written else ""
     return crowd, (f"wrote {out_dir / CROWD_FILE} and measurements.csv ({len(crowd)} members{extra}) in "
                    f"{time.perf_counter() - started:.1f} s")

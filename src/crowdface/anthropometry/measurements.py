@@ -9,14 +9,12 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from functools import lru_cache
-from pathlib import Path
 
 import numpy as np
 
 from crowdface.data import MEASUREMENT_FILE
 from crowdface.errors import CrowdfaceError
 
-DATA_FILE = MEASUREMENT_FILE
 AXES = {"x": 0, "y": 1, "z": 2}
 REGIONS = ("head", "face", "orbits", "nose", "mouth", "ears")
 
@@ -126,7 +124,7 @@ class MeasurementSet:
 
 @lru_cache(maxsize=1)
 def load_measurement_set() -> MeasurementSet:
-    doc = json.loads(DATA_FILE.read_text(encoding="utf-8"))
+    doc = json.loads(MEASUREMENT_FILE.read_text(encoding="utf-8"))
     landmarks = [LandmarkInfo(d["id"], d["code"], d["name"], d["region"], bool(d["midline"])) for d in doc["landmarks"]]
     known = {lm.id for lm in landmarks}
     measurements = []
@@ -134,9 +132,9 @@ def load_measurement_set() -> MeasurementSet:
         a, b = d["landmarks"]
         for lid in (a, b, d.get("centre")):
             if lid is not None and lid not in known:
-                raise CrowdfaceError(f"{DATA_FILE}: measurement {d['id']} names unknown landmark {lid}")
+                raise CrowdfaceError(f"{MEASUREMENT_FILE}: measurement {d['id']} names unknown landmark {lid}")
         if d["region"] not in REGIONS:
-            raise CrowdfaceError(f"{DATA_FILE}: measurement {d['id']} has unknown region {d['region']}")
+            raise CrowdfaceError(f"{MEASUREMENT_FILE}: measurement {d['id']} has unknown region {d['region']}")
         measurements.append(Measurement(d["id"], d["name"], a, b, d["axis"], d["region"], d["thesis_moves"],
                                         d.get("centre"), d.get("pair"), d.get("side"), d.get("role", "measure")))
     return MeasurementSet(measurements, landmarks)

@@ -42,7 +42,7 @@ from pathlib import Path
 
 import numpy as np
 
-from crowdface.exchange.atomic import atomic_write_text
+from crowdface.atomic import atomic_write_text
 from crowdface.cache import VERSION_DIGITS, bytes_digest
 from crowdface.data import POPULATION_DIR
 from crowdface.errors import CrowdfaceError

@@ -1,91 +1,20 @@
-"""Wavefront OBJ reading and writing (positions, UVs, polygon faces, groups).
+"""Wavefront OBJ writing: one file per member (millimetres, Y up) and one shared MTL.
 
-Reading: only what a base mesh needs: `v`, `vt`, `f` with `v/vt` or `v` indices, and `g`
-groups. Faces keep their original arity (MakeHuman's base mesh is quads) so an
-export can hand the artist the same polygons they started from.
+Every member shares the base mesh's polygons and UVs, so only the `v` lines change: the
+static `vt`/`f` lines come from the export topology, built once.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from pathlib import Path
-
 import numpy as np
 
-from crowdface.errors import CrowdfaceError
-
-
-@dataclass
-class ObjMesh:
-    positions: np.ndarray  # (V, 3) float64, file units
-    uvs: np.ndarray  # (T, 2) float64
-    faces: list[np.ndarray]  # per face: vertex indices (k,)
-    face_uvs: list[np.ndarray]  # per face: uv indices (k,) or empty
-    face_groups: np.ndarray  # (F,) int index into group_names
-    group_names: list[str] = field(default_factory=list)
-
-
-def read_obj(path: Path) -> ObjMesh:
-    path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8", errors="replace")
-    except OSError as exc:
-        raise CrowdfaceError(f"cannot read mesh file {path}: {exc.strerror}") from exc
-    positions: list[list[float]] = []
-    uvs: list[list[float]] = []
-    faces: list[np.ndarray] = []
-    face_uvs: list[np.ndarray] = []
-    face_groups: list[int] = []
-    group_ids: dict[str, int] = {}
-    current_group = group_ids.setdefault("default", 0)
-    for lineno, line in enumerate(text.splitlines(), 1):
-        if not line or line[0] == "#":
-            continue
-        parts = line.split()
-        if not parts:
-            continue
-        tag = parts[0]
-        try:
-            if tag == "v":
-                positions.append([float(parts[1]), float(parts[2]), float(parts[3])])
-            elif tag == "vt":
-                uvs.append([float(parts[1]), float(parts[2])])
-            elif tag == "f":
-                vi, ti = [], []
-                for token in parts[1:]:
-                    fields = token.split("/")
-                    vi.append(int(fields[0]) - 1)
-                    if len(fields) > 1 and fields[1]:
-                        ti.append(int(fields[1]) - 1)
-                if len(vi) < 3:
-                    raise ValueError("face with fewer than 3 vertices")
-                faces.append(np.asarray(vi, dtype=np.int64))
-                face_uvs.append(np.asarray(ti, dtype=np.int64))
-                face_groups.append(current_group)
-            elif tag == "g":
-                name = " ".join(parts[1:]) or "default"
-                current_group = group_ids.setdefault(name, len(group_ids))
-        except (ValueError, IndexError) as exc:
-            raise CrowdfaceError(f"{path}:{lineno}: malformed OBJ line {line[:60]!r} ({exc})") from exc
-    if not positions or not faces:
-        raise CrowdfaceError(f"{path}: no vertices or faces found; is this an OBJ mesh?")
-    pos = np.asarray(positions, dtype=np.float64)
-    n = len(pos)
-    for f in faces:
-        if f.min() < 0 or f.max() >= n:
-            raise CrowdfaceError(f"{path}: a face refers to vertex {int(f.max()) + 1}, but the file has {n}")
-    names = [None] * len(group_ids)
-    for name, gid in group_ids.items():
-        names[gid] = name
-    return ObjMesh(pos, np.asarray(uvs, dtype=np.float64).reshape(-1, 2), faces, face_uvs,
-                   np.asarray(face_groups, dtype=np.int64), names)
-
+from crowdface.exchange.topology import Topology
 
 MTL_NAME = "crowd.mtl"
 
 
-def obj_text(topology, positions_mm: np.ndarray, name: str) -> str:
-    """OBJ of one member (an exchange.topology.Topology): positions (V, 3) in mm over the whole base mesh."""
+def obj_text(topology: Topology, positions_mm: np.ndarray, name: str) -> str:
+    """OBJ of one member: positions (V, 3) in mm over the whole base mesh."""
     p = positions_mm[topology.vertices]
     header = (f"# crowdface member {name}\n# units: millimetres; Y up, Z forward, +X the subject's left\n"
               f"mtllib {MTL_NAME}\no {name}\n")

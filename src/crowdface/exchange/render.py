@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image, ImageDraw
 
-from crowdface.exchange.atomic import atomic_write_bytes
+from crowdface.atomic import atomic_write_bytes
 
 
 def rotation_y(degrees: float) -> np.ndarray:

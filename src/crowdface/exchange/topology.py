@@ -8,10 +8,12 @@ seam is split into one glTF vertex per distinct UV (each copy keeps the vertex's
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
 from crowdface.geometry.basemesh import LANDMARK_FORMAT, BaseMesh
+from crowdface.geometry.engine import FaceEngine
 from crowdface.geometry.mesh import fan_triangulate, triangle_normals, unit, vertex_normal_sum
 
 SKIN_MATERIAL = "crowdface_skin"
@@ -63,6 +65,18 @@ def build_topology(base: BaseMesh, keep: np.ndarray | None = None) -> Topology:
     return Topology(used, faces, face_uvs, uvs, tris, unique[:, 0], gl_uv.astype(np.float32),
                     inverse.ravel().astype(np.uint32), "\n".join(lines) + "\n", corner_sum)
 
+
+
+@lru_cache(maxsize=8)
+def full_topology(engine: FaceEngine) -> Topology:
+    """Export topology of the whole kept mesh (body, new head, eyes, teeth, ...), once per base mesh."""
+    return build_topology(engine.base)
+
+
+@lru_cache(maxsize=8)
+def bust_topology(engine: FaceEngine) -> Topology:
+    """Export topology of the head-and-neck region (head-only exports, gallery busts, the studio)."""
+    return build_topology(engine.base, engine.head_vertices)
 
 
 def landmark_file_for(base: BaseMesh, topology: Topology, unit_mm: float, mesh_name: str) -> dict:

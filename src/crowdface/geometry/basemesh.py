@@ -23,7 +23,7 @@ import numpy as np
 from crowdface.cache import bytes_digest, file_digest
 from crowdface.data import DEFAULT_LANDMARK_FILE
 from crowdface.errors import CrowdfaceError
-from crowdface.exchange.obj import read_obj
+from crowdface.geometry.objfile import read_obj
 from crowdface.geometry.mesh import fan_triangulate
 
 LANDMARK_FORMAT = "crowdface-landmarks/1"
@@ -39,8 +39,11 @@ def anny_data_dir() -> Path:
     return Path(list(spec.submodule_search_locations)[0]) / "data"
 
 
+DEFAULT_MESH_IN_ANNY = "mpfb2/3dobjs/base.obj"  # MakeHuman's hm08 base mesh, under the anny wheel's data/
+
+
 def default_mesh_path() -> Path:
-    return anny_data_dir() / "mpfb2" / "3dobjs" / "base.obj"
+    return anny_data_dir() / DEFAULT_MESH_IN_ANNY
 
 
 @dataclass

@@ -1,8 +1,8 @@
 """The face engine of one base mesh: requested measurements (mm) -> landmarks -> meshes.
 
 Everything that is the same for every member (the rig operator, the solver's factorised
-system, the export topologies, the contact-sheet frame) is built once per base mesh and
-kept on the engine; members are solved in batches, so the per-member cost is a few small
+system, the contact-sheet frame) is built once per base mesh and kept on the engine (the
+export topologies, in exchange.topology, are cached per engine too); members are solved in batches, so the per-member cost is a few small
 matrix products.
 """
 
@@ -17,7 +17,6 @@ import numpy as np
 
 from crowdface.anthropometry.measurements import MeasurementSet, load_measurement_set
 from crowdface.errors import CrowdfaceError
-from crowdface.exchange.topology import Topology, build_topology
 from crowdface.geometry.basemesh import BaseMesh, load_base_mesh
 from crowdface.geometry.mesh import flipped_triangles, triangle_normals
 from crowdface.geometry.rig import Rig, load_rig, neck_levels
@@ -57,9 +56,9 @@ class MemberGeometry:
     achieved: np.ndarray
 
 
-@dataclass
+@dataclass(eq=False)  # compared and hashed by identity: one engine per base mesh, caches key on it
 class FaceEngine:
-    """Solver, rig and export topologies of one base mesh, built once."""
+    """Solver and rig of one base mesh, built once."""
 
     base: BaseMesh
     mset: MeasurementSet
@@ -120,16 +119,6 @@ class FaceEngine:
     def ground_mm(self) -> float:
         """The base mesh's lowest point: y = 0 of the per-member glTF files."""
         return float(self.base.positions[:, 1].min())
-
-    @cached_property
-    def full_topology(self) -> Topology:
-        """Export topology of the whole kept mesh (body, new head, eyes, teeth, ...)."""
-        return build_topology(self.base)
-
-    @cached_property
-    def bust_topology(self) -> Topology:
-        """Export topology of the head-and-neck region: head-only exports, gallery busts, the studio."""
-        return build_topology(self.base, self.head_vertices)
 
     @cached_property
     def head_frame(self) -> tuple[np.ndarray, np.ndarray, float]:

@@ -21,6 +21,7 @@ from crowdface.anthropometry.measurements import MeasurementSet
 from crowdface.anthropometry.populations import correlation_pairs, load_populations
 from crowdface.anthropometry.sampling import CrowdSampler, GaussianModel
 from crowdface.crowd import Crowd, NormTable, group_key
+from crowdface.errors import CrowdfaceError
 from crowdface.geometry.engine import BATCH
 from crowdface.geometry.mesh import unique_edges
 
@@ -42,6 +43,15 @@ FLAG_SD = 3.0
 # Below 10 members a sample correlation's standard error (~1/sqrt(n-3) > 0.37) swamps the
 # differences worth reporting, so smaller groups are left out of the correlation check.
 CORRELATION_MIN_MEMBERS = 10
+# A proportion index is flagged outside the central 99 % its norms imply, estimated from 4,000
+# draws (each 0.5 % tail then holds 20 of them), drawn untruncated in practice (6 SD) so the
+# range is the norms', not the crowd's truncation.
+INDEX_RANGE_PERCENT = (0.5, 99.5)
+INDEX_RANGE_DRAWS = 4000
+INDEX_RANGE_TRUNCATE_SD = 6.0
+# Nearest neighbours over the head use every third skin vertex: ~1,700 of 5,000, a faithful
+# RMS at a third of the cost of the N x N distance products.
+HEAD_VERTEX_STRIDE = 3
 
 
 @dataclass
@@ -100,22 +110,22 @@ def correlation_fidelity(data: CrowdData) -> list[dict]:
     return rows
 
 
-def index_ranges(data: CrowdData, draws: int = 4000) -> dict:
-    """Per group and index, the 0.5-99.5 % range the group's norms imply (Monte Carlo)."""
+def index_ranges(data: CrowdData) -> dict:
+    """Per group and index, the INDEX_RANGE_PERCENT range the group's model implies (Monte Carlo)."""
     pops = load_populations()
     base = data.crowd.base_values
     out = {}
     for group in data.norms:
         model = GaussianModel.cached(pops[group[0]], group[1], base, data.mset, pops)
         rng = np.random.default_rng(0)
-        X = np.array([model.sample(rng, 6.0) for _ in range(draws)])
+        X = np.array([model.sample(rng, INDEX_RANGE_TRUNCATE_SD) for _ in range(INDEX_RANGE_DRAWS)])
         for name, (a, b) in INDICES.items():
             ratio = 100 * X[:, data.mset.ids.index(a)] / X[:, data.mset.ids.index(b)]
-            out[(group, name)] = (float(np.percentile(ratio, 0.5)), float(np.percentile(ratio, 99.5)))
+            out[(group, name)] = tuple(float(v) for v in np.percentile(ratio, INDEX_RANGE_PERCENT))
     return out
 
 
-def mesh_checks(data: CrowdData, positions: np.ndarray, engine) -> list[dict]:
+def mesh_checks(positions: np.ndarray, engine) -> list[dict]:
     """Per member: flipped triangles, eyeball-lid penetration (mm) and a smoothness statistic."""
     base = engine.base
     P0 = base.positions
@@ -189,6 +199,15 @@ def other_sampler_requests(crowd: Crowd, sampler: str) -> tuple[np.ndarray, list
 def build_report(crowd: Crowd, progress=None) -> dict:
     """Compute every figure of the report on the crowd's own base mesh (no files written)."""
     progress = progress or (lambda _m: None)
+    installed = load_populations()
+    missing = sorted({p for p, _ in crowd.groups} - set(installed))
+    if missing:
+        raise CrowdfaceError(f"the report needs population(s) {', '.join(missing)} installed: the crowd records its "
+                             "norms, but the index ranges, correlations and the other sampler come from the files")
+    changed = sorted(p for p in crowd.populations if p in installed and installed[p].version != crowd.populations[p].version)
+    if changed:
+        progress(f"note: population(s) {', '.join(changed)} changed since the crowd was made; the index ranges, "
+                 "correlations and the other sampler use the installed files")
     data = crowd_data(crowd)
     engine = crowd.engine
     solver = crowd.faces.solver
@@ -202,7 +221,7 @@ def build_report(crowd: Crowd, progress=None) -> dict:
     z = z_scores(data)
     within = np.all(np.abs(z) <= FLAG_SD, axis=1)
     ranges = index_ranges(data)
-    checks = mesh_checks(data, positions, engine)
+    checks = mesh_checks(positions, engine)
     members = []
     for i, m in enumerate(crowd.members()):
         reasons = []
@@ -221,8 +240,8 @@ def build_report(crowd: Crowd, progress=None) -> dict:
         members.append({"id": m.id, "population": m.population, "sex": m.sex, **checks[i],
                         "reasons": reasons})
     progress("diversity")
-    nn_z, nn_z_idx = nearest_neighbours(z)
-    head = engine.head_vertices[engine.head_vertices < engine.base.skin_vertex_count][::3]
+    nn_z, _ = nearest_neighbours(z)
+    head = engine.head_vertices[engine.head_vertices < engine.base.skin_vertex_count][::HEAD_VERTEX_STRIDE]
     nn_mm, nn_mm_idx = mesh_nearest_neighbours(positions, head)
     closest = int(np.argmin(nn_mm)) if len(nn_mm) else 0
     current = crowd.spec.sampler

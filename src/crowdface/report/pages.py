@@ -12,7 +12,7 @@ from scipy import stats
 
 from crowdface.anthropometry.populations import correlation_pairs, load_populations
 from crowdface.crowd import Crowd
-from crowdface.exchange.atomic import atomic_write_bytes, atomic_write_text
+from crowdface.atomic import atomic_write_bytes, atomic_write_text
 from crowdface.pipeline import CONTACT_SHEET_FILE, CONTACT_SHEET_MEMBERS
 from crowdface.report.analysis import CORRELATION_MIN_MEMBERS, MAIN_MEASURES, CrowdData, build_report
 

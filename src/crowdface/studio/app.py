@@ -66,6 +66,10 @@ class Studio:
 
     def save(self, name: str, crowd: Crowd) -> None:
         crowd.save(self.crowd_dir(name))
+        self.remember(name, crowd)
+
+    def remember(self, name: str, crowd: Crowd) -> None:
+        """The crowd just written to crowd.json, kept so the next read need not parse it."""
         self._crowds[name] = (self._stamp(name), crowd)
 
     def start_generation(self, spec: CrowdSpec) -> str:
@@ -104,10 +108,11 @@ def create_app(root: Path):
     from crowdface.anthropometry.measurements import load_measurement_set
     from crowdface.anthropometry.populations import load_populations
     from crowdface.anthropometry.sampling import request_errors
-    from crowdface.exchange.atomic import atomic_write_bytes
+    from crowdface.atomic import atomic_write_bytes
     from crowdface.exchange.gltf import gallery_glb
+    from crowdface.exchange.topology import bust_topology
     from crowdface.geometry.engine import BATCH
-    from crowdface.pipeline import GALLERY_FILE, export_meshes
+    from crowdface.pipeline import GALLERY_FILE, export_meshes, save_with_exports
 
     studio = Studio(root)
     app = FastAPI(title="crowdface studio")
@@ -185,11 +190,11 @@ def create_app(root: Path):
     @app.get("/api/crowds/{name}/topology")
     def topology(name: str):
         """The bust every member of this crowd shares: triangles over its vertices (mm positions come per member)."""
-        top = studio.load(name).engine.bust_topology
+        top = bust_topology(studio.load(name).engine)
         return {"vertex_count": int(len(top.vertices)), "indices": top.triangles.ravel().tolist(), "units": "mm"}
 
     def bust(crowd: Crowd, positions: np.ndarray) -> np.ndarray:
-        return positions[crowd.engine.bust_topology.vertices]
+        return positions[bust_topology(crowd.engine).vertices]
 
     @app.get("/api/crowds/{name}/members/{member_id}")
     def member(name: str, member_id: str):
@@ -248,15 +253,16 @@ def create_app(root: Path):
     def gallery(name: str):
         """The crowd's gallery; rebuilt (a derived file, never the crowd's data) when crowd.json is newer."""
         path = studio.crowd_dir(name) / GALLERY_FILE
-        crowd = studio.load(name)
-        if not path.exists() or path.stat().st_mtime < (studio.crowd_dir(name) / CROWD_FILE).stat().st_mtime:
-            engine = crowd.engine
-            landmarks = crowd.solve_all()
-            members = []
-            for start in range(0, len(crowd), BATCH):
-                for k, positions in enumerate(engine.deform(landmarks[start:start + BATCH])):
-                    members.append((crowd.ids[start + k], bust(crowd, positions)))
-            atomic_write_bytes(path, gallery_glb(engine.bust_topology, members, engine.ground_mm))
+        with studio.lock:  # one rebuild at a time, and never beside an edit of the same crowd
+            crowd = studio.load(name)
+            if not path.exists() or path.stat().st_mtime < (studio.crowd_dir(name) / CROWD_FILE).stat().st_mtime:
+                engine = crowd.engine
+                landmarks = crowd.solve_all()
+                members = []
+                for start in range(0, len(crowd), BATCH):
+                    for k, positions in enumerate(engine.deform(landmarks[start:start + BATCH])):
+                        members.append((crowd.ids[start + k], bust(crowd, positions)))
+                atomic_write_bytes(path, gallery_glb(bust_topology(engine), members, engine.ground_mm))
         return FileResponse(path, media_type="model/gltf-binary")
 
     @app.post("/api/crowds/{name}/export")
@@ -265,7 +271,8 @@ def create_app(root: Path):
         with studio.lock:
             crowd, written = export_meshes(studio.load(name), studio.crowd_dir(name), formats=list(body.formats),
                                            gallery=True, contact_sheet=True)
-            studio.save(name, crowd)
+            save_with_exports(crowd, studio.crowd_dir(name))
+            studio.remember(name, crowd)
         return {"written": [str(p.relative_to(studio.root)) for p in written]}
 
     if STATIC_DIR.is_dir():
