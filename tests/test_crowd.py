@@ -51,6 +51,10 @@ def test_format_1_crowds_load_through_the_migration(tmp_path):
     for name in ("sampled", "requested", "achieved"):
         assert np.array_equal(getattr(again, name), getattr(crowd, name))
     assert again.norms.keys() == crowd.norms.keys()
+    # The first release's crowds can be re-rolled: the same population files, the same norms.
+    rerolled = edit.reroll_member(again, again.ids[0], locked=["en-en"])
+    assert rerolled.rerolls[0] == 1 and rerolled.requested[0, MSET.ids.index("en-en")] == again.requested[0, MSET.ids.index("en-en")]
+    assert not np.array_equal(rerolled.requested[0], again.requested[0])
 
 
 def test_reads_are_read_only_and_edits_return_a_new_crowd(small_crowd):

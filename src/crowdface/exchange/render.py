@@ -15,6 +15,17 @@ from PIL import Image, ImageDraw
 from crowdface.atomic import atomic_write_bytes
 
 
+# A portrait key light from the upper left front and a weaker fill from the right, over a
+# little ambient: the three-point habit, enough to read the shape of a face in grey.
+KEY_LIGHT = np.array([-0.4, 0.5, 0.77])
+FILL_LIGHT = np.array([0.6, 0.1, 0.8])
+AMBIENT, KEY_WEIGHT, FILL_WEIGHT = 0.18, 0.62, 0.25
+SKIN_TINT = (0.95, 0.86, 0.80)  # warm grey: reads as skin without pretending to a skin tone
+AUTO_FRAME_MARGIN = 0.05  # 5 % around the model when no frame is given
+# A landmark marker counts as visible within 2 % of the frame of the surface in front of it:
+# landmarks sit on the surface, so a strict depth test would hide half of them in z-fighting.
+MARKER_DEPTH_SLACK = 0.02
+
 def rotation_y(degrees: float) -> np.ndarray:
     a = math.radians(degrees)
     c, s = math.cos(a), math.sin(a)
@@ -36,7 +47,7 @@ def render_view(positions: np.ndarray, triangles: np.ndarray, yaw_degrees: float
         centre = (positions[used].min(0) + positions[used].max(0)) / 2
     p = (positions - centre) @ rot.T
     if extent is None:
-        extent = float(np.abs(p[used, :2]).max()) * 1.05
+        extent = float(np.abs(p[used, :2]).max()) * (1 + AUTO_FRAME_MARGIN)
     scale = size / (2 * extent)
     sx = (p[:, 0] * scale + size / 2)
     sy = (size / 2 - p[:, 1] * scale)
@@ -49,14 +60,12 @@ def render_view(positions: np.ndarray, triangles: np.ndarray, yaw_degrees: float
     keep = (normals[:, 2] > 0) & (lengths > 0)  # back-face culling: counter-clockwise faces the camera
     tri = tri[keep]
     normals = normals[keep] / lengths[keep, None]
-    key = np.array([-0.4, 0.5, 0.77])
-    key /= np.linalg.norm(key)
-    fill = np.array([0.6, 0.1, 0.8])
-    fill /= np.linalg.norm(fill)
-    shade = 0.18 + 0.62 * np.clip(normals @ key, 0, 1) + 0.25 * np.clip(normals @ fill, 0, 1)
+    key = KEY_LIGHT / np.linalg.norm(KEY_LIGHT)
+    fill = FILL_LIGHT / np.linalg.norm(FILL_LIGHT)
+    shade = AMBIENT + KEY_WEIGHT * np.clip(normals @ key, 0, 1) + FILL_WEIGHT * np.clip(normals @ fill, 0, 1)
 
     zbuf, image = _rasterise(sx, sy, depth, tri, shade, size)
-    rgb = np.stack([image * 0.95, image * 0.86, image * 0.80], axis=-1)
+    rgb = image[..., None] * np.array(SKIN_TINT)
     img = Image.fromarray((np.clip(rgb, 0, 1) * 255).astype(np.uint8), "RGB")
     if markers is not None and len(markers):
         draw = ImageDraw.Draw(img)
@@ -64,7 +73,7 @@ def render_view(positions: np.ndarray, triangles: np.ndarray, yaw_degrees: float
         for (mx, my, mz) in q:
             px, py = mx * scale + size / 2, size / 2 - my * scale
             ix, iy = int(px), int(py)
-            visible = 0 <= ix < size and 0 <= iy < size and mz >= zbuf[iy, ix] - 0.02 * extent
+            visible = 0 <= ix < size and 0 <= iy < size and mz >= zbuf[iy, ix] - MARKER_DEPTH_SLACK * extent
             r = max(2, size // 120)
             draw.ellipse([px - r, py - r, px + r, py + r],
                          fill=(220, 30, 30) if visible else None, outline=(220, 30, 30))

@@ -52,6 +52,12 @@ STIFFNESS = 1.0
 # The smoothness Laplacian is singular (any common translation is free); a ridge of 1e-4 of
 # its mean diagonal makes the system invertible while weighing next to nothing in it.
 RIDGE = 1e-4
+# Neighbours weigh 1/distance, capped for landmarks closer than 1 mm (a weight of at most 1
+# per mm), so two nearly coincident landmarks do not lock together.
+NEAREST_LINK_MM = 1.0
+# Backtracking: the full Gauss-Newton step, else halves, else a tenth; a member none of them
+# improves keeps its landmarks for that step.
+LINE_SEARCH_STEPS = (1.0, 0.5, 0.25, 0.1)
 
 
 @dataclass
@@ -74,7 +80,7 @@ class JointSolver:
         graph = np.zeros((L, L))
         for i in range(L):
             near = np.argsort(d[i])[1:NEIGHBOURS + 1]
-            graph[i, near] = 1.0 / np.maximum(d[i, near], 1.0)
+            graph[i, near] = 1.0 / np.maximum(d[i, near], NEAREST_LINK_MM)
         graph = np.maximum(graph, graph.T)
         lap = np.diag(graph.sum(1)) - graph
         lap /= np.abs(np.diag(lap)).mean()
@@ -194,7 +200,7 @@ class JointSolver:
         f0 = self.objective(X, centre, targets, w)
         out = X.copy()
         todo = np.arange(len(X))
-        for alpha in (1.0, 0.5, 0.25, 0.1):
+        for alpha in LINE_SEARCH_STEPS:
             trial = X[todo] + alpha * step[todo]
             better = self.objective(trial, centre[todo], targets[todo], w[todo]) < f0[todo]
             out[todo[better]] = trial[better]
