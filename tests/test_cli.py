@@ -72,6 +72,10 @@ def test_thesis_sampler_from_the_cli(tmp_path):
     (["--sampler", "magic"], "unknown sampler"),
     (["--formats", "fbx"], "unknown format"),
     (["--truncate", "0"], "--truncate"),
+    (["--truncate", "inf"], "--truncate"),
+    (["--seed", "-1"], "seed"),
+    (["--solver", "bogus"], "unknown solver"),
+    (["--out", "/tmp/" + "x" * 300], "File name too long"),
 ])
 def test_bad_input_gets_one_clear_line(tmp_path, args, message):
     base = ["generate", "--out", str(tmp_path / "c"), "--size", "10", "--no-meshes"]
@@ -111,3 +115,13 @@ def test_import_command(tmp_path):
     bad.write_text("group;sex\n")
     result = run("populations", "import", str(bad), "--into", str(tmp_path / "pops"))
     assert result.exit_code == 2 and "missing column" in result.output
+
+
+def test_studio_refuses_a_bad_port_and_a_file_as_its_folder(tmp_path):
+    result = run("studio", str(tmp_path), "--port", "70000")
+    assert result.exit_code == 2 and "--port" in result.output
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    result = run("studio", str(blocker / "crowds"))
+    assert result.exit_code == 2 and "cannot be used" in result.output
+

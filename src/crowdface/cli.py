@@ -153,6 +153,8 @@ def studio(crowd_dir: Path = typer.Argument(Path("crowds"), help="The studio's c
     from crowdface.crowd import CROWD_FILE
     from crowdface.studio.app import serve
 
+    if not 1 <= port <= 65535:
+        raise CrowdfaceError(f"--port must be between 1 and 65535, got {port}")
     root = crowd_dir.parent if (crowd_dir / CROWD_FILE).exists() else crowd_dir
     serve(root, host=host, port=port)
 

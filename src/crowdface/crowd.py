@@ -107,6 +107,15 @@ class CrowdSpec:
     sampler: str = "gaussian"
     truncate_sd: float = 3.0
 
+    def __post_init__(self):
+        """What a request is on its own; what it asks of the populations is `request_errors`'s."""
+        if not isinstance(self.seed, (int, np.integer)) or isinstance(self.seed, bool) or not 0 <= self.seed < 2**63:
+            raise CrowdfaceError(f"the seed must be a whole number from 0 to 2^63 - 1, got {self.seed}")
+        if not (isinstance(self.truncate_sd, (int, float)) and np.isfinite(self.truncate_sd) and self.truncate_sd > 0):
+            raise CrowdfaceError(f"--truncate must be a positive, finite number of SDs, got {self.truncate_sd}")
+        if not (isinstance(self.female_percent, (int, float)) and np.isfinite(self.female_percent)):
+            raise CrowdfaceError(f"the share of women must be a finite percentage, got {self.female_percent}")
+
     def as_json(self) -> dict:
         return asdict(self)
 
@@ -464,8 +473,8 @@ class Crowd:
                                  f"(differs in {', '.join(missing[:5])})")
         order = np.array([file_ids.index(mid) for mid in mset.ids])
         members = doc["members"]
-        if not isinstance(members, list):
-            raise CrowdfaceError("'members' is not a list")
+        if not isinstance(members, list) or not members:
+            raise CrowdfaceError("'members' must be a non-empty list")
         m = len(mset.ids)
 
         def matrix(key: str, measured: bool = False) -> np.ndarray:
@@ -602,7 +611,11 @@ def migrate_format_1(doc: dict) -> dict:
 
 def check_output_dir(out_dir: Path, force: bool) -> None:
     out_dir = Path(out_dir)
-    if out_dir.exists() and not out_dir.is_dir():
+    try:
+        exists, is_dir, has_crowd = out_dir.exists(), out_dir.is_dir(), (out_dir / CROWD_FILE).exists()
+    except OSError as exc:  # a name too long for the file system, a folder we may not read
+        raise CrowdfaceError(f"output {str(out_dir)[:80]}: {exc.strerror or exc}") from None
+    if exists and not is_dir:
         raise CrowdfaceError(f"output {out_dir} exists and is not a directory")
-    if (out_dir / CROWD_FILE).exists() and not force:
+    if has_crowd and not force:
         raise CrowdfaceError(f"{out_dir / CROWD_FILE} already exists; use --force to overwrite it")

@@ -518,7 +518,7 @@ class CrowdSampler:
                  truncate_sd: float = 3.0, mset: MeasurementSet | None = None):
         if sampler not in SAMPLERS:
             raise CrowdfaceError(f"unknown sampler '{sampler}' (use {' or '.join(SAMPLERS)})")
-        if not truncate_sd > 0:
+        if not (np.isfinite(truncate_sd) and truncate_sd > 0):
             raise CrowdfaceError(f"--truncate must be a positive number of SDs, got {truncate_sd}")
         validate_request(size, female_percent, mix, pops)
         self.mset = mset or load_measurement_set()

@@ -38,7 +38,10 @@ class Studio:
 
     def __init__(self, root: Path):
         self.root = Path(root)
-        self.root.mkdir(parents=True, exist_ok=True)
+        try:
+            self.root.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise CrowdfaceError(f"the studio's crowds folder {self.root} cannot be used: {exc.strerror or exc}") from None
         self.jobs: dict[str, dict] = {}
         self.lock = threading.Lock()
         self._crowds: dict[str, tuple[int | None, Crowd]] = {}
