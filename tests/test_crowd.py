@@ -146,7 +146,7 @@ def test_a_custom_base_mesh_is_used_by_generate_report_studio_and_edit(tmp_path,
     assert np.mean([a["mean_abs_mm"] for a in report["accuracy"]]) == pytest.approx(
         np.abs(custom.achieved - custom.requested).mean(), abs=1e-3)
     # studio and edit: the page's bust is the custom mesh's, and a save re-measures on it.
-    client = TestClient(create_app(tmp_path / "studio"))
+    client = TestClient(create_app(tmp_path / "studio"), base_url="http://127.0.0.1")
     top = bust_topology(loaded.engine)
     assert client.get("/api/crowds/custom/topology").json()["vertex_count"] == len(top.vertices)
     shown = np.frombuffer(client.get(f"/api/crowds/custom/members/{custom.ids[1]}/mesh").content, np.float32)

@@ -11,7 +11,7 @@ from crowdface.studio.app import create_app
 @pytest.fixture(scope="module")
 def studio(tmp_path_factory):
     root = tmp_path_factory.mktemp("studio")
-    client = TestClient(create_app(root))
+    client = TestClient(create_app(root), base_url="http://127.0.0.1")
     r = client.post("/api/crowds", json={"name": "plaza", "size": 6, "female": 50, "sampler": "gaussian", "seed": 4,
                                          "mix": {"3dfn-eur": 50, "niosh2003-white": 50}})
     assert r.status_code == 200, r.text
@@ -61,7 +61,7 @@ def test_browse_edit_persist(studio):
     assert doc["members"][0]["achieved_mm"][k] == pytest.approx({r["id"]: r for r in saved["measurements"]}["ch-ch"]
                                                                 ["achieved"], abs=1e-3)
     # A restart (a new app over the same folder) finds the edit.
-    again = TestClient(create_app(root)).get(f"/api/crowds/plaza/members/{member_id}").json()
+    again = TestClient(create_app(root), base_url="http://127.0.0.1").get(f"/api/crowds/plaza/members/{member_id}").json()
     assert {r["id"]: r for r in again["measurements"]}["ch-ch"]["requested"] == pytest.approx(wider, abs=1e-3)
     reset = client.post(f"/api/crowds/plaza/members/{member_id}/reset", json={"ids": ["ch-ch"]}).json()
     row = {r["id"]: r for r in reset["measurements"]}["ch-ch"]
@@ -172,4 +172,27 @@ def test_a_new_crowds_gallery_is_served_as_written_and_rebuilt_after_an_edit(stu
     member_id = client.get("/api/crowds/fresh").json()["members"][0]["id"]
     client.put(f"/api/crowds/fresh/members/{member_id}", json={"values": {"al-al": 40.0}})
     assert client.get("/api/crowds/fresh/gallery.glb").content != before[0]  # the edit shows in the gallery
+
+
+def test_only_its_own_page_may_change_anything(studio):
+    root, client = studio
+    path = root / "plaza" / "crowd.json"
+    member_id = client.get("/api/crowds/plaza").json()["members"][5]["id"]
+    before = path.read_bytes()
+    url = f"/api/crowds/plaza/members/{member_id}"
+    body = {"values": {"en-en": 33.3}}
+    r = client.put(url, json=body, headers={"Host": "attacker.example:8765"})  # DNS rebinding
+    assert r.status_code == 400 and "Host" in r.json()["error"]
+    r = client.put(url, json=body, headers={"Origin": "http://attacker.example"})
+    assert r.status_code == 403
+    r = client.put(url, content=json.dumps(body), headers={"Content-Type": "text/plain"})  # a "simple" cross-site post
+    assert r.status_code == 415
+    r = client.put(url, content=b'{"values": {"en-en": 33.3}, "pad": "' + b"x" * (2 << 20) + b'"}',
+                   headers={"Content-Type": "application/json"})
+    assert r.status_code == 413
+    assert path.read_bytes() == before
+    page = client.get("/api/state")
+    assert page.headers["x-frame-options"] == "DENY" and "frame-ancestors 'none'" in page.headers["content-security-policy"]
+    ok = client.put(url, json=body, headers={"Origin": "http://127.0.0.1:8765"})  # the studio's own page
+    assert ok.status_code == 200 and path.read_bytes() != before
 

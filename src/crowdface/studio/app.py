@@ -21,6 +21,7 @@ import numpy as np
 from crowdface.crowd import CROWD_FILE, Crowd, CrowdSpec, check_output_dir
 from crowdface.errors import CrowdfaceError
 # At module level: FastAPI reads the (postponed) annotations of the routes from these globals.
+from crowdface.studio.guard import LOOPBACK_NAMES, StudioGuard
 from crowdface.studio.models import (CrowdRequest, DirectionRequest, ExportRequest, LandmarkRequest, RerollRequest,
                                      ResetRequest, ValuesRequest, field_errors)
 
@@ -101,7 +102,8 @@ class Studio:
         return job
 
 
-def create_app(root: Path):
+def create_app(root: Path, host: str = "127.0.0.1"):
+    """The studio over `root`; it answers requests addressed to loopback names or to `host`."""
     from fastapi import FastAPI, HTTPException, Request
     from fastapi.exceptions import RequestValidationError
     from fastapi.responses import FileResponse, JSONResponse, Response
@@ -119,6 +121,8 @@ def create_app(root: Path):
 
     studio = Studio(root)
     app = FastAPI(title="crowdface studio")
+    served = tuple(LOOPBACK_NAMES) + (() if host in ("0.0.0.0", "::", "") else (host,))
+    app.add_middleware(StudioGuard, allowed_hosts=served)
     app.state.studio = studio
 
     @app.exception_handler(CrowdfaceError)
@@ -291,6 +295,12 @@ def create_app(root: Path):
 def serve(root: Path, host: str = "127.0.0.1", port: int = 8765) -> None:
     import uvicorn
 
-    app = create_app(root)
+    app = create_app(root, host)
+    if host in ("0.0.0.0", "::"):
+        print("crowdface studio: warning: listening on every interface, but answering only requests addressed to "
+              "a loopback name; give --host ADDRESS to serve that address", flush=True)
+    elif host not in LOOPBACK_NAMES:
+        print(f"crowdface studio: warning: serving {host}: anyone who can reach it can edit these crowds "
+              "(there is no login)", flush=True)
     print(f"crowdface studio: http://{host}:{port}/  (crowds in {Path(root).resolve()})", flush=True)
     uvicorn.run(app, host=host, port=port, log_level="warning")

@@ -1,0 +1,98 @@
+"""The studio answers its own page only.
+
+A local web app is reachable from any site the user visits (a page can post to
+127.0.0.1, and DNS rebinding can give an attacker's name that address). So every request
+must name a loopback host (or the one the studio was told to serve), a state-changing
+request must be JSON (which a foreign page cannot send without a CORS preflight this
+server never grants) and, when the browser says where it comes from, come from the
+studio's own origin; bodies are bounded; responses carry conservative headers.
+"""
+
+from __future__ import annotations
+
+import json
+from urllib.parse import urlsplit
+
+LOOPBACK_NAMES = ("127.0.0.1", "localhost", "::1")
+# The largest real body is a member's values (72 numbers, ~4 kB); 1 MiB leaves room for any
+# future bulk edit and refuses a flood long before it costs memory.
+MAX_BODY_BYTES = 1 << 20
+UNSAFE_METHODS = {"POST", "PUT", "PATCH", "DELETE"}
+SECURITY_HEADERS = [
+    (b"x-content-type-options", b"nosniff"),
+    (b"x-frame-options", b"DENY"),
+    (b"referrer-policy", b"no-referrer"),
+    (b"content-security-policy", b"default-src 'self'; img-src 'self' data: blob:; style-src 'self' 'unsafe-inline'; "
+                                  b"object-src 'none'; frame-ancestors 'none'; base-uri 'none'"),
+]
+
+
+def _host_name(value: str) -> str:
+    value = value.strip().lower()
+    if value.startswith("["):  # [::1]:8765
+        return value[1:value.find("]")] if "]" in value else value
+    return value.rsplit(":", 1)[0] if value.count(":") == 1 else value
+
+
+class StudioGuard:
+    """ASGI middleware: Host and Origin checks, JSON-only state changes, a body limit, headers.
+    Hand-written because Starlette's TrustedHostMiddleware covers the Host alone."""
+
+    def __init__(self, app, allowed_hosts: tuple[str, ...] = LOOPBACK_NAMES):
+        self.app = app
+        self.allowed = {h.lower().strip("[]") for h in allowed_hosts}
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        headers = {k.decode("latin-1").lower(): v.decode("latin-1") for k, v in scope.get("headers", [])}
+        refusal = self._refusal(scope["method"], headers)
+        if refusal:
+            return await _answer(send, *refusal)
+        received = 0
+
+        async def bounded_receive():
+            nonlocal received
+            message = await receive()
+            if message["type"] == "http.request":
+                received += len(message.get("body", b""))
+                if received > MAX_BODY_BYTES:
+                    raise BodyTooLarge
+            return message
+
+        async def with_headers(message):
+            if message["type"] == "http.response.start":
+                message = {**message, "headers": list(message.get("headers", [])) + SECURITY_HEADERS}
+            await send(message)
+
+        try:
+            await self.app(scope, bounded_receive, with_headers)
+        except BodyTooLarge:
+            await _answer(send, 413, f"the request body is over {MAX_BODY_BYTES} bytes")
+
+    def _refusal(self, method: str, headers: dict[str, str]) -> tuple[int, str] | None:
+        if _host_name(headers.get("host", "")) not in self.allowed:
+            return 400, "this studio answers only requests addressed to it (Host must be one of " \
+                        f"{', '.join(sorted(self.allowed))})"
+        if method in UNSAFE_METHODS:
+            origin = headers.get("origin")
+            if origin is not None and (urlsplit(origin).hostname or "").lower() not in self.allowed:
+                return 403, "requests from other sites are refused"
+            length = headers.get("content-length")
+            if length is not None and (not length.isdigit() or int(length) > MAX_BODY_BYTES):
+                return 413, f"the request body is over {MAX_BODY_BYTES} bytes"
+            if length not in (None, "0") and not headers.get("content-type", "").startswith("application/json"):
+                return 415, "send the request body as JSON (Content-Type: application/json)"
+        return None
+
+
+class BodyTooLarge(Exception):
+    pass
+
+
+async def _answer(send, status: int, message: str) -> None:
+    body = json.dumps({"error": message}).encode()
+    await send({"type": "http.response.start", "status": status,
+                "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]
+                + SECURITY_HEADERS})
+    await send({"type": "http.response.body", "body": body})
