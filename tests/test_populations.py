@@ -101,3 +101,29 @@ def test_corrupt_population_file_is_named(tmp_path):
                                "sexes": {"male": {"stats": {"en-en": {"mean": -1, "sd": 2}}}}}))
     with pytest.raises(CrowdfaceError, match="positive mean"):
         read_population(bad)
+
+
+@pytest.mark.parametrize("body, prefix, message", [
+    ("group,sex,measure,mean,sd,source\nA,male,en-en,31,10.5,x\n", "farkas2005", "over a third"),
+    ("group,sex,measure,mean,sd,source\nEUR,male,en-en,31,2,x\n", "3dfn", "already installed"),  # shipped 3dfn-eur
+    ("group,sex,measure,mean,sd,source\nA,male,en-en,31,2,x\n", "../../x", "--prefix"),
+    ("group,sex,measure,mean,sd,source\nSouth Asia,male,en-en,31,2,x\nsouth-asia,male,en-en,30,2,x\n", "farkas2005",
+     "both become"),
+    ("group,sex,measure,mean,sd,source\nGood,male,en-en,31,2,x\nBad,male,en-en,31,2,\n", "farkas2005", "source"),
+])
+def test_imports_are_all_or_nothing_and_never_shadow_or_escape(tmp_path, body, prefix, message):
+    table = tmp_path / "t.csv"
+    table.write_text(body)
+    with pytest.raises(CrowdfaceError, match=message):
+        import_table(table, tmp_path / "pops", prefix)
+    assert not (tmp_path / "pops").exists() or not list((tmp_path / "pops").iterdir())
+    assert not list(tmp_path.parent.glob("x-*.json"))
+
+
+def test_replace_is_explicit(tmp_path):
+    table = tmp_path / "t.csv"
+    table.write_text("group,sex,measure,mean,sd,source\nEUR,male,en-en,31,2,Farkas 2005 Table 2\n")
+    written = import_table(table, tmp_path / "pops", "3dfn", replace=True)
+    assert [p.name for p in written] == ["3dfn-eur.json"]
+    assert read_population(written[0]).sexes["male"]["stats"]["en-en"]["mean"] == 31
+

@@ -74,11 +74,12 @@ def populations_import(
         table: Path = typer.Argument(..., help="CSV or TSV with columns group, sex, measure, mean, sd, source (mm)."),
         into: Optional[Path] = typer.Option(None, help="Directory for the population files "
                                                        "(default: ~/.local/share/crowdface/populations)."),
-        prefix: str = typer.Option("farkas2005", help="Prefix of the new population ids.")) -> None:
+        prefix: str = typer.Option("farkas2005", help="Prefix of the new population ids."),
+        replace: bool = typer.Option(False, "--replace", help="Replace installed populations of the same ids.")) -> None:
     """Add populations from a published table shaped like Farkas et al. 2005."""
     from crowdface.anthropometry.populations import import_table, read_population
 
-    for path in import_table(table, into, prefix):
+    for path in import_table(table, into, prefix, replace=replace):
         pop = read_population(path)
         typer.echo(f"imported {pop.id} ({', '.join(pop.sexes)}) -> {path}")
 

@@ -36,13 +36,14 @@ from __future__ import annotations
 import csv
 import json
 import os
+import re
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
 
-from crowdface.atomic import atomic_write_text
+from crowdface.atomic import atomic_write_bytes, atomic_write_text
 from crowdface.cache import VERSION_DIGITS, bytes_digest
 from crowdface.data import POPULATION_DIR
 from crowdface.errors import CrowdfaceError
@@ -294,13 +295,23 @@ def nearest_correlation(matrix: np.ndarray, floor: float = 1e-4) -> np.ndarray:
 IMPORT_COLUMNS = ("group", "sex", "measure", "mean", "sd", "source")
 
 
-def import_table(path: Path, into: Path | None = None, prefix: str = "farkas2005") -> list[Path]:
+# An imported norm's SD may be at most a third of its mean: the samplers reach 3 SD, and a
+# wider norm would ask for lengths of zero or less there.
+IMPORT_MAX_CV = 1 / 3
+POPULATION_ID = re.compile(r"[a-z0-9][a-z0-9-]{0,63}")
+
+
+def import_table(path: Path, into: Path | None = None, prefix: str = "farkas2005", replace: bool = False) -> list[Path]:
     """Turn a table (group, sex, measure, mean, sd, source) into population files.
 
     `measure` is a crowdface measurement id (see `crowdface measurements`). One file per
-    group, written atomically. Returns the written paths.
+    group, all or none: every row is checked before anything is written, and a failed write
+    puts back what was there. An installed population is never replaced unless `replace`.
+    Returns the written paths.
     """
     path = Path(path)
+    if not POPULATION_ID.fullmatch(prefix or ""):
+        raise CrowdfaceError(f"--prefix '{prefix}' must be lower-case letters, digits and '-' (it names files)")
     mset = load_measurement_set()
     try:
         text = path.read_text(encoding="utf-8-sig")
@@ -335,8 +346,11 @@ def import_table(path: Path, into: Path | None = None, prefix: str = "farkas2005
             mean, sd = float(row["mean"]), float(row["sd"])
         except ValueError:
             raise CrowdfaceError(f"{path}:{lineno}: mean '{row['mean']}' and sd '{row['sd']}' must be numbers in mm") from None
-        if not (mean > 0 and sd > 0 and sd < mean and np.isfinite(mean) and np.isfinite(sd)):
-            raise CrowdfaceError(f"{path}:{lineno}: mean {mean} and sd {sd} must be positive mm with sd < mean")
+        if not (np.isfinite(mean) and np.isfinite(sd) and mean > 0 and sd > 0):
+            raise CrowdfaceError(f"{path}:{lineno}: mean {mean} and sd {sd} must be positive mm")
+        if sd > IMPORT_MAX_CV * mean:
+            raise CrowdfaceError(f"{path}:{lineno}: sd {sd} mm is over a third of the mean {mean} mm: "
+                                 "not a plausible facial norm (3 SD would reach zero)")
         if not row["source"]:
             raise CrowdfaceError(f"{path}:{lineno}: every number needs a source")
         stats = groups.setdefault(group, {}).setdefault(sex, {"stats": {}})["stats"]
@@ -345,15 +359,37 @@ def import_table(path: Path, into: Path | None = None, prefix: str = "farkas2005
         stats[measure] = {"mean": mean, "sd": sd, "source": row["source"], "technique": "as published",
                           "method": f"copied from the published table via {path.name}"}
     into = Path(into) if into else user_population_dir()
-    written = []
+    installed = load_populations()
+    docs: dict[str, dict] = {}
     for group, sexes in groups.items():
-        slug = "".join(c if c.isalnum() else "-" for c in group.lower()).strip("-")
-        doc = {"format": POPULATION_FORMAT, "id": f"{prefix}-{slug}", "label": f"Farkas et al. 2005: {group}",
-               "group": group, "age_range": "as published (Farkas et al. 2005: young adults)",
-               "citation": "Farkas LG, Katic MJ, Forrest CR, et al. (2005) International anthropometric study of "
-                           "facial morphology in various ethnic groups/races. J Craniofac Surg 16(4):615-646",
-               "imported_from": str(path), "sexes": {s: {"n": None, **b} for s, b in sexes.items()}}
-        out = into / f"{doc['id']}.json"
-        atomic_write_text(out, json.dumps(doc, indent=1) + "\n")
-        written.append(out)
+        slug = "-".join("".join(c if c.isalnum() else " " for c in group.lower()).split())
+        pop_id = f"{prefix}-{slug}"
+        if not slug or not POPULATION_ID.fullmatch(pop_id):
+            raise CrowdfaceError(f"{path}: group '{group}' does not make a population id (letters and digits)")
+        if pop_id in docs:
+            raise CrowdfaceError(f"{path}: groups '{docs[pop_id]['group']}' and '{group}' both become '{pop_id}'")
+        if pop_id in installed and not replace:
+            raise CrowdfaceError(f"population '{pop_id}' is already installed ({installed[pop_id].path}); "
+                                 "use --replace to replace it, or another --prefix")
+        docs[pop_id] = {
+            "format": POPULATION_FORMAT, "id": pop_id, "label": f"Farkas et al. 2005: {group}", "group": group,
+            "age_range": "as published (Farkas et al. 2005: young adults)",
+            "citation": "Farkas LG, Katic MJ, Forrest CR, et al. (2005) International anthropometric study of "
+                        "facial morphology in various ethnic groups/races. J Craniofac Surg 16(4):615-646",
+            "imported_from": path.name, "sexes": {s: {"n": None, **b} for s, b in sexes.items()}}
+    targets = {pop_id: into / f"{pop_id}.json" for pop_id in docs}
+    previous = {pop_id: target.read_bytes() if target.exists() else None for pop_id, target in targets.items()}
+    written: list[Path] = []
+    try:
+        for pop_id, doc in docs.items():
+            atomic_write_text(targets[pop_id], json.dumps(doc, indent=1) + "\n")
+            written.append(targets[pop_id])
+    except CrowdfaceError:
+        for pop_id, target in targets.items():
+            if target in written:
+                if previous[pop_id] is None:
+                    target.unlink(missing_ok=True)
+                else:
+                    atomic_write_bytes(target, previous[pop_id])
+        raise
     return written
