@@ -196,3 +196,21 @@ def test_only_its_own_page_may_change_anything(studio):
     ok = client.put(url, json=body, headers={"Origin": "http://127.0.0.1:8765"})  # the studio's own page
     assert ok.status_code == 200 and path.read_bytes() != before
 
+
+def test_two_studios_on_one_folder_lose_no_edit(studio):
+    from concurrent.futures import ThreadPoolExecutor
+
+    root, client = studio
+    other = TestClient(create_app(root), base_url="http://127.0.0.1")  # a second server process's view
+    ids = [m["id"] for m in client.get("/api/crowds/plaza").json()["members"]]
+    for round_ in range(3):
+        # Each member is edited by one of the two servers, at the same time as the others.
+        edits = [((client, other)[k % 2], member_id, 30.0 + round_ + k / 10) for k, member_id in enumerate(ids)]
+        with ThreadPoolExecutor(len(edits)) as pool:
+            answers = list(pool.map(lambda e: e[0].put(f"/api/crowds/plaza/members/{e[1]}",
+                                                       json={"values": {"en-ex_l": e[2]}}).status_code, edits))
+        assert answers == [200] * len(edits)
+        doc = json.loads((root / "plaza" / "crowd.json").read_text())
+        k = doc["measurement_set"]["ids"].index("en-ex_l")
+        saved = {m["id"]: m["requested_mm"][k] for m in doc["members"]}
+        assert saved == pytest.approx({member_id: value for _c, member_id, value in edits}), round_

@@ -7,9 +7,12 @@ from __future__ import annotations
 
 import os
 import tempfile
+from contextlib import contextmanager
 from pathlib import Path
 
 from crowdface.errors import CrowdfaceError
+
+LOCK_FILE = ".crowdface.lock"
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:
@@ -43,3 +46,24 @@ def _umask() -> int:
     current = os.umask(0)
     os.umask(current)
     return current
+
+
+@contextmanager
+def folder_lock(directory: Path):
+    """An exclusive lock on a crowd folder across processes (two studios, a studio and the
+    CLI): a read-modify-write inside it sees every write that finished before it.
+    POSIX advisory locking (fcntl.flock) on a hidden file; it is released when the process
+    dies, so a killed writer never leaves the folder locked."""
+    import fcntl
+
+    directory = Path(directory)
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+        handle = open(directory / LOCK_FILE, "a+b")
+    except OSError as exc:
+        raise CrowdfaceError(f"cannot write {directory}: {exc.strerror or exc}") from exc
+    try:
+        fcntl.flock(handle.fileno(), fcntl.LOCK_EX)
+        yield
+    finally:
+        handle.close()  # closing releases the lock

@@ -18,7 +18,7 @@ from crowdface.anthropometry.sampling import CrowdSampler
 from crowdface.crowd import (CROWD_FILE, BaseMeshRef, Crowd, CrowdSpec, ExportedFiles, ExportRecord, FaceSettings,
                              PopulationRecord, check_output_dir, member_id, norm_tables, stored_array)
 from crowdface.errors import CrowdfaceError
-from crowdface.atomic import atomic_write_bytes, atomic_write_text
+from crowdface.atomic import atomic_write_bytes, atomic_write_text, folder_lock
 from crowdface.exchange.gltf import gallery_glb, member_glb
 from crowdface.exchange.obj import MTL_NAME, mtl_text, obj_text
 from crowdface.exchange.render import render_contact_sheet
@@ -151,6 +151,13 @@ def generate_crowd(spec: CrowdSpec, out_dir: Path, *, force: bool = False, meshe
     check_output_dir(out_dir, force)
     started = time.perf_counter()
     crowd = sample_crowd(spec, FaceSettings(solver, head_only), BaseMeshRef(mesh_path, landmark_path))
+    with folder_lock(out_dir):
+        check_output_dir(out_dir, force)  # again: another writer may have made a crowd here meanwhile
+        return _write_new_crowd(crowd, out_dir, meshes, formats, gallery, contact_sheet, progress, started)
+
+
+def _write_new_crowd(crowd: Crowd, out_dir: Path, meshes: bool, formats: list[str], gallery: bool,
+                     contact_sheet: bool, progress: Progress, started: float) -> tuple[Crowd, str]:
     progress(f"sampled {len(crowd)} members in {time.perf_counter() - started:.2f} s")
     written: list[Path] = []
     if meshes:

@@ -45,7 +45,7 @@ class Studio:
             raise CrowdfaceError(f"the studio's crowds folder {self.root} cannot be used: {exc.strerror or exc}") from None
         self.jobs: dict[str, dict] = {}
         self.lock = threading.Lock()
-        self._crowds: dict[str, tuple[int | None, Crowd]] = {}
+        self._crowds: dict[str, tuple[tuple[int, int] | None, Crowd]] = {}
 
     def crowd_dir(self, name: str) -> Path:
         if not CROWD_NAME.fullmatch(name or ""):
@@ -55,9 +55,15 @@ class Studio:
     def crowds(self) -> list[str]:
         return sorted(p.parent.name for p in self.root.glob(f"*/{CROWD_FILE}"))
 
-    def _stamp(self, name: str) -> int | None:
+    def _stamp(self, name: str) -> tuple[int, int] | None:
+        """Which crowd.json is on disk: every save renames a new file into place, so its inode
+        changes even where the file system's clock is too coarse to tell two saves apart."""
         path = self.crowd_dir(name) / CROWD_FILE
-        return path.stat().st_mtime_ns if path.exists() else None
+        try:
+            stat = path.stat()
+        except FileNotFoundError:
+            return None
+        return stat.st_ino, stat.st_mtime_ns
 
     def load(self, name: str) -> Crowd:
         """The crowd, re-read only when crowd.json changed on disk."""
@@ -113,7 +119,7 @@ def create_app(root: Path, host: str = "127.0.0.1"):
     from crowdface.anthropometry.measurements import load_measurement_set
     from crowdface.anthropometry.populations import load_populations
     from crowdface.anthropometry.sampling import request_errors
-    from crowdface.atomic import atomic_write_bytes
+    from crowdface.atomic import atomic_write_bytes, folder_lock
     from crowdface.exchange.gltf import gallery_glb
     from crowdface.exchange.topology import bust_topology
     from crowdface.geometry.engine import BATCH
@@ -235,7 +241,9 @@ def create_app(root: Path, host: str = "127.0.0.1"):
         return mesh_response(bust(crowd, (shifted - base) / DIRECTION_STEP_MM), units="mm per mm")
 
     def saved(name: str, member_id: str, change) -> dict:
-        with studio.lock:
+        # The thread lock orders this studio's requests; the folder lock orders them against other
+        # processes writing the same crowd, and load() re-reads crowd.json if one of them did.
+        with studio.lock, folder_lock(studio.crowd_dir(name)):
             crowd = change(studio.load(name))
             studio.save(name, crowd)
         return edit.member_view(crowd, member_id)
@@ -275,7 +283,7 @@ def create_app(root: Path, host: str = "127.0.0.1"):
     @app.post("/api/crowds/{name}/export")
     def export(name: str, body: ExportRequest = ExportRequest()):
         """Every member in the chosen formats, with the crowd's own solver, region and base mesh."""
-        with studio.lock:
+        with studio.lock, folder_lock(studio.crowd_dir(name)):
             crowd, written = export_meshes(studio.load(name), studio.crowd_dir(name), formats=list(body.formats),
                                            gallery=True, contact_sheet=True)
             save_with_exports(crowd, studio.crowd_dir(name))
