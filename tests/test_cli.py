@@ -125,3 +125,51 @@ def test_studio_refuses_a_bad_port_and_a_file_as_its_folder(tmp_path):
     result = run("studio", str(blocker / "crowds"))
     assert result.exit_code == 2 and "cannot be used" in result.output
 
+
+def test_force_replaces_the_whole_crowd(tmp_path):
+    out = tmp_path / "c"
+    assert run("generate", "--out", str(out), "--size", "5", "--seed", "1", "--formats", "obj").exit_code == 0
+    (out / "report").mkdir()
+    (out / "report" / "index.html").write_text("the old crowd's report")
+    (out / "notes.txt").write_text("the artist's own file")
+    assert run("generate", "--out", str(out), "--size", "3", "--seed", "2", "--formats", "obj", "--force").exit_code == 0
+    assert sorted(p.name for p in (out / "meshes").glob("*.obj")) == [f"crowd_000{k}.obj" for k in (1, 2, 3)]
+    assert not (out / "report").exists()  # it described the old crowd
+    assert (out / "notes.txt").exists()  # not crowdface's: left alone
+    assert run("generate", "--out", str(out), "--size", "3", "--seed", "2", "--no-meshes", "--force").exit_code == 0
+    assert not (out / "meshes").exists() and not (out / "gallery.glb").exists()
+    assert not (out / "contact_sheet.png").exists()
+    assert not [p for p in out.iterdir() if p.name.startswith(".crowdface-staging")]
+
+
+def test_a_killed_generation_leaves_the_old_crowd_or_the_new_one(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "c"
+    assert run("generate", "--out", str(out), "--size", "4", "--seed", "1", "--formats", "obj").exit_code == 0
+    old_doc = (out / "crowd.json").read_bytes()
+    old_meshes = {p.name: p.read_bytes() for p in (out / "meshes").iterdir()}
+    proc = subprocess.Popen([sys.executable, "-m", "crowdface.cli", "generate", "--out", str(out), "--size", "60",
+                             "--seed", "2", "--formats", "obj,glb", "--force"], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, env={**os.environ})
+    for _step in range(600):  # until the new crowd's first meshes are being written, or it is done
+        staged = list(out.glob(".crowdface-staging-*/meshes/*.obj"))
+        if len(staged) > 5 or proc.poll() is not None:
+            break
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    doc = (out / "crowd.json").read_bytes()
+    meshes = {p.name: p.read_bytes() for p in (out / "meshes").iterdir()}
+    if doc == old_doc:
+        assert meshes == old_meshes  # killed before the swap: the old crowd, untouched
+    else:
+        assert json.loads(doc)["spec"]["size"] == 60 and len(meshes) == 60 * 2 + 3  # finished first
+    # The next run clears what the killed one left.
+    assert run("generate", "--out", str(out), "--size", "2", "--seed", "3", "--no-meshes", "--force").exit_code == 0
+    assert not list(out.glob(".crowdface-staging-*"))
+

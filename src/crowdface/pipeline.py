@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import time
 from pathlib import Path
 from typing import Callable
@@ -15,7 +16,7 @@ import numpy as np
 from crowdface.anthropometry.measurements import load_measurement_set
 from crowdface.anthropometry.populations import load_populations
 from crowdface.anthropometry.sampling import CrowdSampler
-from crowdface.crowd import (CROWD_FILE, BaseMeshRef, Crowd, CrowdSpec, ExportedFiles, ExportRecord, FaceSettings,
+from crowdface.crowd import (BASE_MESH_DIR, CROWD_FILE, CSV_FILE, BaseMeshRef, Crowd, CrowdSpec, ExportedFiles, ExportRecord, FaceSettings,
                              PopulationRecord, check_output_dir, member_id, norm_tables, stored_array)
 from crowdface.errors import CrowdfaceError
 from crowdface.atomic import atomic_write_bytes, atomic_write_text, folder_lock
@@ -128,6 +129,26 @@ def export_meshes(crowd: Crowd, out_dir: Path, *, formats: list[str], gallery: b
     return crowd.with_achieved(achieved, exports), written
 
 
+STAGING_PREFIX = ".crowdface-staging-"
+# Everything a crowd folder holds that describes one crowd: replaced together by a new one.
+REPORT_DIR = "report"
+CROWD_ENTRIES = (CROWD_FILE, CSV_FILE, MESH_DIR, GALLERY_FILE, GALLERY_LANDMARK_FILE, CONTACT_SHEET_FILE, BASE_MESH_DIR,
+                 REPORT_DIR)
+
+
+def _swap_in(staging: Path, out_dir: Path) -> None:
+    """Replace the crowd in `out_dir` by the one in `staging`: the old crowd.json goes first
+    (no reader takes the old crowd for the new one's files), the new crowd.json comes last."""
+    for name in CROWD_ENTRIES:
+        old = out_dir / name
+        if old.is_dir() and not old.is_symlink():
+            shutil.rmtree(old)
+        elif old.exists() or old.is_symlink():
+            old.unlink()
+    for entry in sorted(staging.iterdir(), key=lambda p: p.name == CROWD_FILE):
+        entry.replace(out_dir / entry.name)
+
+
 def save_with_exports(crowd: Crowd, out_dir: Path) -> None:
     """Save the crowd; a gallery written for it (before crowd.json, the source of truth, by
     design) is then marked as current, so the studio does not rebuild it as stale."""
@@ -151,19 +172,23 @@ def generate_crowd(spec: CrowdSpec, out_dir: Path, *, force: bool = False, meshe
     check_output_dir(out_dir, force)
     started = time.perf_counter()
     crowd = sample_crowd(spec, FaceSettings(solver, head_only), BaseMeshRef(mesh_path, landmark_path))
+    progress(f"sampled {len(crowd)} members in {time.perf_counter() - started:.2f} s")
     with folder_lock(out_dir):
         check_output_dir(out_dir, force)  # again: another writer may have made a crowd here meanwhile
-        return _write_new_crowd(crowd, out_dir, meshes, formats, gallery, contact_sheet, progress, started)
-
-
-def _write_new_crowd(crowd: Crowd, out_dir: Path, meshes: bool, formats: list[str], gallery: bool,
-                     contact_sheet: bool, progress: Progress, started: float) -> tuple[Crowd, str]:
-    progress(f"sampled {len(crowd)} members in {time.perf_counter() - started:.2f} s")
-    written: list[Path] = []
-    if meshes:
-        crowd, written = export_meshes(crowd, out_dir, formats=formats, gallery=gallery, contact_sheet=contact_sheet,
-                                       progress=progress)
-    save_with_exports(crowd, out_dir)
+        for leftover in out_dir.glob(f"{STAGING_PREFIX}*"):  # of a run that was killed
+            shutil.rmtree(leftover, ignore_errors=True)
+        # The new crowd is written whole into a hidden staging folder, then swapped in: a run
+        # killed before the swap leaves the old crowd as it was, and --force leaves nothing of it.
+        staging = out_dir / f"{STAGING_PREFIX}{os.getpid()}"
+        written: list[Path] = []
+        try:
+            if meshes:
+                crowd, written = export_meshes(crowd, staging, formats=formats, gallery=gallery,
+                                               contact_sheet=contact_sheet, progress=progress)
+            save_with_exports(crowd, staging)
+            _swap_in(staging, out_dir)
+        finally:
+            shutil.rmtree(staging, ignore_errors=True)
     extra = f", {len(written)} mesh files" if written else ""
     return crowd, (f"wrote {out_dir / CROWD_FILE} and measurements.csv ({len(crowd)} members{extra}) in "
                    f"{time.perf_counter() - started:.1f} s")

@@ -13,7 +13,7 @@ from scipy import stats
 from crowdface.anthropometry.populations import correlation_pairs, load_populations
 from crowdface.crowd import Crowd
 from crowdface.atomic import atomic_write_bytes, atomic_write_text
-from crowdface.pipeline import CONTACT_SHEET_FILE, CONTACT_SHEET_MEMBERS
+from crowdface.pipeline import CONTACT_SHEET_FILE, CONTACT_SHEET_MEMBERS, REPORT_DIR
 from crowdface.report.analysis import CORRELATION_MIN_MEMBERS, MAIN_MEASURES, CrowdData, build_report
 
 PLOT_DPI = 90  # plots stay legible at 100 % zoom and the whole report under ~2 MB
@@ -32,7 +32,7 @@ def write_report(crowd_dir: Path, progress=None) -> Path:
     crowd = Crowd.load(crowd_dir)
     report = build_report(crowd, progress)
     arrays = report.pop("_arrays")
-    out = crowd_dir / "report"
+    out = crowd_dir / REPORT_DIR
     out.mkdir(parents=True, exist_ok=True)
     data: CrowdData = arrays["data"]
     images = []
