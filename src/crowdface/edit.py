@@ -14,6 +14,12 @@ from crowdface.anthropometry.sampling import MEASURE_STREAM, CrowdSampler
 from crowdface.crowd import Crowd, NormTable, stored, stored_array
 from crowdface.errors import CrowdfaceError
 
+# No face is meant beyond these. The largest norm shipped, v-gn of NIOSH African-American
+# men, reaches 306 mm at mean + 6 SD; 500 mm leaves room for caricature and none for a typo.
+MAX_MEASURE_MM = 500.0
+# A dragged landmark stays within 10 m of the base mesh's origin (the feet); a farther one is no drag.
+MAX_COORDINATE_MM = 10_000.0
+
 
 def _with_requested(crowd: Crowd, i: int, requested: np.ndarray, **changes) -> Crowd:
     requested = stored_array(requested)
@@ -31,6 +37,8 @@ def checked_length(measurement_id: str, value) -> float:
         raise CrowdfaceError(f"{measurement_id}: {value:.3g} is not a length in mm") from None
     if not np.isfinite(value) or stored(value) <= 0:
         raise CrowdfaceError(f"{measurement_id}: {value} is not a positive length in mm")
+    if value > MAX_MEASURE_MM:
+        raise CrowdfaceError(f"{measurement_id}: {value:g} mm is beyond any face (at most {MAX_MEASURE_MM:g} mm)")
     return stored(value)
 
 
@@ -93,8 +101,9 @@ def move_landmark(crowd: Crowd, member_id: str, landmark: str, position_mm) -> C
         position = np.asarray(position_mm, dtype=float)
     except (OverflowError, TypeError, ValueError):
         position = np.full(0, np.nan)
-    if position.shape != (3,) or not np.isfinite(position).all():
-        raise CrowdfaceError(f"position of '{landmark}' must be three finite numbers in mm")
+    if position.shape != (3,) or not np.isfinite(position).all() or np.abs(position).max() > MAX_COORDINATE_MM:
+        raise CrowdfaceError(f"position of '{landmark}' must be three numbers in mm, within "
+                             f"{MAX_COORDINATE_MM:g} mm of the origin")
     i = crowd.index_of(member_id)
     X = np.array(crowd.geometry(i).landmarks)
     k = mset.landmark_index[landmark]

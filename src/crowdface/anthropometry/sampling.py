@@ -109,12 +109,16 @@ def demographics(size: int, female_percent: float, mix: dict[str, float], seed: 
     expected = np.array(pop_totals, dtype=float) * n_female / size
     women = np.floor(expected).astype(int)
     order = np.argsort(-(expected - women), kind="stable")
-    k = 0
-    while women.sum() < n_female:
+    # Each pass over the populations adds a woman where there is room; there is room for
+    # n_female in total, so this ends within n_female passes (bounded even for odd input).
+    for k in range(len(order) * (n_female + 1)):
+        if women.sum() >= n_female:
+            break
         p = order[k % len(order)]
         if women[p] < pop_totals[p]:
             women[p] += 1
-        k += 1
+    else:
+        raise CrowdfaceError(f"cannot split {size} members into the requested sexes and populations")
     table = []
     for p, total, f in zip(pop_ids, pop_totals, women):
         table += [("female", p)] * int(f) + [("male", p)] * int(total - f)

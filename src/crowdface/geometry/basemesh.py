@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import math
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -95,14 +96,58 @@ def read_landmark_file(path: Path) -> dict:
         doc = json.loads(path.read_text(encoding="utf-8"))
     except OSError as exc:
         raise CrowdfaceError(f"cannot read landmark file {path}: {exc.strerror}") from exc
+    except UnicodeDecodeError:
+        raise CrowdfaceError(f"landmark file {path} is not UTF-8 text (is it a landmark file?)") from None
     except json.JSONDecodeError as exc:
         raise CrowdfaceError(f"landmark file {path} is not valid JSON: {exc.msg} at line {exc.lineno}") from exc
     if not isinstance(doc, dict) or doc.get("format") != LANDMARK_FORMAT:
         raise CrowdfaceError(f"landmark file {path}: expected \"format\": \"{LANDMARK_FORMAT}\"")
+    problem = _landmark_file_problem(doc)
+    if problem:
+        raise CrowdfaceError(f"landmark file {path}: {problem}")
+    return doc
+
+
+def _is_count(value) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and value >= 0
+
+
+def _is_number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def _landmark_file_problem(doc: dict) -> str | None:
+    """What is wrong with a landmark file's fields (types and ranges), or None."""
     for key in ("mesh_unit_mm", "skin_group", "landmarks"):
         if key not in doc:
-            raise CrowdfaceError(f"landmark file {path}: missing field '{key}'")
-    return doc
+            return f"missing field '{key}'"
+    if not (_is_number(doc["mesh_unit_mm"]) and doc["mesh_unit_mm"] > 0):
+        return f"mesh_unit_mm must be a positive number (mm per file unit), got {doc['mesh_unit_mm']!r}"
+    if doc["skin_group"] is not None and not isinstance(doc["skin_group"], str):
+        return "skin_group must be the name of the OBJ group of the skin"
+    for key in ("keep_groups", "rigid_groups"):
+        if not (isinstance(doc.get(key, []), list) and all(isinstance(g, str) for g in doc.get(key, []))):
+            return f"{key} must be a list of OBJ group names"
+    follow = doc.get("rigid_follow", {})
+    if not (isinstance(follow, dict) and all(isinstance(v, list) and all(isinstance(x, str) for x in v)
+                                             for v in follow.values())):
+        return "rigid_follow must map each rigid group to a list of landmark ids"
+    if not isinstance(doc["landmarks"], dict):
+        return "landmarks must map each landmark id to its vertex, or its vertices and weights"
+    for lid, spec in doc["landmarks"].items():
+        if not isinstance(spec, dict):
+            return f"landmark '{lid}' must be an object"
+        if "vertex" in spec:
+            if not _is_count(spec["vertex"]):
+                return f"landmark '{lid}': vertex must be a 0-based vertex index, got {spec['vertex']!r}"
+        elif "vertices" in spec and "weights" in spec:
+            verts, weights = spec["vertices"], spec["weights"]
+            if not (isinstance(verts, list) and isinstance(weights, list) and verts and len(verts) == len(weights)
+                    and all(_is_count(v) for v in verts) and all(_is_number(w) for w in weights)):
+                return f"landmark '{lid}': vertices and weights must be lists of the same, non-zero length"
+        else:
+            return f"landmark '{lid}' needs 'vertex' or 'vertices'+'weights'"
+    return None
 
 
 def load_base_mesh(mesh_path: Path | None = None, landmark_path: Path | None = None) -> BaseMesh:
@@ -164,12 +209,10 @@ def _load_cached(mesh_path_s: str, landmark_path_s: str) -> BaseMesh:
 
     landmarks: dict[str, Landmark] = {}
     for lid, spec in doc["landmarks"].items():
-        if "vertex" in spec:
+        if "vertex" in spec:  # the fields' types were checked by read_landmark_file
             verts, weights = np.array([spec["vertex"]]), np.array([1.0])
-        elif "vertices" in spec and "weights" in spec:
-            verts, weights = np.asarray(spec["vertices"]), np.asarray(spec["weights"], dtype=float)
         else:
-            raise CrowdfaceError(f"landmark file {landmark_path}: landmark '{lid}' needs 'vertex' or 'vertices'+'weights'")
+            verts, weights = np.asarray(spec["vertices"]), np.asarray(spec["weights"], dtype=float)
         if verts.min() < 0 or verts.max() >= len(obj.positions) or (new_of_old[verts] < 0).any():
             raise CrowdfaceError(
                 f"landmark file {landmark_path}: landmark '{lid}' refers to a vertex outside the kept mesh ({mesh_path})")

@@ -70,6 +70,9 @@ def read_obj(path: Path) -> ObjMesh:
     if not positions or not faces:
         raise CrowdfaceError(f"{path}: no vertices or faces found; is this an OBJ mesh?")
     pos = np.asarray(positions, dtype=np.float64)
+    if not np.isfinite(pos).all():
+        row = int(np.where(~np.isfinite(pos).all(axis=1))[0][0])
+        raise CrowdfaceError(f"{path}: vertex {row + 1} has a coordinate that is not a finite number")
     n = len(pos)
     for f in faces:
         if f.min() < 0 or f.max() >= n:
