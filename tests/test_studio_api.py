@@ -214,3 +214,19 @@ def test_two_studios_on_one_folder_lose_no_edit(studio):
         k = doc["measurement_set"]["ids"].index("en-ex_l")
         saved = {m["id"]: m["requested_mm"][k] for m in doc["members"]}
         assert saved == pytest.approx({member_id: value for _c, member_id, value in edits}), round_
+
+
+def test_a_generation_can_be_cancelled_and_leaves_nothing(studio):
+    root, client = studio
+    job = client.post("/api/crowds", json={"name": "big", "size": 3000, "female": 50,
+                                           "mix": {"3dfn-eur": 100}, "seed": 1}).json()["job"]
+    assert client.delete(f"/api/jobs/{job}").status_code == 200
+    for _step in range(600):  # poll until the job stops (a step count, not a clock)
+        state = client.get(f"/api/jobs/{job}").json()
+        if state["state"] != "running":
+            break
+        time.sleep(0.05)
+    assert state["state"] == "cancelled", state
+    assert not (root / "big").exists()
+    assert client.delete("/api/jobs/nope").status_code == 404
+

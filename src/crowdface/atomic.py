@@ -64,6 +64,10 @@ def folder_lock(directory: Path):
         raise CrowdfaceError(f"cannot write {directory}: {exc.strerror or exc}") from exc
     try:
         fcntl.flock(handle.fileno(), fcntl.LOCK_EX)
+        # Writers of this folder's files hold this lock, so a temporary file found now is the
+        # leftover of a writer that was killed: nothing will finish it.
+        for leftover in directory.glob(".*.tmp"):
+            leftover.unlink(missing_ok=True)
         yield
     finally:
         handle.close()  # closing releases the lock

@@ -173,6 +173,17 @@ def generate_crowd(spec: CrowdSpec, out_dir: Path, *, force: bool = False, meshe
     started = time.perf_counter()
     crowd = sample_crowd(spec, FaceSettings(solver, head_only), BaseMeshRef(mesh_path, landmark_path))
     progress(f"sampled {len(crowd)} members in {time.perf_counter() - started:.2f} s")
+    made_folder = not out_dir.exists()
+    try:
+        return _write_crowd_folder(crowd, out_dir, force, meshes, formats, gallery, contact_sheet, progress, started)
+    except BaseException:
+        if made_folder:  # a failed or cancelled run leaves no trace of itself
+            shutil.rmtree(out_dir, ignore_errors=True)
+        raise
+
+
+def _write_crowd_folder(crowd: Crowd, out_dir: Path, force: bool, meshes: bool, formats: list[str], gallery: bool,
+                        contact_sheet: bool, progress: Progress, started: float) -> tuple[Crowd, str]:
     with folder_lock(out_dir):
         check_output_dir(out_dir, force)  # again: another writer may have made a crowd here meanwhile
         for leftover in out_dir.glob(f"{STAGING_PREFIX}*"):  # of a run that was killed

@@ -12,6 +12,7 @@ from scipy import stats
 
 from crowdface.anthropometry.populations import correlation_pairs, load_populations
 from crowdface.crowd import Crowd
+from crowdface.errors import CrowdfaceError
 from crowdface.atomic import atomic_write_bytes, atomic_write_text
 from crowdface.pipeline import CONTACT_SHEET_FILE, CONTACT_SHEET_MEMBERS, REPORT_DIR
 from crowdface.report.analysis import CORRELATION_MIN_MEMBERS, MAIN_MEASURES, CrowdData, build_report
@@ -33,7 +34,10 @@ def write_report(crowd_dir: Path, progress=None) -> Path:
     report = build_report(crowd, progress)
     arrays = report.pop("_arrays")
     out = crowd_dir / REPORT_DIR
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise CrowdfaceError(f"cannot write the report into {out}: {exc.strerror or exc}") from None
     data: CrowdData = arrays["data"]
     images = []
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import re
 import threading
+import time
 from dataclasses import asdict
 import uuid
 from pathlib import Path
@@ -26,12 +27,18 @@ from crowdface.studio.models import (CrowdRequest, DirectionRequest, ExportReque
                                      ResetRequest, ValuesRequest, field_errors)
 
 STATIC_DIR = Path(__file__).parent / "static"
-STUDIO_MAX_SIZE = 5000  # members per crowd generated from the page: a few minutes on 2 cores
+STUDIO_MAX_SIZE = 5000  # members per crowd generated from the page: about 25 s on 2 cores (README: 10,000 in 48 s)
+# A job still running after this long is stuck, not slow (20 times the largest crowd's time): it is stopped.
+STUDIO_JOB_TIMEOUT_S = 600
 # The slider's blend shape is a finite difference of the exact solve: 0.5 mm is well inside
 # the solver's linear range (faces stay within 0.05 mm of the exact solve per 1 mm step) and
 # far above its 1e-4 mm convergence, so the difference is not noise.
 DIRECTION_STEP_MM = 0.5
 CROWD_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]{0,63}")
+
+
+class JobStopped(Exception):
+    """A generation job was cancelled or ran out of time."""
 
 
 class Studio:
@@ -96,11 +103,22 @@ class Studio:
                 raise CrowdfaceError(f"crowd '{spec.name}' is already being generated")
             self.jobs[job] = {"state": "running", "messages": [], "crowd": spec.name}
 
+        started = time.monotonic()
+
+        def progress(message: str) -> None:
+            # The generation reports between batches; a cancel or a timeout stops it there.
+            if self.jobs[job].get("cancel"):
+                raise JobStopped("cancelled")
+            if time.monotonic() - started > STUDIO_JOB_TIMEOUT_S:
+                raise JobStopped(f"stopped after {STUDIO_JOB_TIMEOUT_S} s")
+            self.jobs[job]["messages"].append(message)
+
         def work() -> None:
             try:
-                generate_crowd(spec, out, formats=[], gallery=True, contact_sheet=False,
-                               progress=lambda msg: self.jobs[job]["messages"].append(msg))
+                generate_crowd(spec, out, formats=[], gallery=True, contact_sheet=False, progress=progress)
                 self.jobs[job]["state"] = "done"
+            except JobStopped as stop:
+                self.jobs[job].update(state="cancelled", error=str(stop))
             except Exception as exc:  # reported to the page, which shows it next to the form
                 self.jobs[job].update(state="error", error=str(exc))
 
@@ -190,6 +208,14 @@ def create_app(root: Path, host: str = "127.0.0.1"):
             raise HTTPException(404, "no such job")
         return studio.jobs[job]
 
+    @app.delete("/api/jobs/{job}")
+    def cancel_job(job: str):
+        """Stop a generation at its next batch; nothing of it stays on disk."""
+        if job not in studio.jobs:
+            raise HTTPException(404, "no such job")
+        studio.jobs[job]["cancel"] = True
+        return studio.jobs[job]
+
     @app.get("/api/crowds/{name}")
     def crowd_summary(name: str):
         crowd = studio.load(name)
@@ -268,7 +294,7 @@ def create_app(root: Path, host: str = "127.0.0.1"):
     def gallery(name: str):
         """The crowd's gallery; rebuilt (a derived file, never the crowd's data) when crowd.json is newer."""
         path = studio.crowd_dir(name) / GALLERY_FILE
-        with studio.lock:  # one rebuild at a time, and never beside an edit of the same crowd
+        with studio.lock, folder_lock(studio.crowd_dir(name)):  # one rebuild at a time, never beside an edit
             crowd = studio.load(name)
             if not path.exists() or path.stat().st_mtime < (studio.crowd_dir(name) / CROWD_FILE).stat().st_mtime:
                 engine = crowd.engine
