@@ -75,7 +75,9 @@ def test_thesis_sampler_from_the_cli(tmp_path):
     (["--truncate", "inf"], "--truncate"),
     (["--seed", "-1"], "seed"),
     (["--solver", "bogus"], "unknown solver"),
-    (["--out", "/tmp/" + "x" * 300], "File name too long"),
+    (["--out", ""], "--out needs"),
+    (["--name", "a/b"], "crowd name"),
+    (["--out", "/tmp/" + "x" * 300], "must be 1-200"),
 ])
 def test_bad_input_gets_one_clear_line(tmp_path, args, message):
     base = ["generate", "--out", str(tmp_path / "c"), "--size", "10", "--no-meshes"]
@@ -173,4 +175,38 @@ def test_a_killed_generation_leaves_the_old_crowd_or_the_new_one(tmp_path):
     (out / ".crowd.json.abc123.tmp").write_text("{half")
     assert run("generate", "--out", str(out), "--size", "2", "--seed", "3", "--no-meshes", "--force").exit_code == 0
     assert not list(out.glob(".crowdface-staging-*")) and not list(out.glob(".*.tmp"))
+
+
+@pytest.mark.parametrize("swap_begun", [True, False])
+def test_a_run_killed_while_swapping_is_finished_and_one_killed_before_is_discarded(tmp_path, swap_begun):
+    """The states a kill can leave, made by hand: the next writer finishes or undoes them."""
+    from crowdface.pipeline import SWAP_MANIFEST, recover_interrupted_runs
+
+    out, other = tmp_path / "c", tmp_path / "b"
+    assert run("generate", "--out", str(out), "--size", "3", "--seed", "1", "--formats", "obj").exit_code == 0
+    assert run("generate", "--out", str(other), "--size", "5", "--seed", "2", "--formats", "obj").exit_code == 0
+    old, new = (out / "crowd.json").read_bytes(), (other / "crowd.json").read_bytes()
+    staging = out / ".crowdface-staging-4242"
+    staging.mkdir()
+    (other / ".crowdface.lock").unlink()
+    other.replace(staging / "new")
+    if swap_begun:  # killed half-way: old crowd.json and meshes out, the new measurements.csv in
+        names = sorted(p.name for p in (staging / "new").iterdir())
+        (staging / SWAP_MANIFEST).write_text(json.dumps(names))
+        (staging / "old").mkdir()
+        for name in ("crowd.json", "meshes"):
+            (out / name).replace(staging / "old" / name)
+        (staging / "new" / "measurements.csv").replace(out / "measurements.csv")
+    recover_interrupted_runs(out)
+    assert (out / "crowd.json").read_bytes() == (new if swap_begun else old)
+    assert len(list((out / "meshes").glob("*.obj"))) == (5 if swap_begun else 3)
+    assert len((out / "measurements.csv").read_text().splitlines()) == (6 if swap_begun else 4)
+    assert not staging.exists()
+
+
+def test_meshes_without_a_format_are_refused(tmp_path):
+    result = run("generate", "--out", str(tmp_path / "c"), "--size", "2", "--formats", "")
+    assert result.exit_code == 2 and "names no format" in result.output and not (tmp_path / "c").exists()
+    result = run("report", str(tmp_path / "nothing.json"))
+    assert result.exit_code == 2 and "not a crowd folder" in result.output
 

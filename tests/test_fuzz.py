@@ -26,7 +26,9 @@ from crowdface.studio.app import create_app
 
 MSET = load_measurement_set()
 POPS = load_populations()
-FUZZ = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+# derandomize: the same examples on every run, so CI is repeatable; widen max_examples to search further.
+FUZZ = settings(max_examples=60, deadline=None, derandomize=True,
+                suppress_health_check=[HealthCheck.function_scoped_fixture])
 
 numbers = st.one_of(st.integers(-10**6, 10**6), st.floats(allow_nan=True, allow_infinity=True),
                     st.sampled_from([0, -0.0, 1e-300, 1e300, 10**400, float("nan")]))
@@ -77,13 +79,14 @@ def test_cli_generate_exits_cleanly_on_any_option(tmp_path_factory, size, female
         assert np.isfinite(crowd.requested).all() and (crowd.requested > 0).all()
 
 
-cells = st.one_of(st.text(alphabet=st.characters(blacklist_characters=",\n\r\"\x00"), max_size=12),
+cells = st.one_of(st.text(alphabet=st.characters(blacklist_characters=",\n\r\"\x00", blacklist_categories=("Cs",)),
+                          max_size=12),
                   numbers.map(str))
 
 
 @FUZZ
 @given(st.lists(st.tuples(st.one_of(st.sampled_from(["Testland", "Two Words", ""]), cells),
-                          st.sampled_from(["male", "female", "F", "robot", ""]),
+                          st.sampled_from(["male", "female", "F", "robot", ""]),  # rows of any shape
                           st.one_of(st.sampled_from(MSET.ids[:6]), cells),
                           cells, cells, st.sampled_from(["Table 1", ""])), min_size=1, max_size=5))
 def test_any_import_table_is_all_or_nothing(tmp_path_factory, rows):
@@ -136,7 +139,7 @@ ROUTES = ["PUT /members/{m}", "POST /members/{m}/preview", "POST /members/{m}/di
           "POST /members/{m}/reroll", "POST /members/{m}/landmark", "POST /export", "POST /new"]
 
 
-@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=150, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(route=st.sampled_from(ROUTES),
        body=st.one_of(json_values, st.fixed_dictionaries({}, optional={
            "values": st.dictionaries(st.sampled_from(["en-en", "al-al", "nose", "ch-ch"]), json_values, max_size=3),

@@ -193,7 +193,9 @@ def test_only_its_own_page_may_change_anything(studio):
     assert path.read_bytes() == before
     page = client.get("/api/state")
     assert page.headers["x-frame-options"] == "DENY" and "frame-ancestors 'none'" in page.headers["content-security-policy"]
-    ok = client.put(url, json=body, headers={"Origin": "http://127.0.0.1:8765"})  # the studio's own page
+    r = client.put(url, json=body, headers={"Origin": "http://127.0.0.1:9999"})  # another local server's page
+    assert r.status_code == 403 and path.read_bytes() == before
+    ok = client.put(url, json=body, headers={"Origin": "http://127.0.0.1"})  # the studio's own page
     assert ok.status_code == 200 and path.read_bytes() != before
 
 

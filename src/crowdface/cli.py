@@ -101,7 +101,7 @@ def measurements(as_json: bool = typer.Option(False, "--json", help="Machine-rea
 @app.command()
 @guarded
 def generate(
-        out: Path = typer.Option(..., "--out", help="Directory for crowd.json, measurements.csv and meshes."),
+        out_text: str = typer.Option(..., "--out", help="Directory for crowd.json, measurements.csv and meshes."),
         name: Optional[str] = typer.Option(None, help="Crowd name (default: the output directory's name)."),
         size: int = typer.Option(..., help="Number of members."),
         female: float = typer.Option(50.0, help="Share of women, percent (0-100)."),
@@ -123,11 +123,16 @@ def generate(
     from crowdface.crowd import CrowdSpec, parse_mix
     from crowdface.pipeline import generate_crowd
 
+    if not out_text.strip():
+        raise CrowdfaceError("--out needs a folder name (an empty one would write into the current folder)")
+    out = Path(out_text)
+    fmt = [f.strip().lower() for f in formats.split(",") if f.strip()]
+    if not fmt and not no_meshes:
+        raise CrowdfaceError("--formats names no format: give obj, glb or both, or --no-meshes")
     if (base_mesh is None) != (landmarks is None):
         raise CrowdfaceError("--base-mesh and --landmarks go together (a mesh OBJ and its landmark file)")
     spec = CrowdSpec(name=name or out.resolve().name, size=size, female_percent=female, mix=parse_mix(mix),
                      seed=seed, sampler=sampler, truncate_sd=truncate)
-    fmt = [f.strip().lower() for f in formats.split(",") if f.strip()]
     _crowd, summary = generate_crowd(spec, out, force=force, meshes=not no_meshes, formats=fmt, solver=solver,
                              gallery=gallery, contact_sheet=contact_sheet, head_only=head_only,
                              mesh_path=base_mesh, landmark_path=landmarks,
@@ -139,6 +144,8 @@ def generate(
 @guarded
 def report(crowd_dir: Path = typer.Argument(..., help="A crowd directory (with crowd.json).")) -> None:
     """Write CROWD_DIR/report/index.html (+ report.md, report.json, PNG plots)."""
+    if not crowd_dir.is_dir():
+        raise CrowdfaceError(f"{crowd_dir} is not a crowd folder (give the folder that holds crowd.json)")
     from crowdface.report.pages import write_report
 
     path = write_report(crowd_dir, progress=lambda msg: typer.echo(msg, err=True))

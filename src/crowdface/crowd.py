@@ -109,6 +109,9 @@ class CrowdSpec:
 
     def __post_init__(self):
         """What a request is on its own; what it asks of the populations is `request_errors`'s."""
+        if not (isinstance(self.name, str) and 0 < len(self.name) <= 200 and self.name.isprintable()
+                and "/" not in self.name and "\\" not in self.name):
+            raise CrowdfaceError(f"the crowd name {self.name!r} must be 1-200 printable characters without / or \\")
         if not isinstance(self.seed, (int, np.integer)) or isinstance(self.seed, bool) or not 0 <= self.seed < 2**63:
             raise CrowdfaceError(f"the seed must be a whole number from 0 to 2^63 - 1, got {self.seed}")
         if not (isinstance(self.truncate_sd, (int, float)) and np.isfinite(self.truncate_sd) and self.truncate_sd > 0):

@@ -136,17 +136,41 @@ CROWD_ENTRIES = (CROWD_FILE, CSV_FILE, MESH_DIR, GALLERY_FILE, GALLERY_LANDMARK_
                  REPORT_DIR)
 
 
+SWAP_MANIFEST = "SWAPPING"  # in a staging folder: its crowd is complete and is being moved in
+
+
 def _swap_in(staging: Path, out_dir: Path) -> None:
-    """Replace the crowd in `out_dir` by the one in `staging`: the old crowd.json goes first
-    (no reader takes the old crowd for the new one's files), the new crowd.json comes last."""
-    for name in CROWD_ENTRIES:
-        old = out_dir / name
-        if old.is_dir() and not old.is_symlink():
-            shutil.rmtree(old)
-        elif old.exists() or old.is_symlink():
-            old.unlink()
-    for entry in sorted(staging.iterdir(), key=lambda p: p.name == CROWD_FILE):
-        entry.replace(out_dir / entry.name)
+    """Move the complete crowd in `staging`/new into `out_dir`, replacing the old crowd.
+
+    Resumable: the manifest written first lists the new crowd's entries, so a run killed
+    half-way is finished by `recover_interrupted_runs` (the new crowd.json comes last; until
+    then no reader takes old files for new ones or the other way round)."""
+    new, trash = staging / "new", staging / "old"
+    manifest = staging / SWAP_MANIFEST
+    if not manifest.exists():
+        names = sorted(p.name for p in new.iterdir())
+        atomic_write_text(manifest, json.dumps(names))
+    names = json.loads(manifest.read_text())
+    trash.mkdir(exist_ok=True)
+    for name in CROWD_ENTRIES:  # the old crowd out, except what is already the new one
+        here = out_dir / name
+        if not (here.exists() or here.is_symlink()) or (name in names and not (new / name).exists()):
+            continue
+        if (trash / name).exists():
+            shutil.rmtree(trash / name, ignore_errors=True) if (trash / name).is_dir() else (trash / name).unlink()
+        here.replace(trash / name)
+    for name in sorted(names, key=lambda n: n == CROWD_FILE):  # the new crowd in, crowd.json last
+        if (new / name).exists():
+            (new / name).replace(out_dir / name)
+
+
+def recover_interrupted_runs(out_dir: Path) -> None:
+    """Under the folder lock: a run killed while swapping its crowd in is finished; one killed
+    before (its crowd incomplete, the old crowd untouched) is discarded."""
+    for staging in Path(out_dir).glob(f"{STAGING_PREFIX}*"):
+        if (staging / SWAP_MANIFEST).exists():
+            _swap_in(staging, out_dir)
+        shutil.rmtree(staging, ignore_errors=True)
 
 
 def save_with_exports(crowd: Crowd, out_dir: Path) -> None:
@@ -185,18 +209,19 @@ def generate_crowd(spec: CrowdSpec, out_dir: Path, *, force: bool = False, meshe
 def _write_crowd_folder(crowd: Crowd, out_dir: Path, force: bool, meshes: bool, formats: list[str], gallery: bool,
                         contact_sheet: bool, progress: Progress, started: float) -> tuple[Crowd, str]:
     with folder_lock(out_dir):
+        recover_interrupted_runs(out_dir)
         check_output_dir(out_dir, force)  # again: another writer may have made a crowd here meanwhile
-        for leftover in out_dir.glob(f"{STAGING_PREFIX}*"):  # of a run that was killed
-            shutil.rmtree(leftover, ignore_errors=True)
         # The new crowd is written whole into a hidden staging folder, then swapped in: a run
-        # killed before the swap leaves the old crowd as it was, and --force leaves nothing of it.
+        # killed before the swap leaves the old crowd as it was, one killed during it is finished
+        # by the next writer, and --force leaves nothing of the old crowd.
         staging = out_dir / f"{STAGING_PREFIX}{os.getpid()}"
+        shutil.rmtree(staging, ignore_errors=True)
         written: list[Path] = []
         try:
             if meshes:
-                crowd, written = export_meshes(crowd, staging, formats=formats, gallery=gallery,
+                crowd, written = export_meshes(crowd, staging / "new", formats=formats, gallery=gallery,
                                                contact_sheet=contact_sheet, progress=progress)
-            save_with_exports(crowd, staging)
+            save_with_exports(crowd, staging / "new")
             _swap_in(staging, out_dir)
         finally:
             shutil.rmtree(staging, ignore_errors=True)

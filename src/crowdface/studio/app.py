@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from crowdface.atomic import folder_lock
 from crowdface.crowd import CROWD_FILE, Crowd, CrowdSpec, check_output_dir
 from crowdface.errors import CrowdfaceError
 # At module level: FastAPI reads the (postponed) annotations of the routes from these globals.
@@ -52,6 +53,12 @@ class Studio:
             raise CrowdfaceError(f"the studio's crowds folder {self.root} cannot be used: {exc.strerror or exc}") from None
         self.jobs: dict[str, dict] = {}
         self.lock = threading.Lock()
+        from crowdface.pipeline import recover_interrupted_runs
+
+        for folder in self.root.iterdir():  # a generation killed while swapping its crowd in is finished
+            if folder.is_dir() and any(folder.glob(".crowdface-staging-*")):
+                with folder_lock(folder):
+                    recover_interrupted_runs(folder)
         self._crowds: dict[str, tuple[tuple[int, int] | None, Crowd]] = {}
 
     def crowd_dir(self, name: str) -> Path:
@@ -137,7 +144,7 @@ def create_app(root: Path, host: str = "127.0.0.1"):
     from crowdface.anthropometry.measurements import load_measurement_set
     from crowdface.anthropometry.populations import load_populations
     from crowdface.anthropometry.sampling import request_errors
-    from crowdface.atomic import atomic_write_bytes, folder_lock
+    from crowdface.atomic import atomic_write_bytes
     from crowdface.exchange.gltf import gallery_glb
     from crowdface.exchange.topology import bust_topology
     from crowdface.geometry.engine import BATCH

@@ -76,8 +76,8 @@ class StudioGuard:
                         f"{', '.join(sorted(self.allowed))})"
         if method in UNSAFE_METHODS:
             origin = headers.get("origin")
-            if origin is not None and (urlsplit(origin).hostname or "").lower() not in self.allowed:
-                return 403, "requests from other sites are refused"
+            if origin is not None and urlsplit(origin).netloc.lower() != headers.get("host", "").lower():
+                return 403, "requests from other sites are refused"  # same origin: host and port
             length = headers.get("content-length")
             if length is not None and (not length.isdigit() or int(length) > MAX_BODY_BYTES):
                 return 413, f"the request body is over {MAX_BODY_BYTES} bytes"
