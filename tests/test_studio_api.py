@@ -232,3 +232,15 @@ def test_a_generation_can_be_cancelled_and_leaves_nothing(studio):
     assert not (root / "big").exists()
     assert client.delete("/api/jobs/nope").status_code == 404
 
+
+def test_a_studio_served_beyond_loopback_admits_only_its_token(studio):
+    root, _client = studio
+    remote = TestClient(create_app(root, host="0.0.0.0", token="s3cret-token"), base_url="http://192.0.2.7:8765")
+    assert remote.get("/api/state").status_code == 401
+    assert remote.get("/api/state", params={"token": "guess"}).status_code == 401
+    opened = remote.get("/api/state", params={"token": "s3cret-token"})  # the printed URL
+    assert opened.status_code == 200 and "HttpOnly" in opened.headers["set-cookie"]
+    assert remote.get("/api/state").status_code == 200  # the cookie carries it from now on
+    assert TestClient(create_app(root, host="0.0.0.0", token="s3cret-token"),
+                      base_url="http://192.0.2.7:8765").get("/api/state").status_code == 401
+

@@ -144,7 +144,8 @@ def _landmark_file_problem(doc: dict) -> str | None:
             verts, weights = spec["vertices"], spec["weights"]
             if not (isinstance(verts, list) and isinstance(weights, list) and verts and len(verts) == len(weights)
                     and all(_is_count(v) for v in verts) and all(_is_number(w) for w in weights)):
-                return f"landmark '{lid}': vertices and weights must be lists of the same, non-zero length"
+                return (f"landmark '{lid}': vertices must be 0-based vertex indices and weights finite numbers, "
+                        "as many of each (at least one)")
         else:
             return f"landmark '{lid}' needs 'vertex' or 'vertices'+'weights'"
     return None

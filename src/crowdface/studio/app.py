@@ -133,8 +133,9 @@ class Studio:
         return job
 
 
-def create_app(root: Path, host: str = "127.0.0.1"):
-    """The studio over `root`; it answers requests addressed to loopback names or to `host`."""
+def create_app(root: Path, host: str = "127.0.0.1", token: str | None = None):
+    """The studio over `root`; it answers requests addressed to loopback names or to `host`,
+    or, with a `token`, whoever presents it."""
     from fastapi import FastAPI, HTTPException, Request
     from fastapi.exceptions import RequestValidationError
     from fastapi.responses import FileResponse, JSONResponse, Response
@@ -153,7 +154,7 @@ def create_app(root: Path, host: str = "127.0.0.1"):
     studio = Studio(root)
     app = FastAPI(title="crowdface studio")
     served = tuple(LOOPBACK_NAMES) + (() if host in ("0.0.0.0", "::", "") else (host,))
-    app.add_middleware(StudioGuard, allowed_hosts=served)
+    app.add_middleware(StudioGuard, allowed_hosts=served, token=token)
     app.state.studio = studio
 
     @app.exception_handler(CrowdfaceError)
@@ -334,14 +335,19 @@ def create_app(root: Path, host: str = "127.0.0.1"):
 
 
 def serve(root: Path, host: str = "127.0.0.1", port: int = 8765) -> None:
+    import secrets
+
     import uvicorn
 
-    app = create_app(root, host)
-    if host in ("0.0.0.0", "::"):
-        print("crowdface studio: warning: listening on every interface, but answering only requests addressed to "
-              "a loopback name; give --host ADDRESS to serve that address", flush=True)
-    elif host not in LOOPBACK_NAMES:
-        print(f"crowdface studio: warning: serving {host}: anyone who can reach it can edit these crowds "
-              "(there is no login)", flush=True)
-    print(f"crowdface studio: http://{host}:{port}/  (crowds in {Path(root).resolve()})", flush=True)
+    local = host in LOOPBACK_NAMES
+    # Beyond loopback anyone on the network could edit the crowds: a random token, printed in
+    # the URL, admits only who was given it.
+    token = None if local else secrets.token_urlsafe(24)
+    app = create_app(root, host, token)
+    shown = f"[{host}]" if ":" in host else host
+    url = f"http://{shown}:{port}/" + ("" if local else f"?token={token}")
+    if not local:
+        print(f"crowdface studio: warning: serving beyond this machine ({host}); only browsers that open the "
+              "URL below (it carries a token) are answered", flush=True)
+    print(f"crowdface studio: {url}  (crowds in {Path(root).resolve()})", flush=True)
     uvicorn.run(app, host=host, port=port, log_level="warning")

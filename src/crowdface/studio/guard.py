@@ -5,19 +5,24 @@ A local web app is reachable from any site the user visits (a page can post to
 must name a loopback host (or the one the studio was told to serve), a state-changing
 request must be JSON (which a foreign page cannot send without a CORS preflight this
 server never grants) and, when the browser says where it comes from, come from the
-studio's own origin; bodies are bounded; responses carry conservative headers.
+studio's own origin; bodies are bounded; responses carry conservative headers. Served
+beyond loopback, a random token (from the printed URL, then an HttpOnly cookie) replaces
+the Host check.
 """
 
 from __future__ import annotations
 
+import hmac
 import json
-from urllib.parse import urlsplit
+from http.cookies import SimpleCookie
+from urllib.parse import parse_qs, urlsplit
 
 LOOPBACK_NAMES = ("127.0.0.1", "localhost", "::1")
 # The largest real body is a member's values (72 numbers, ~4 kB); 1 MiB leaves room for any
 # future bulk edit and refuses a flood long before it costs memory.
 MAX_BODY_BYTES = 1 << 20
 UNSAFE_METHODS = {"POST", "PUT", "PATCH", "DELETE"}
+TOKEN_COOKIE = "crowdface_token"
 SECURITY_HEADERS = [
     (b"x-content-type-options", b"nosniff"),
     (b"x-frame-options", b"DENY"),
@@ -38,14 +43,28 @@ class StudioGuard:
     """ASGI middleware: Host and Origin checks, JSON-only state changes, a body limit, headers.
     Hand-written because Starlette's TrustedHostMiddleware covers the Host alone."""
 
-    def __init__(self, app, allowed_hosts: tuple[str, ...] = LOOPBACK_NAMES):
+    def __init__(self, app, allowed_hosts: tuple[str, ...] = LOOPBACK_NAMES, token: str | None = None):
+        """With a `token` (a studio served beyond loopback) any Host is answered, but only to a
+        browser that opened the printed URL once (`/?token=...`, kept in an HttpOnly cookie)
+        or a client that sends it as the cookie: a foreign page can neither read nor guess it."""
         self.app = app
         self.allowed = {h.lower().strip("[]") for h in allowed_hosts}
+        self.token = token
 
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http":
             return await self.app(scope, receive, send)
         headers = {k.decode("latin-1").lower(): v.decode("latin-1") for k, v in scope.get("headers", [])}
+        extra_headers = list(SECURITY_HEADERS)
+        if self.token is not None:
+            offered = parse_qs(scope.get("query_string", b"").decode("latin-1")).get("token", [None])[0]
+            cookie = SimpleCookie(headers.get("cookie", ""))
+            held = cookie[TOKEN_COOKIE].value if TOKEN_COOKIE in cookie else None
+            if offered is not None and hmac.compare_digest(offered, self.token):
+                extra_headers.append((b"set-cookie", f"{TOKEN_COOKIE}={self.token}; HttpOnly; SameSite=Strict; "
+                                                     "Path=/".encode()))
+            elif held is None or not hmac.compare_digest(held, self.token):
+                return await _answer(send, 401, "open the studio with the URL it printed (it carries its token)")
         refusal = self._refusal(scope["method"], headers)
         if refusal:
             return await _answer(send, *refusal)
@@ -62,7 +81,7 @@ class StudioGuard:
 
         async def with_headers(message):
             if message["type"] == "http.response.start":
-                message = {**message, "headers": list(message.get("headers", [])) + SECURITY_HEADERS}
+                message = {**message, "headers": list(message.get("headers", [])) + extra_headers}
             await send(message)
 
         try:
@@ -71,7 +90,7 @@ class StudioGuard:
             await _answer(send, 413, f"the request body is over {MAX_BODY_BYTES} bytes")
 
     def _refusal(self, method: str, headers: dict[str, str]) -> tuple[int, str] | None:
-        if _host_name(headers.get("host", "")) not in self.allowed:
+        if self.token is None and _host_name(headers.get("host", "")) not in self.allowed:
             return 400, "this studio answers only requests addressed to it (Host must be one of " \
                         f"{', '.join(sorted(self.allowed))})"
         if method in UNSAFE_METHODS:
