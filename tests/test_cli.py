@@ -4,6 +4,7 @@ import pytest
 from typer.testing import CliRunner
 
 from crowdface.cli import app
+from crowdface.crowd import Crowd
 
 runner = CliRunner()
 
@@ -180,7 +181,7 @@ def test_a_killed_generation_leaves_the_old_crowd_or_the_new_one(tmp_path):
 @pytest.mark.parametrize("swap_begun", [True, False])
 def test_a_run_killed_while_swapping_is_finished_and_one_killed_before_is_discarded(tmp_path, swap_begun):
     """The states a kill can leave, made by hand: the next writer finishes or undoes them."""
-    from crowdface.pipeline import SWAP_MANIFEST, recover_interrupted_runs
+    from crowdface.crowd import SWAP_MANIFEST, recover_interrupted_runs
 
     out, other = tmp_path / "c", tmp_path / "b"
     assert run("generate", "--out", str(out), "--size", "3", "--seed", "1", "--formats", "obj").exit_code == 0
@@ -197,6 +198,8 @@ def test_a_run_killed_while_swapping_is_finished_and_one_killed_before_is_discar
         for name in ("crowd.json", "meshes"):
             (out / name).replace(staging / "old" / name)
         (staging / "new" / "measurements.csv").replace(out / "measurements.csv")
+    if swap_begun:  # a reader finds no crowd.json mid-swap: loading finishes the swap first
+        assert Crowd.load(out).spec.size == 5
     recover_interrupted_runs(out)
     assert (out / "crowd.json").read_bytes() == (new if swap_begun else old)
     assert len(list((out / "meshes").glob("*.obj"))) == (5 if swap_begun else 3)

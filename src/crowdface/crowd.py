@@ -30,6 +30,7 @@ import csv
 import io
 import json
 import os
+import shutil
 from dataclasses import asdict, dataclass, replace
 from functools import cached_property
 from pathlib import Path
@@ -42,7 +43,7 @@ from crowdface.anthropometry.populations import SEXES, Norm, Population, complet
 from crowdface.cache import VERSION_DIGITS, file_digest
 from crowdface.data import DEFAULT_LANDMARK_FILE, MEASUREMENT_FILE
 from crowdface.errors import CrowdfaceError
-from crowdface.atomic import atomic_write_bytes, atomic_write_text
+from crowdface.atomic import atomic_write_bytes, atomic_write_text, folder_lock
 from crowdface.geometry.basemesh import DEFAULT_MESH_IN_ANNY, base_values, read_landmark_file
 from crowdface.geometry.engine import FaceEngine, MemberGeometry, SolverWeights, face_engine
 from crowdface.geometry.solver import SOLVERS
@@ -445,6 +446,10 @@ class Crowd:
     def load(cls, path: Path) -> "Crowd":
         path = Path(path)
         if path.is_dir():
+            if not (path / CROWD_FILE).exists() and any(path.glob(f"{STAGING_PREFIX}*/{SWAP_MANIFEST}")):
+                # The one write a read does: finishing a crowd that a killed run was swapping in.
+                with folder_lock(path):
+                    recover_interrupted_runs(path)
             path = path / CROWD_FILE
         try:
             doc = json.loads(path.read_text(encoding="utf-8"))
@@ -622,3 +627,53 @@ def check_output_dir(out_dir: Path, force: bool) -> None:
         raise CrowdfaceError(f"output {out_dir} exists and is not a directory")
     if has_crowd and not force:
         raise CrowdfaceError(f"{out_dir / CROWD_FILE} already exists; use --force to overwrite it")
+
+
+# ------------------------------------------------------------ the crowd folder
+
+MESH_DIR = "meshes"
+GALLERY_FILE = "gallery.glb"
+GALLERY_LANDMARK_FILE = "gallery_landmarks.json"
+CONTACT_SHEET_FILE = "contact_sheet.png"
+REPORT_DIR = "report"
+STAGING_PREFIX = ".crowdface-staging-"
+# Everything a crowd folder holds that describes one crowd: replaced together by a new one.
+CROWD_ENTRIES = (CROWD_FILE, CSV_FILE, MESH_DIR, GALLERY_FILE, GALLERY_LANDMARK_FILE, CONTACT_SHEET_FILE, BASE_MESH_DIR,
+                 REPORT_DIR)
+
+
+SWAP_MANIFEST = "SWAPPING"  # in a staging folder: its crowd is complete and is being moved in
+
+
+def swap_in(staging: Path, out_dir: Path) -> None:
+    """Move the complete crowd in `staging`/new into `out_dir`, replacing the old crowd.
+
+    Resumable: the manifest written first lists the new crowd's entries, so a run killed
+    half-way is finished by `recover_interrupted_runs` (the new crowd.json comes last; until
+    then no reader takes old files for new ones or the other way round)."""
+    new, trash = staging / "new", staging / "old"
+    manifest = staging / SWAP_MANIFEST
+    if not manifest.exists():
+        names = sorted(p.name for p in new.iterdir())
+        atomic_write_text(manifest, json.dumps(names))
+    names = json.loads(manifest.read_text())
+    trash.mkdir(exist_ok=True)
+    for name in CROWD_ENTRIES:  # the old crowd out, except what is already the new one
+        here = out_dir / name
+        if not (here.exists() or here.is_symlink()) or (name in names and not (new / name).exists()):
+            continue
+        if (trash / name).exists():
+            shutil.rmtree(trash / name, ignore_errors=True) if (trash / name).is_dir() else (trash / name).unlink()
+        here.replace(trash / name)
+    for name in sorted(names, key=lambda n: n == CROWD_FILE):  # the new crowd in, crowd.json last
+        if (new / name).exists():
+            (new / name).replace(out_dir / name)
+
+
+def recover_interrupted_runs(out_dir: Path) -> None:
+    """Under the folder lock: a run killed while swapping its crowd in is finished; one killed
+    before (its crowd incomplete, the old crowd untouched) is discarded."""
+    for staging in Path(out_dir).glob(f"{STAGING_PREFIX}*"):
+        if (staging / SWAP_MANIFEST).exists():
+            swap_in(staging, out_dir)
+        shutil.rmtree(staging, ignore_errors=True)

@@ -16,7 +16,8 @@ import numpy as np
 from crowdface.anthropometry.measurements import load_measurement_set
 from crowdface.anthropometry.populations import load_populations
 from crowdface.anthropometry.sampling import CrowdSampler
-from crowdface.crowd import (BASE_MESH_DIR, CROWD_FILE, CSV_FILE, BaseMeshRef, Crowd, CrowdSpec, ExportedFiles, ExportRecord, FaceSettings,
+from crowdface.crowd import (CONTACT_SHEET_FILE, CROWD_FILE, GALLERY_FILE, GALLERY_LANDMARK_FILE, MESH_DIR,
+                             STAGING_PREFIX, BaseMeshRef, recover_interrupted_runs, swap_in, Crowd, CrowdSpec, ExportedFiles, ExportRecord, FaceSettings,
                              PopulationRecord, check_output_dir, member_id, norm_tables, stored_array)
 from crowdface.errors import CrowdfaceError
 from crowdface.atomic import atomic_write_bytes, atomic_write_text, folder_lock
@@ -27,10 +28,6 @@ from crowdface.exchange.topology import SKIN_MATERIAL, SKIN_RGBA, bust_topology,
 from crowdface.geometry.engine import BATCH
 
 FORMATS = ("obj", "glb")
-MESH_DIR = "meshes"
-GALLERY_FILE = "gallery.glb"
-GALLERY_LANDMARK_FILE = "gallery_landmarks.json"
-CONTACT_SHEET_FILE = "contact_sheet.png"
 CONTACT_SHEET_MEMBERS = 16  # a 4 x 4 sheet: enough faces to judge variety at a glance
 UNIT_MM = {"obj": 1.0, "glb": 1000.0}  # mm per file unit: OBJ in millimetres, glTF in metres
 
@@ -129,50 +126,6 @@ def export_meshes(crowd: Crowd, out_dir: Path, *, formats: list[str], gallery: b
     return crowd.with_achieved(achieved, exports), written
 
 
-STAGING_PREFIX = ".crowdface-staging-"
-# Everything a crowd folder holds that describes one crowd: replaced together by a new one.
-REPORT_DIR = "report"
-CROWD_ENTRIES = (CROWD_FILE, CSV_FILE, MESH_DIR, GALLERY_FILE, GALLERY_LANDMARK_FILE, CONTACT_SHEET_FILE, BASE_MESH_DIR,
-                 REPORT_DIR)
-
-
-SWAP_MANIFEST = "SWAPPING"  # in a staging folder: its crowd is complete and is being moved in
-
-
-def _swap_in(staging: Path, out_dir: Path) -> None:
-    """Move the complete crowd in `staging`/new into `out_dir`, replacing the old crowd.
-
-    Resumable: the manifest written first lists the new crowd's entries, so a run killed
-    half-way is finished by `recover_interrupted_runs` (the new crowd.json comes last; until
-    then no reader takes old files for new ones or the other way round)."""
-    new, trash = staging / "new", staging / "old"
-    manifest = staging / SWAP_MANIFEST
-    if not manifest.exists():
-        names = sorted(p.name for p in new.iterdir())
-        atomic_write_text(manifest, json.dumps(names))
-    names = json.loads(manifest.read_text())
-    trash.mkdir(exist_ok=True)
-    for name in CROWD_ENTRIES:  # the old crowd out, except what is already the new one
-        here = out_dir / name
-        if not (here.exists() or here.is_symlink()) or (name in names and not (new / name).exists()):
-            continue
-        if (trash / name).exists():
-            shutil.rmtree(trash / name, ignore_errors=True) if (trash / name).is_dir() else (trash / name).unlink()
-        here.replace(trash / name)
-    for name in sorted(names, key=lambda n: n == CROWD_FILE):  # the new crowd in, crowd.json last
-        if (new / name).exists():
-            (new / name).replace(out_dir / name)
-
-
-def recover_interrupted_runs(out_dir: Path) -> None:
-    """Under the folder lock: a run killed while swapping its crowd in is finished; one killed
-    before (its crowd incomplete, the old crowd untouched) is discarded."""
-    for staging in Path(out_dir).glob(f"{STAGING_PREFIX}*"):
-        if (staging / SWAP_MANIFEST).exists():
-            _swap_in(staging, out_dir)
-        shutil.rmtree(staging, ignore_errors=True)
-
-
 def save_with_exports(crowd: Crowd, out_dir: Path) -> None:
     """Save the crowd; a gallery written for it (before crowd.json, the source of truth, by
     design) is then marked as current, so the studio does not rebuild it as stale."""
@@ -222,7 +175,7 @@ def _write_crowd_folder(crowd: Crowd, out_dir: Path, force: bool, meshes: bool, 
                 crowd, written = export_meshes(crowd, staging / "new", formats=formats, gallery=gallery,
                                                contact_sheet=contact_sheet, progress=progress)
             save_with_exports(crowd, staging / "new")
-            _swap_in(staging, out_dir)
+            swap_in(staging, out_dir)
         finally:
             shutil.rmtree(staging, ignore_errors=True)
     extra = f", {len(written)} mesh files" if written else ""

@@ -14,7 +14,8 @@ from crowdface.anthropometry.populations import correlation_pairs, load_populati
 from crowdface.crowd import Crowd
 from crowdface.errors import CrowdfaceError
 from crowdface.atomic import atomic_write_bytes, atomic_write_text
-from crowdface.pipeline import CONTACT_SHEET_FILE, CONTACT_SHEET_MEMBERS, REPORT_DIR
+from crowdface.crowd import CONTACT_SHEET_FILE, REPORT_DIR
+from crowdface.pipeline import CONTACT_SHEET_MEMBERS
 from crowdface.report.analysis import CORRELATION_MIN_MEMBERS, MAIN_MEASURES, CrowdData, build_report
 
 PLOT_DPI = 90  # plots stay legible at 100 % zoom and the whole report under ~2 MB

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from crowdface.atomic import folder_lock
-from crowdface.crowd import CROWD_FILE, Crowd, CrowdSpec, check_output_dir
+from crowdface.crowd import CROWD_FILE, GALLERY_FILE, Crowd, CrowdSpec, check_output_dir, recover_interrupted_runs
 from crowdface.errors import CrowdfaceError
 # At module level: FastAPI reads the (postponed) annotations of the routes from these globals.
 from crowdface.studio.guard import LOOPBACK_NAMES, StudioGuard
@@ -53,8 +53,6 @@ class Studio:
             raise CrowdfaceError(f"the studio's crowds folder {self.root} cannot be used: {exc.strerror or exc}") from None
         self.jobs: dict[str, dict] = {}
         self.lock = threading.Lock()
-        from crowdface.pipeline import recover_interrupted_runs
-
         for folder in self.root.iterdir():  # a generation killed while swapping its crowd in is finished
             if folder.is_dir() and any(folder.glob(".crowdface-staging-*")):
                 with folder_lock(folder):
@@ -149,7 +147,7 @@ def create_app(root: Path, host: str = "127.0.0.1", token: str | None = None):
     from crowdface.exchange.gltf import gallery_glb
     from crowdface.exchange.topology import bust_topology
     from crowdface.geometry.engine import BATCH
-    from crowdface.pipeline import GALLERY_FILE, export_meshes, save_with_exports
+    from crowdface.pipeline import export_meshes, save_with_exports
 
     studio = Studio(root)
     app = FastAPI(title="crowdface studio")
