@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
+from crowdface.crowd import Crowd
 from crowdface.studio.app import create_app
 
 
@@ -243,4 +244,60 @@ def test_a_studio_served_beyond_loopback_admits_only_its_token(studio):
     assert remote.get("/api/state").status_code == 200  # the cookie carries it from now on
     assert TestClient(create_app(root, host="0.0.0.0", token="s3cret-token"),
                       base_url="http://192.0.2.7:8765").get("/api/state").status_code == 401
+
+
+def test_missing_things_are_404_with_a_message(studio):
+    _root, client = studio
+    for url in ("/api/crowds/nope", "/api/crowds/plaza/members/crowd_9999", "/api/jobs/nope", "/api/no-such-route"):
+        r = client.get(url)
+        assert r.status_code == 404 and r.json()["error"], (url, r.text)
+    r = client.patch("/api/crowds/plaza", json={})
+    assert r.status_code == 405 and r.json()["error"]
+
+
+def test_a_studio_killed_during_a_save_leaves_a_loadable_crowd(studio, tmp_path):
+    """kill -9 of a real studio process at several moments of a PUT: crowd.json is the old
+    crowd or the new one, never half of either."""
+    import os
+    import shutil
+    import signal
+    import socket
+    import subprocess
+    import sys
+    import threading
+
+    import httpx
+
+    root, _client = studio
+    crowd_root = tmp_path / "crowds"
+    shutil.copytree(root / "plaza", crowd_root / "plaza")
+    start = Crowd.load(crowd_root / "plaza")
+    previous = start.requested[0, start.measurement_ids.index("ch-ch")]
+    for delay_steps in (0, 3, 8, 15, 30):
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+        proc = subprocess.Popen([sys.executable, "-m", "crowdface.cli", "studio", str(crowd_root), "--port", str(port)],
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env={**os.environ})
+        base = f"http://127.0.0.1:{port}"
+        for _step in range(400):  # until it answers
+            try:
+                member = httpx.get(f"{base}/api/crowds/plaza", timeout=1).json()["members"][0]["id"]
+                break
+            except (httpx.HTTPError, ValueError, KeyError):
+                time.sleep(0.05)
+        def save(value=55.0 + delay_steps, url=f"{base}/api/crowds/plaza/members/{member}"):
+            try:
+                httpx.put(url, json={"values": {"ch-ch": value}}, timeout=30)
+            except httpx.HTTPError:
+                pass  # the server is killed under it: that is the point
+
+        threading.Thread(target=save, daemon=True).start()
+        time.sleep(0.005 * delay_steps)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        crowd = Crowd.load(crowd_root / "plaza")  # never half-written: it loads ...
+        value = crowd.requested[0, crowd.measurement_ids.index("ch-ch")]
+        assert value in (55.0 + delay_steps, previous)  # ... as the crowd before the save, or after it
+        previous = value
 

@@ -42,7 +42,7 @@ from crowdface.anthropometry.measurements import MeasurementSet, load_measuremen
 from crowdface.anthropometry.populations import SEXES, Norm, Population, complete_norms, load_populations
 from crowdface.cache import VERSION_DIGITS, file_digest
 from crowdface.data import DEFAULT_LANDMARK_FILE, MEASUREMENT_FILE
-from crowdface.errors import CrowdfaceError
+from crowdface.errors import CrowdfaceError, NotFound
 from crowdface.atomic import atomic_write_bytes, atomic_write_text, folder_lock
 from crowdface.geometry.basemesh import DEFAULT_MESH_IN_ANNY, base_values, read_landmark_file
 from crowdface.geometry.engine import FaceEngine, MemberGeometry, SolverWeights, face_engine
@@ -325,7 +325,7 @@ class Crowd:
         try:
             return self._index[member_id]
         except KeyError:
-            raise CrowdfaceError(f"no member '{member_id}' in crowd '{self.name}'") from None
+            raise NotFound(f"no member '{member_id}' in crowd '{self.name}'") from None
 
     @cached_property
     def _index(self) -> dict[str, int]:
@@ -454,7 +454,7 @@ class Crowd:
         try:
             doc = json.loads(path.read_text(encoding="utf-8"))
         except FileNotFoundError:
-            raise CrowdfaceError(f"no crowd at {path}") from None
+            raise NotFound(f"no crowd at {path}") from None
         except OSError as exc:
             raise CrowdfaceError(f"cannot read {path}: {exc.strerror}") from exc
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:

@@ -21,7 +21,7 @@ import numpy as np
 
 from crowdface.atomic import folder_lock
 from crowdface.crowd import CROWD_FILE, GALLERY_FILE, Crowd, CrowdSpec, check_output_dir, recover_interrupted_runs
-from crowdface.errors import CrowdfaceError
+from crowdface.errors import CrowdfaceError, NotFound
 # At module level: FastAPI reads the (postponed) annotations of the routes from these globals.
 from crowdface.studio.guard import LOOPBACK_NAMES, StudioGuard
 from crowdface.studio.models import (CrowdRequest, DirectionRequest, ExportRequest, LandmarkRequest, RerollRequest,
@@ -138,6 +138,7 @@ def create_app(root: Path, host: str = "127.0.0.1", token: str | None = None):
     from fastapi.exceptions import RequestValidationError
     from fastapi.responses import FileResponse, JSONResponse, Response
     from fastapi.staticfiles import StaticFiles
+    from starlette.exceptions import HTTPException as StarletteHTTPException
 
     from crowdface import edit
     from crowdface.anthropometry.measurements import load_measurement_set
@@ -157,7 +158,11 @@ def create_app(root: Path, host: str = "127.0.0.1", token: str | None = None):
 
     @app.exception_handler(CrowdfaceError)
     async def crowdface_error(_request: Request, exc: CrowdfaceError):
-        return JSONResponse(status_code=400, content={"error": str(exc)})
+        return JSONResponse(status_code=404 if isinstance(exc, NotFound) else 400, content={"error": str(exc)})
+
+    @app.exception_handler(StarletteHTTPException)
+    async def http_error(_request: Request, exc: StarletteHTTPException):
+        return JSONResponse(status_code=exc.status_code, content={"error": str(exc.detail)}, headers=exc.headers)
 
     @app.exception_handler(RequestValidationError)
     async def invalid_body(_request: Request, exc: RequestValidationError):
