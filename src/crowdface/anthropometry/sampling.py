@@ -67,8 +67,8 @@ def request_errors(size: int, female_percent: float, mix: dict[str, float], pops
     elif size > max_size:
         errors["size"] = f"crowd size {size} is absurd: the limit is {max_size:,}"
     if not 0 <= female_percent <= 100:
-        errors["female"] = f"--female must be a percentage between 0 and 100, got {female_percent}"
-    mix_errors = [] if mix else ["the population mix is empty: give --mix POP=PERCENT,..."]
+        errors["female"] = f"the share of women must be a percentage between 0 and 100, got {female_percent}"
+    mix_errors = [] if mix else ["the population mix is empty: give at least one population and its share (%)"]
     for pop_id, pct in mix.items():
         if pop_id not in pops:
             mix_errors.append(f"unknown population '{pop_id}' (known: {', '.join(sorted(pops))})")
@@ -83,7 +83,8 @@ def request_errors(size: int, female_percent: float, mix: dict[str, float], pops
         for pop_id, pct in mix.items():
             for sex, share in (("female", female_percent), ("male", 100 - female_percent)):
                 if pct > 0 and share > 0 and sex not in pops[pop_id].sexes:
-                    mix_errors.append(f"population '{pop_id}' has no {sex} data; set its share or --female accordingly")
+                    mix_errors.append(f"population '{pop_id}' has no {sex} data: set its share to 0 or change the share "
+                                      "of women")
     if mix_errors:
         errors["mix"] = mix_errors[0]
     return errors

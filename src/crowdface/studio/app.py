@@ -191,18 +191,24 @@ def create_app(root: Path, host: str = "127.0.0.1", token: str | None = None):
         errors = {}
         name = body.name.strip()
         try:
-            studio.crowd_dir(name)
+            if (studio.crowd_dir(name) / CROWD_FILE).exists():
+                errors["name"] = f"a crowd named '{name}' already exists: choose another name"
         except CrowdfaceError as exc:
             errors["name"] = str(exc)
         mix = {pid: float(v) for pid, v in body.mix.items() if v != 0}
+        size = body.size
+        if isinstance(size, float):
+            if not size.is_integer():
+                errors["size"] = f"the size must be a whole number of members, got {size:g}"
+            size = int(size) if np.isfinite(size) else 0
         # The same rules as the command line, reported per field.
-        for field, message in request_errors(body.size, float(body.female), mix, load_populations(),
+        for field, message in request_errors(size, float(body.female), mix, load_populations(),
                                              STUDIO_MAX_SIZE).items():
             errors.setdefault(field, message)
         if errors:
             return JSONResponse(status_code=422, content={"error": "; ".join(f"{k}: {v}" for k, v in errors.items()),
                                                           "errors": errors})
-        spec = CrowdSpec(name=name, size=body.size, female_percent=float(body.female), mix=mix, seed=body.seed,
+        spec = CrowdSpec(name=name, size=size, female_percent=float(body.female), mix=mix, seed=body.seed,
                          sampler=body.sampler)
         try:
             job = studio.start_generation(spec)

@@ -21,7 +21,7 @@ class Body(BaseModel):
 
 class CrowdRequest(Body):
     name: str
-    size: StrictInt
+    size: Length  # whole members: checked beside the other rules, so the form shows every error at once
     female: Length = 50.0  # percent
     mix: dict[str, Length]  # percent per population id
     sampler: Literal["gaussian", "thesis"] = "gaussian"

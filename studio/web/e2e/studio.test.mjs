@@ -59,20 +59,35 @@ test("create a crowd, edit a member, export, restart and find the edit", { timeo
     await page.goto(url);
     await page.waitForSelector("#mix-table input");
 
-    // New crowd (Fig. E.1): a bad mix is explained next to its field.
+    // An empty studio: Export says there is nothing to export, instead of hanging.
+    await page.click('button[data-tab="browser"]');
+    await page.click("#export-glb");
+    await page.waitForFunction(() => document.querySelector("#status").className === "error"
+      && document.querySelector("#status").textContent.includes("nothing to export"));
+    await page.click('button[data-tab="new"]');
+
+    // New crowd (Fig. E.1): every bad field is explained next to it, all at once, in the studio's words.
     await page.fill('input[name="name"]', "e2e");
-    await page.fill('input[name="size"]', "6");
+    await page.fill('input[name="size"]', "2.5");
     const mixInputs = page.locator("#mix-table input");
     await mixInputs.nth(0).fill("60");
     await page.click("#generate");
-    await page.waitForFunction(() => document.querySelector('.error[data-field="mix"]').textContent.includes("not 100"));
+    await page.waitForFunction(() => document.querySelector('.error[data-field="mix"]').textContent.includes("not 100")
+      && document.querySelector('.error[data-field="size"]').textContent.includes("whole number"));
+    assert.ok(!(await page.textContent("#tab-new")).includes("--"), "no command-line flags in the form's messages");
     await page.screenshot({ path: join(artifacts, "studio-new-crowd-error.png") });
+    await page.fill('input[name="size"]', "6");
     await mixInputs.nth(1).fill("40");
     assert.equal(await page.textContent("#mix-total"), "100");
     await page.screenshot({ path: join(artifacts, "studio-new-crowd.png") });
     await page.click("#generate");
     await page.waitForFunction(() => window.__crowdface.ready && !document.querySelector("#tab-browser").hidden, null, { timeout: 120_000 });
     assert.equal(await page.locator("#member-list li").count(), 6);
+    // The filter matches words: "male" finds the men only, not every "female" too.
+    await page.fill("#member-filter", "male");
+    const shown = await page.locator("#member-list li").allTextContents();
+    assert.ok(shown.length > 0 && shown.every((t) => t.includes("· M ·")), `filter "male" shows ${shown}`);
+    await page.fill("#member-filter", "");
 
     // Crowd browser (Fig. E.2): move a slider, the value shows and the mesh changes.
     const row = page.locator('.mrow[data-id="ch-ch"]');
@@ -84,8 +99,8 @@ test("create a crowd, edit a member, export, restart and find the edit", { timeo
     await page.waitForFunction(() => window.__crowdface.blendShapes > 0);
     for (let i = 0; i < 25; i++) await page.keyboard.press("ArrowRight");
     await page.waitForFunction((v) => window.__crowdface.meshVersion > v && !Number.isNaN(window.__crowdface.lastUpdateMs), version);
-    const shown = Number(await row.locator('input[type="number"]').inputValue());
-    assert.ok(Math.abs(shown - (before + 2.5)) < 0.15, `slider shows ${shown}, expected ${before + 2.5}`);
+    const shownValue = Number(await row.locator('input[type="number"]').inputValue());
+    assert.ok(Math.abs(shownValue - (before + 2.5)) < 0.15, `slider shows ${shownValue}, expected ${before + 2.5}`);
     assert.notEqual(await page.evaluate(() => window.__crowdface.positionsSum), sum, "the mesh changed");
     const updateMs = await page.evaluate(() => window.__crowdface.lastUpdateMs);
     const renderMs = await page.evaluate(() => window.__crowdface.lastRenderMs);
@@ -100,7 +115,7 @@ test("create a crowd, edit a member, export, restart and find the edit", { timeo
     await page.waitForFunction(() => document.querySelector("#status").textContent.startsWith("exported"), null, { timeout: 60_000 });
     const doc = JSON.parse(readFileSync(join(root, "e2e", "crowd.json"), "utf8"));
     const saved = doc.members.find((m) => m.id === memberId).requested_mm[doc.measurement_set.ids.indexOf("ch-ch")];
-    assert.ok(Math.abs(saved - shown) < 0.15, `crowd.json has ${saved}, the page showed ${shown}`);
+    assert.ok(Math.abs(saved - shownValue) < 0.15, `crowd.json has ${saved}, the page showed ${shownValue}`);
     assert.ok(doc.faces.files.glb, "GLB export recorded");
 
     // Gallery: every member stands in it, and clicking a face opens that member.
@@ -124,7 +139,17 @@ test("create a crowd, edit a member, export, restart and find the edit", { timeo
     await page.click(`#member-list li[data-id="${memberId}"]`);
     await page.waitForFunction((id) => document.querySelector("#status").textContent.startsWith(id), memberId);
     const after = Number(await page.locator('.mrow[data-id="ch-ch"] input[type="number"]').inputValue());
-    assert.ok(Math.abs(after - shown) < 0.15, `after restart ${after}, before ${shown}`);
+    assert.ok(Math.abs(after - shownValue) < 0.15, `after restart ${after}, before ${shownValue}`);
+
+    // The server goes away mid-edit: the page says so plainly instead of looking saved.
+    await stop(studio);
+    const typed = page.locator('.mrow[data-id="al-al"] input[type="number"]');
+    await typed.fill(String(Number(await typed.inputValue()) + 1));
+    await typed.press("Enter");
+    await page.waitForFunction(() => document.querySelector("#status").className === "error"
+      && document.querySelector("#status").textContent.includes("did not answer"), null, { timeout: 30_000 });
+    await page.screenshot({ path: join(artifacts, "studio-server-gone.png") });
+    studio = await startStudio(root, port);
   } finally {
     await browser.close();
     await stop(studio);

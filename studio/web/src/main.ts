@@ -11,7 +11,16 @@ interface MemberView { id: string; sex: string; population: string; measurements
 interface CrowdSummary { name: string; members: { id: string; sex: string; population: string }[]; }
 
 const $ = <T extends HTMLElement>(sel: string): T => document.querySelector(sel) as T;
-const status = (msg: string) => { $("#status").textContent = msg; };
+// The status line says what the studio is doing, and says it plainly when something failed.
+const status = (msg: string, kind: "info" | "busy" | "error" = "info") => {
+  const el = $("#status");
+  el.textContent = msg;
+  el.className = kind;
+};
+window.addEventListener("unhandledrejection", (e) => {
+  status(String((e.reason as Error)?.message ?? e.reason), "error");
+  e.preventDefault();
+});
 
 // Test and diagnostics hooks (read by the browser tests).
 const hooks = {
@@ -23,7 +32,12 @@ const hooks = {
 (window as unknown as { __crowdface: typeof hooks }).__crowdface = hooks;
 
 async function api<T>(path: string, init?: RequestInit): Promise<T> {
-  const res = await fetch(path, { headers: { "Content-Type": "application/json" }, ...init });
+  let res: Response;
+  try {
+    res = await fetch(path, { headers: { "Content-Type": "application/json" }, ...init });
+  } catch {
+    throw new Error("the studio server did not answer: is it still running? Nothing was saved.");
+  }
   if (!res.ok) {
     const body = await res.json().catch(() => ({ error: res.statusText }));
     throw Object.assign(new Error(body.error ?? "request failed"), { body, status: res.status });
@@ -80,19 +94,19 @@ form.addEventListener("submit", async (e) => {
   const value = (n: string) => (form.elements.namedItem(n) as HTMLInputElement).value;
   const mix: Record<string, number> = {};
   form.querySelectorAll<HTMLInputElement>("#mix-table input").forEach((i) => { if (Number(i.value)) mix[i.dataset.pop!] = Number(i.value); });
-  const total = mixTotal();
-  if (Math.abs(total - 100) > 1e-6) {
-    form.querySelector<HTMLElement>('.error[data-field="mix"]')!.textContent = `the mix sums to ${total} %, not 100 %`;
-    return;
-  }
+  // Every field is checked by the server, by the same rules as the command line, all at once.
   const request = { name: value("name").trim(), size: Number(value("size")), female: Number(value("female")), mix, sampler: value("sampler"), seed: Number(value("seed")) };
+  const generate = $<HTMLButtonElement>("#generate");
+  generate.disabled = true;
   try {
     const { job } = await api<{ job: string }>("/api/crowds", { method: "POST", body: JSON.stringify(request) });
     $("#generate-progress").hidden = false;
     for (;;) {
       const s = await api<{ state: string; messages: string[]; error?: string }>(`/api/jobs/${job}`);
       $("#generate-message").textContent = s.messages.at(-1) ?? "sampling…";
-      if (s.state === "error") throw Object.assign(new Error(s.error), { body: { errors: { size: s.error } } });
+      if (s.state === "error" || s.state === "cancelled") {
+        throw Object.assign(new Error(s.error), { body: { errors: { name: `not generated: ${s.error}` } } });
+      }
       if (s.state === "done") break;
       await new Promise((r) => setTimeout(r, 250));
     }
@@ -107,6 +121,9 @@ form.addEventListener("submit", async (e) => {
       const el = form.querySelector<HTMLElement>(`.error[data-field="${field}"]`) ?? form.querySelector<HTMLElement>('.error[data-field="name"]')!;
       el.textContent = message;
     }
+    if (!(err as { body?: unknown }).body) status(String((err as Error).message ?? err), "error");
+  } finally {
+    generate.disabled = false;
   }
 });
 
@@ -196,10 +213,15 @@ async function openCrowd(name: string) {
 }
 function renderMemberList() {
   if (!crowd) return;
-  const filter = $<HTMLInputElement>("#member-filter").value.toLowerCase();
+  // Words must match whole words: "male" finds the men, not every "female" too.
+  const words = $<HTMLInputElement>("#member-filter").value.toLowerCase().split(/\s+/).filter(Boolean);
+  const matches = (m: { id: string; sex: string; population: string }) => {
+    const own = [m.id, m.sex, m.sex[0], m.population, ...m.population.split("-")];
+    return words.every((w) => own.some((t) => t === w || (w.length > 2 && t.startsWith(w) && !(w === "male" && t === "female"))));
+  };
   const list = $("#member-list");
   list.innerHTML = crowd.members
-    .filter((m) => `${m.id} ${m.sex} ${m.population}`.toLowerCase().includes(filter))
+    .filter(matches)
     .map((m) => `<li data-id="${m.id}" class="${member?.id === m.id ? "selected" : ""}">${m.id} · ${m.sex[0].toUpperCase()} · ${m.population}</li>`)
     .join("");
   list.querySelectorAll<HTMLLIElement>("li").forEach((li) => li.addEventListener("click", () => openMember(li.dataset.id!)));
@@ -397,9 +419,18 @@ $("#reroll").addEventListener("click", async () => {
 });
 for (const fmt of ["obj", "glb"]) {
   $(`#export-${fmt}`).addEventListener("click", async () => {
-    status(`exporting ${fmt.toUpperCase()}…`);
-    const out = await api<{ written: string[] }>(`/api/crowds/${currentCrowd}/export`, { method: "POST", body: JSON.stringify({ formats: [fmt] }) });
-    status(`exported ${out.written.length} files (${fmt.toUpperCase()})`);
+    if (!currentCrowd) { status("open or generate a crowd first: there is nothing to export", "error"); return; }
+    const button = $<HTMLButtonElement>(`#export-${fmt}`);
+    button.disabled = true;
+    status(`exporting ${fmt.toUpperCase()}…`, "busy");
+    try {
+      const out = await api<{ written: string[] }>(`/api/crowds/${currentCrowd}/export`, { method: "POST", body: JSON.stringify({ formats: [fmt] }) });
+      status(`exported ${out.written.length} files (${fmt.toUpperCase()}) into the crowd's folder on the server`);
+    } catch (err) {
+      status(`export failed: ${(err as Error).message}`, "error");
+    } finally {
+      button.disabled = false;
+    }
   });
 }
 
