@@ -301,3 +301,16 @@ def test_a_studio_killed_during_a_save_leaves_a_loadable_crowd(studio, tmp_path)
         assert value in (55.0 + delay_steps, previous)  # ... as the crowd before the save, or after it
         previous = value
 
+
+def test_a_typed_extreme_is_limited_to_the_plausible_range_unless_asked_for(studio):
+    root, client = studio
+    member_id = client.get("/api/crowds/plaza").json()["members"][2]["id"]
+    view = client.put(f"/api/crowds/plaza/members/{member_id}", json={"values": {"n-gn": 300.0}}).json()
+    row = {r["id"]: r for r in view["measurements"]}["n-gn"]
+    limit = row["norm"]["mean"] + 4 * row["norm"]["sd"]
+    assert row["requested"] == pytest.approx(limit, abs=1e-3) and "limited to" in view["limited"]["n-gn"]
+    view = client.put(f"/api/crowds/plaza/members/{member_id}", json={"values": {"n-gn": 300.0},
+                                                                       "allow_extreme": True}).json()
+    assert {r["id"]: r for r in view["measurements"]}["n-gn"]["requested"] == 300.0 and not view["limited"]
+    client.post(f"/api/crowds/plaza/members/{member_id}/reset", json={"ids": ["n-gn"]})
+

@@ -11,7 +11,7 @@ import numpy as np
 
 from crowdface.anthropometry.populations import complete_norms, load_populations
 from crowdface.anthropometry.sampling import MEASURE_STREAM, CrowdSampler
-from crowdface.crowd import Crowd, NormTable, stored, stored_array
+from crowdface.crowd import STORED_DECIMALS, Crowd, NormTable, stored, stored_array
 from crowdface.errors import CrowdfaceError
 
 # No face is meant beyond these. The largest norm shipped, v-gn of NIOSH African-American
@@ -49,6 +49,31 @@ def requested_row(crowd: Crowd, i: int, values: dict[str, float]) -> np.ndarray:
         crowd.mset.get(mid)
         row[crowd.measurement_ids.index(mid)] = checked_length(mid, value)
     return row
+
+
+# An edit asks for a face within 4 SD of the member's own norms, the plausible range issue 9
+# sets as the default: the samplers stop at 3 SD, and beyond 4 the rig tears lips and chin.
+PLAUSIBLE_SD = 4.0
+
+
+def within_norms(crowd: Crowd, member_id: str, values: dict[str, float],
+                 limit_sd: float = PLAUSIBLE_SD) -> tuple[dict[str, float], dict[str, str]]:
+    """`values` limited to mean +/- limit_sd SD of the member's norms, and a note (mm) for each
+    value that was limited."""
+    i = crowd.index_of(member_id)
+    norms = crowd.norms_of(i)
+    kept, notes = {}, {}
+    for mid, value in values.items():
+        crowd.mset.get(mid)
+        value = checked_length(mid, value)
+        k = crowd.measurement_ids.index(mid)
+        low = max(float(norms.mean[k] - limit_sd * norms.sd[k]), 10.0 ** -STORED_DECIMALS)
+        high = float(norms.mean[k] + limit_sd * norms.sd[k])
+        kept[mid] = min(max(value, low), high)
+        if kept[mid] != value:
+            notes[mid] = (f"{mid}: {value:g} mm is beyond {limit_sd:g} SD of the norm "
+                          f"({norms.mean[k]:.1f} +/- {norms.sd[k]:.1f} mm); limited to {kept[mid]:.1f} mm")
+    return kept, notes
 
 
 def set_requested(crowd: Crowd, member_id: str, values: dict[str, float]) -> Crowd:

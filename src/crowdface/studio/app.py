@@ -293,7 +293,17 @@ def create_app(root: Path, host: str = "127.0.0.1", token: str | None = None):
 
     @app.put("/api/crowds/{name}/members/{member_id}")
     def save_member(name: str, member_id: str, body: ValuesRequest):
-        return saved(name, member_id, lambda crowd: edit.set_requested(crowd, member_id, body.values))
+        notes: dict[str, str] = {}
+
+        def change(crowd: Crowd) -> Crowd:
+            values = body.values
+            if not body.allow_extreme:
+                values, found = edit.within_norms(crowd, member_id, body.values)
+                notes.update(found)
+            return edit.set_requested(crowd, member_id, values)
+
+        view = saved(name, member_id, change)
+        return {**view, "limited": notes}
 
     @app.post("/api/crowds/{name}/members/{member_id}/reset")
     def reset(name: str, member_id: str, body: ResetRequest = ResetRequest()):

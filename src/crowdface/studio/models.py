@@ -30,6 +30,9 @@ class CrowdRequest(Body):
 
 class ValuesRequest(Body):
     values: dict[str, Length]
+    # Saves are limited to the plausible range (edit.PLAUSIBLE_SD of the member's norms) unless
+    # the artist asks for the extreme on purpose.
+    allow_extreme: bool = False
 
 
 class ResetRequest(Body):

@@ -141,6 +141,24 @@ test("create a crowd, edit a member, export, restart and find the edit", { timeo
     const after = Number(await page.locator('.mrow[data-id="ch-ch"] input[type="number"]').inputValue());
     assert.ok(Math.abs(after - shownValue) < 0.15, `after restart ${after}, before ${shownValue}`);
 
+    // Where a face stands: each row gives mm, the norm's mean and SD, and the z-score. A typed
+    // face height of 300 mm is limited to 4 SD with a message (no torn mouth), marked beyond 3 SD,
+    // and the out-of-range filter finds it.
+    const faceHeight = page.locator('.mrow[data-id="n-gn"]');
+    assert.match(await faceHeight.locator(".stats").textContent(), /mm · norm \d+\.\d ± \d+\.\d mm · z [+-]\d/);
+    await faceHeight.locator('input[type="number"]').fill("300");
+    await faceHeight.locator('input[type="number"]').press("Enter");
+    await page.waitForFunction(() => document.querySelector("#status").textContent.includes("limited to"));
+    const limitedTo = Number(await page.locator('.mrow[data-id="n-gn"] input[type="number"]').inputValue());
+    assert.ok(limitedTo < 200, `300 mm was limited, to ${limitedTo} mm`);
+    assert.match(await page.locator('.mrow[data-id="n-gn"] .stats').textContent(), /z \+4\.0/);
+    assert.ok((await page.locator('.mrow[data-id="n-gn"]').getAttribute("class")).includes("z3"), "4 SD is beyond 3 SD");
+    await page.check("#out-of-range");
+    const outliers = await page.locator("#measure-panel .mrow").evaluateAll((rows) => rows.map((r) => r.dataset.id));
+    assert.ok(outliers.includes("n-gn") && outliers.length < 20, `out-of-range rows: ${outliers}`);
+    await page.screenshot({ path: join(artifacts, "studio-out-of-range.png") });
+    await page.uncheck("#out-of-range");
+
     // The server goes away mid-edit: the page says so plainly instead of looking saved.
     await stop(studio);
     const typed = page.locator('.mrow[data-id="al-al"] input[type="number"]');

@@ -254,22 +254,41 @@ function groupOf(r: Row): string {
 }
 const locks = new Set<string>();
 
+// Where a value stands against its norm, in words an artist reads at a glance (all in mm).
+const zOf = (r: Row, value: number) => (value - r.norm.mean) / r.norm.sd;
+function statsText(r: Row, value: number): string {
+  const z = zOf(r, value);
+  const achieved = r.achieved === null ? "" : ` · on the mesh ${r.achieved.toFixed(1)} mm`;
+  return `${value.toFixed(1)} mm · norm ${r.norm.mean.toFixed(1)} ± ${r.norm.sd.toFixed(1)} mm · z ${z >= 0 ? "+" : ""}${z.toFixed(1)}${achieved}`;
+}
+const zClass = (z: number) => (Math.abs(z) > 3 ? "z3" : Math.abs(z) > 2 ? "z2" : "");
+$<HTMLInputElement>("#out-of-range").addEventListener("change", () => renderMeasurements());
+
 function renderMeasurements() {
   if (!member) return;
   const panel = $("#measure-panel");
+  const onlyOut = $<HTMLInputElement>("#out-of-range").checked;
   const byGroup = new Map<string, Row[]>();
-  for (const r of member.measurements) byGroup.set(groupOf(r), [...(byGroup.get(groupOf(r)) ?? []), r]);
+  for (const r of member.measurements) {
+    if (onlyOut && Math.abs(zOf(r, edited[r.id] ?? r.requested)) <= 2) continue;
+    byGroup.set(groupOf(r), [...(byGroup.get(groupOf(r)) ?? []), r]);
+  }
+  if (onlyOut && byGroup.size === 0) {
+    panel.innerHTML = `<p class="hint">Every measurement of ${member.id} is within ±2 SD of its norm.</p>`;
+    return;
+  }
   panel.innerHTML = GROUPS.filter((g) => byGroup.has(g)).map((g) => `<h3>${g}</h3>` + byGroup.get(g)!.map((r) => {
     const lo = r.norm.mean - 4 * r.norm.sd, hi = r.norm.mean + 4 * r.norm.sd;
     const pos = (v: number) => `${(100 * (v - lo)) / (hi - lo)}%`;
     const ticks = [-3, -2, -1, 0, 1, 2, 3].map((k) => `<span class="tick ${k === 0 ? "mean" : ""}" style="left:${pos(r.norm.mean + k * r.norm.sd)}" title="${k === 0 ? "mean" : `${k > 0 ? "+" : ""}${k} SD`}"></span>`).join("");
     const value = edited[r.id] ?? r.requested;
-    return `<div class="mrow" data-id="${r.id}" title="${r.norm.source.replace(/"/g, "'")}">
+    return `<div class="mrow ${zClass(zOf(r, value))}" data-id="${r.id}" title="${r.norm.source.replace(/"/g, "'")}">
       <span class="name">${r.name} <span class="badge ${r.derived ? "derived" : "measured"}">${r.derived ? "derived" : "measured"}</span></span>
       <span class="slider"><input type="range" min="${lo.toFixed(2)}" max="${hi.toFixed(2)}" step="0.1" value="${value}" aria-label="${r.id}" />${ticks}</span>
       <input type="number" step="0.1" value="${value.toFixed(1)}" aria-label="${r.id} mm" />
       <input type="checkbox" class="lock" title="lock while re-rolling" ${locks.has(r.id) ? "checked" : ""} />
-      <button class="reset" title="reset to the sampled value">↺</button></div>`;
+      <button class="reset" title="reset to the sampled value">↺</button>
+      <span class="stats">${statsText(r, value)}</span></div>`;
   }).join("")).join("");
   panel.querySelectorAll<HTMLDivElement>(".mrow").forEach((row) => {
     const id = row.dataset.id!;
@@ -277,9 +296,24 @@ function renderMeasurements() {
     const number = row.querySelector<HTMLInputElement>('input[type="number"]')!;
     slider.addEventListener("pointerdown", () => { void direction(id); });
     slider.addEventListener("focus", () => { void direction(id); });
-    slider.addEventListener("input", () => { number.value = Number(slider.value).toFixed(1); change(id, Number(slider.value), false); });
+    const shownRow = member!.measurements.find((m) => m.id === id)!;
+    const stats = row.querySelector<HTMLSpanElement>(".stats")!;
+    const restate = (value: number) => {
+      stats.textContent = statsText(shownRow, value);
+      row.classList.remove("z2", "z3");
+      if (zClass(zOf(shownRow, value))) row.classList.add(zClass(zOf(shownRow, value)));
+    };
+    slider.addEventListener("input", () => {
+      number.value = Number(slider.value).toFixed(1);
+      restate(Number(slider.value));
+      change(id, Number(slider.value), false);
+    });
     slider.addEventListener("change", () => change(id, Number(slider.value), true));
-    number.addEventListener("change", () => { slider.value = number.value; change(id, Number(number.value), true); });
+    number.addEventListener("change", () => {
+      slider.value = number.value;
+      restate(Number(number.value));
+      change(id, Number(number.value), true);
+    });
     row.querySelector<HTMLInputElement>(".lock")!.addEventListener("change", (e) => {
       if ((e.target as HTMLInputElement).checked) locks.add(id); else locks.delete(id);
     });
@@ -379,11 +413,14 @@ async function flushPreview() {
 }
 async function save(values: Record<string, number>, rebuildPanel = true) {
   const sent = { ...edited };
-  member = await api<MemberView>(`/api/crowds/${currentCrowd}/members/${member!.id}`, { method: "PUT", body: JSON.stringify({ values }) });
+  const answer = await api<MemberView & { limited?: Record<string, string> }>(`/api/crowds/${currentCrowd}/members/${member!.id}`, { method: "PUT", body: JSON.stringify({ values }) });
+  member = answer;
+  const limited = Object.values(answer.limited ?? {});
   // Keep edits made while this save was on its way; drop the ones it stored.
   for (const [k, v] of Object.entries(sent)) if (edited[k] === v) delete edited[k];
-  await refreshMesh(rebuildPanel);
-  status(`saved ${member.id} to crowd.json`);
+  for (const k of Object.keys(answer.limited ?? {})) delete edited[k];  // show what was stored
+  await refreshMesh(rebuildPanel || limited.length > 0);
+  status(limited.length ? `saved ${member.id}; ${limited.join("; ")}` : `saved ${member.id} to crowd.json`);
 }
 async function refreshMesh(rebuildPanel = true) {
   const res = await fetch(`/api/crowds/${currentCrowd}/members/${member!.id}/mesh`);
