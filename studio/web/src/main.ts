@@ -286,8 +286,8 @@ function renderMeasurements() {
       <span class="name">${r.name} <span class="badge ${r.derived ? "derived" : "measured"}">${r.derived ? "derived" : "measured"}</span></span>
       <span class="slider"><input type="range" min="${lo.toFixed(2)}" max="${hi.toFixed(2)}" step="0.1" value="${value}" aria-label="${r.id}" />${ticks}</span>
       <input type="number" step="0.1" value="${value.toFixed(1)}" aria-label="${r.id} mm" />
-      <input type="checkbox" class="lock" title="lock while re-rolling" ${locks.has(r.id) ? "checked" : ""} />
-      <button class="reset" title="reset to the sampled value">↺</button>
+      <input type="checkbox" class="lock" title="keep this value when re-rolling" aria-label="lock ${r.id} when re-rolling" ${locks.has(r.id) ? "checked" : ""} />
+      <button class="reset" title="reset to the sampled value" aria-label="reset ${r.id} to the sampled value">↺</button>
       <span class="stats">${statsText(r, value)}</span></div>`;
   }).join("")).join("");
   panel.querySelectorAll<HTMLDivElement>(".mrow").forEach((row) => {
@@ -378,7 +378,8 @@ function reportLatency(t0: number) {
   const gl = renderer.getContext();
   gl.readPixels(0, 0, 1, 1, gl.RGBA, gl.UNSIGNED_BYTE, pixel);
   hooks.lastUpdateMs = performance.now() - t0;
-  $("#update-ms").textContent = `update ${hooks.lastUpdateMs.toFixed(0)} ms`;
+  // The latency readout is a developer's tool: shown only with ?debug in the address.
+  if (new URLSearchParams(location.search).has("debug")) $("#update-ms").textContent = `update ${hooks.lastUpdateMs.toFixed(0)} ms`;
 }
 
 const directions = new Map<string, Float32Array>();
