@@ -159,6 +159,20 @@ test("create a crowd, edit a member, export, restart and find the edit", { timeo
     await page.screenshot({ path: join(artifacts, "studio-out-of-range.png") });
     await page.uncheck("#out-of-range");
 
+    // A typed value is unsaved until the server has it (leaving the page then asks first), and a
+    // value that is no length is refused on the spot, the field showing what is kept.
+    const width = page.locator('.mrow[data-id="ch-ch"] input[type="number"]');
+    await width.fill(String(Number(await width.inputValue()) + 0.5));
+    await width.press("Enter");
+    assert.equal(await page.evaluate(() => window.__crowdface.unsaved()), true);
+    await page.waitForFunction(() => !window.__crowdface.unsaved() && document.querySelector("#status").textContent.startsWith("saved"));
+    const keptWidth = await width.inputValue();
+    await width.fill("-5");
+    await width.press("Enter");
+    await page.waitForFunction(() => document.querySelector("#status").className === "error"
+      && document.querySelector("#status").textContent.includes("positive number"));
+    assert.equal(await width.inputValue(), keptWidth);
+
     // The server goes away mid-edit: the page says so plainly instead of looking saved.
     await stop(studio);
     const typed = page.locator('.mrow[data-id="al-al"] input[type="number"]');

@@ -26,6 +26,7 @@ window.addEventListener("unhandledrejection", (e) => {
 const hooks = {
   meshVersion: 0, lastUpdateMs: NaN, lastRenderMs: NaN, positionsSum: 0, ready: false, blendShapes: 0,
   galleryMembers: [] as string[],
+  unsaved: (): boolean => false,
   // Where a member's bust appears on the page (client pixels), so a test can click it.
   galleryPoint: (_name: string): { x: number; y: number } | null => null,
 };
@@ -333,8 +334,22 @@ let previewInFlight = false;
 let commitTimer: ReturnType<typeof setTimeout> | null = null;
 let saveChain: Promise<void> = Promise.resolve();
 let pendingPreview: { values: Record<string, number>; t0: number } | null = null;
+// Unsaved edits: a value typed but not yet stored. Leaving the page then asks first.
+const unsaved = () => Object.keys(edited).length > 0 || commitTimer !== null;
+hooks.unsaved = unsaved;
+window.addEventListener("beforeunload", (e) => {
+  if (unsaved()) { e.preventDefault(); e.returnValue = ""; }
+});
+
 async function change(id: string, value: number, commit: boolean) {
-  if (!member || !(value > 0)) return;
+  if (!member) return;
+  if (!(value > 0) || !Number.isFinite(value)) {
+    const row = member.measurements.find((r) => r.id === id)!;
+    status(`${row.name}: a length must be a positive number of millimetres; kept ${(edited[id] ?? row.requested).toFixed(1)} mm`, "error");
+    document.querySelector<HTMLDivElement>(`.mrow[data-id="${id}"]`)?.querySelectorAll<HTMLInputElement>("input[type=range], input[type=number]")
+      .forEach((i) => { i.value = (edited[id] ?? row.requested).toFixed(1); });
+    return;
+  }
   const t0 = performance.now();
   const values: Record<string, number> = { [id]: value };
   const row = member.measurements.find((r) => r.id === id)!;
