@@ -167,6 +167,17 @@ test("create a crowd, edit a member, export, restart and find the edit", { timeo
     assert.equal(await page.evaluate(() => window.__crowdface.unsaved()), true);
     await page.waitForFunction(() => !window.__crowdface.unsaved() && document.querySelector("#status").textContent.startsWith("saved"));
     const keptWidth = await width.inputValue();
+    // Ctrl+Z undoes that edit and Ctrl+Shift+Z redoes it; the buttons say when there is nothing to do.
+    assert.equal(await page.locator("#undo").isDisabled(), false);
+    await page.evaluate(() => document.activeElement.blur());
+    await page.keyboard.press("Control+z");
+    await page.waitForFunction((v) => document.querySelector('.mrow[data-id="ch-ch"] input[type="number"]').value !== v
+      && document.querySelector("#status").textContent.startsWith("saved"), keptWidth);
+    assert.equal(await page.locator("#redo").isDisabled(), false);
+    await page.keyboard.press("Control+Shift+z");
+    await page.waitForFunction((v) => document.querySelector('.mrow[data-id="ch-ch"] input[type="number"]').value === v
+      && document.querySelector("#status").textContent.startsWith("saved"), keptWidth);
+    assert.equal(await page.locator("#redo").isDisabled(), true);
     await width.fill("-5");
     await width.press("Enter");
     await page.waitForFunction(() => document.querySelector("#status").className === "error"

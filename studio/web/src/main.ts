@@ -234,6 +234,7 @@ async function openMember(id: string) {
   edited = {};
   undoStack.length = 0;
   redoStack.length = 0;
+  refreshUndo();
   const res = await fetch(`/api/crowds/${currentCrowd}/members/${id}/mesh`);
   setPositions(await res.arrayBuffer(), true);
   directions.clear();
@@ -436,6 +437,7 @@ async function save(values: Record<string, number>, rebuildPanel = true) {
   for (const [k, v] of Object.entries(sent)) if (edited[k] === v) delete edited[k];
   for (const k of Object.keys(answer.limited ?? {})) delete edited[k];  // show what was stored
   await refreshMesh(rebuildPanel || limited.length > 0);
+  refreshUndo();
   status(limited.length ? `saved ${member.id}; ${limited.join("; ")}` : `saved ${member.id} to crowd.json`);
 }
 async function refreshMesh(rebuildPanel = true) {
@@ -445,6 +447,21 @@ async function refreshMesh(rebuildPanel = true) {
   renderLandmarks();
   if (rebuildPanel) renderMeasurements();
 }
+// Undo and Redo are enabled only when there is something to undo or redo.
+function refreshUndo() {
+  $<HTMLButtonElement>("#undo").disabled = undoStack.length === 0;
+  $<HTMLButtonElement>("#redo").disabled = redoStack.length === 0;
+}
+// Ctrl+Z / Ctrl+Shift+Z (and Ctrl+Y), except where a text field has its own undo.
+document.addEventListener("keydown", (e) => {
+  if (!(e.ctrlKey || e.metaKey)) return;
+  const target = e.target as HTMLElement;
+  if (target instanceof HTMLInputElement && (target.type === "text" || target.type === "number")) return;
+  const key = e.key.toLowerCase();
+  if (key !== "z" && key !== "y") return;
+  e.preventDefault();
+  $<HTMLButtonElement>(key === "y" || e.shiftKey ? "#redo" : "#undo").click();
+});
 $("#undo").addEventListener("click", async () => {
   const prev = undoStack.pop();
   if (!prev || !member) return;
