@@ -45,7 +45,7 @@ from crowdface.data import DEFAULT_LANDMARK_FILE, MEASUREMENT_FILE
 from crowdface.errors import CrowdfaceError, NotFound
 from crowdface.atomic import atomic_write_bytes, atomic_write_text, folder_lock
 from crowdface.geometry.basemesh import DEFAULT_MESH_IN_ANNY, base_values, read_landmark_file
-from crowdface.geometry.engine import FaceEngine, MemberGeometry, SolverWeights, face_engine
+from crowdface.geometry.engine import BATCH, FaceEngine, MemberGeometry, SolverWeights, face_engine
 from crowdface.geometry.solver import SOLVERS
 
 CROWD_FORMAT = "crowdface-crowd/2"
@@ -371,6 +371,22 @@ class Crowd:
     def solve_all(self) -> np.ndarray:
         """Landmarks (N, L, 3) mm of every member's requested face."""
         return self.engine.solve_groups(self.requested, self.solver_weights(), self.faces.solver)
+
+    def mesh_batches(self):
+        """(first member index, meshes (B, V, 3) mm) of every member's requested face, B at a time,
+        so a large crowd never holds all its meshes at once."""
+        landmarks = self.solve_all()
+        for start in range(0, len(self), BATCH):
+            yield start, self.engine.deform(landmarks[start:start + BATCH])
+
+    def column(self, measurement_id: str) -> int:
+        """The column of a measurement in the crowd's arrays; unknown ids are refused."""
+        self.mset.get(measurement_id)
+        return self._column[measurement_id]
+
+    @cached_property
+    def _column(self) -> dict[str, int]:
+        return {mid: k for k, mid in enumerate(self.measurement_ids)}
 
     # ------------------------------------------------------------ editing (a new crowd each time)
 

@@ -46,8 +46,7 @@ def requested_row(crowd: Crowd, i: int, values: dict[str, float]) -> np.ndarray:
     """Member i's requested values with `values` (measurement id -> mm) applied."""
     row = np.array(crowd.requested[i])
     for mid, value in values.items():
-        crowd.mset.get(mid)
-        row[crowd.measurement_ids.index(mid)] = checked_length(mid, value)
+        row[crowd.column(mid)] = checked_length(mid, value)
     return row
 
 
@@ -64,9 +63,8 @@ def within_norms(crowd: Crowd, member_id: str, values: dict[str, float],
     norms = crowd.norms_of(i)
     kept, notes = {}, {}
     for mid, value in values.items():
-        crowd.mset.get(mid)
+        k = crowd.column(mid)
         value = checked_length(mid, value)
-        k = crowd.measurement_ids.index(mid)
         low = max(float(norms.mean[k] - limit_sd * norms.sd[k]), 10.0 ** -STORED_DECIMALS)
         high = float(norms.mean[k] + limit_sd * norms.sd[k])
         kept[mid] = min(max(value, low), high)
@@ -139,7 +137,7 @@ def move_landmark(crowd: Crowd, member_id: str, landmark: str, position_mm) -> C
     row = np.array(crowd.requested[i])
     for j, m in enumerate(mset.measurements):
         if landmark in (m.a, m.b, m.centre):
-            row[crowd.measurement_ids.index(m.id)] = checked_length(m.id, values[j])
+            row[crowd.column(m.id)] = checked_length(m.id, values[j])
     return _with_requested(crowd, i, row)
 
 

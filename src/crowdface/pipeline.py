@@ -25,7 +25,6 @@ from crowdface.exchange.gltf import gallery_glb, member_glb
 from crowdface.exchange.obj import MTL_NAME, mtl_text, obj_text
 from crowdface.exchange.render import render_contact_sheet
 from crowdface.exchange.topology import SKIN_MATERIAL, SKIN_RGBA, bust_topology, full_topology, landmark_file_for
-from crowdface.geometry.engine import BATCH
 
 FORMATS = ("obj", "glb")
 CONTACT_SHEET_MEMBERS = 16  # a 4 x 4 sheet: enough faces to judge variety at a glance
@@ -66,7 +65,6 @@ def export_meshes(crowd: Crowd, out_dir: Path, *, formats: list[str], gallery: b
     started = time.perf_counter()
     engine = crowd.engine
     progress(f"base mesh and rig ready in {time.perf_counter() - started:.2f} s")
-    landmarks = crowd.solve_all()
     bust = bust_topology(engine)
     topology = bust if crowd.faces.head_only else full_topology(engine)
     mesh_dir = out_dir / MESH_DIR
@@ -76,9 +74,8 @@ def export_meshes(crowd: Crowd, out_dir: Path, *, formats: list[str], gallery: b
     n = len(crowd)
     achieved = np.zeros(crowd.requested.shape)
     t0 = time.perf_counter()
-    for start in range(0, n, BATCH):
-        positions = engine.deform(landmarks[start:start + BATCH])
-        achieved[start:start + BATCH] = engine.measure_meshes(positions)
+    for start, positions in crowd.mesh_batches():
+        achieved[start:start + len(positions)] = engine.measure_meshes(positions)
         for k, pos in enumerate(positions):
             member = crowd.member(start + k)
             if "obj" in formats:
@@ -93,7 +90,7 @@ def export_meshes(crowd: Crowd, out_dir: Path, *, formats: list[str], gallery: b
                 gallery_members.append((member.id, pos[bust.vertices].astype(np.float32)))
             if contact_sheet and len(sheet_members) < CONTACT_SHEET_MEMBERS:
                 sheet_members.append((f"{member.id}  {member.sex[0].upper()}  {member.population}", pos))
-        done = min(start + BATCH, n)
+        done = start + len(positions)
         progress(f"faces {done}/{n} ({(time.perf_counter() - t0) / done * 1000:.1f} ms per member, exports included)")
     if "obj" in formats:
         atomic_write_text(mesh_dir / MTL_NAME, mtl_text(SKIN_MATERIAL, SKIN_RGBA))
@@ -141,7 +138,7 @@ def generate_crowd(spec: CrowdSpec, out_dir: Path, *, force: bool = False, meshe
                    landmark_path: Path | None = None, progress: Progress = _quiet) -> tuple[Crowd, str]:
     """`crowdface generate`: sample, then (with `meshes`) export, then save crowd.json.
     Returns the crowd and a one-line summary."""
-    formats = list(FORMATS) if formats is None else list(dict.fromkeys(formats))
+    formats = list(FORMATS) if formats is None else formats
     unknown = [f for f in formats if f not in FORMATS]
     if unknown:
         raise CrowdfaceError(f"unknown format(s) {', '.join(unknown)} (use {', '.join(FORMATS)})")

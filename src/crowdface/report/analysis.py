@@ -22,7 +22,6 @@ from crowdface.anthropometry.populations import correlation_pairs, load_populati
 from crowdface.anthropometry.sampling import CrowdSampler, GaussianModel
 from crowdface.crowd import Crowd, NormTable, group_key
 from crowdface.errors import CrowdfaceError
-from crowdface.geometry.engine import BATCH
 from crowdface.geometry.mesh import unique_edges
 
 INDICES = {
@@ -212,8 +211,7 @@ def build_report(crowd: Crowd, progress=None) -> dict:
     engine = crowd.engine
     solver = crowd.faces.solver
     progress("rebuilding meshes for the checks")
-    landmarks = crowd.solve_all()
-    positions = np.concatenate([engine.deform(landmarks[i:i + BATCH]) for i in range(0, len(landmarks), BATCH)])
+    positions = np.concatenate([batch for _start, batch in crowd.mesh_batches()])
     unmeasured = ~np.isfinite(data.achieved).all(axis=1)
     if unmeasured.any():
         data.achieved[unmeasured] = engine.measure_meshes(positions[unmeasured])

@@ -147,7 +147,6 @@ def create_app(root: Path, host: str = "127.0.0.1", token: str | None = None):
     from crowdface.atomic import atomic_write_bytes
     from crowdface.exchange.gltf import gallery_glb
     from crowdface.exchange.topology import bust_topology
-    from crowdface.geometry.engine import BATCH
     from crowdface.pipeline import export_meshes, save_with_exports
 
     studio = Studio(root)
@@ -277,8 +276,7 @@ def create_app(root: Path, host: str = "127.0.0.1", token: str | None = None):
         at = edit.requested_row(crowd, i, body.values)
         moved = np.array(at)
         for mid in body.measures:
-            crowd.mset.get(mid)
-            moved[crowd.measurement_ids.index(mid)] += DIRECTION_STEP_MM
+            moved[crowd.column(mid)] += DIRECTION_STEP_MM
         base = crowd.geometry(i, at).positions
         shifted = crowd.geometry(i, moved).positions
         return mesh_response(bust(crowd, (shifted - base) / DIRECTION_STEP_MM), units="mm per mm")
@@ -324,13 +322,9 @@ def create_app(root: Path, host: str = "127.0.0.1", token: str | None = None):
         with studio.lock, folder_lock(studio.crowd_dir(name)):  # one rebuild at a time, never beside an edit
             crowd = studio.load(name)
             if not path.exists() or path.stat().st_mtime < (studio.crowd_dir(name) / CROWD_FILE).stat().st_mtime:
-                engine = crowd.engine
-                landmarks = crowd.solve_all()
-                members = []
-                for start in range(0, len(crowd), BATCH):
-                    for k, positions in enumerate(engine.deform(landmarks[start:start + BATCH])):
-                        members.append((crowd.ids[start + k], bust(crowd, positions)))
-                atomic_write_bytes(path, gallery_glb(bust_topology(engine), members, engine.ground_mm))
+                members = [(crowd.ids[start + k], bust(crowd, positions))
+                           for start, batch in crowd.mesh_batches() for k, positions in enumerate(batch)]
+                atomic_write_bytes(path, gallery_glb(bust_topology(crowd.engine), members, crowd.engine.ground_mm))
         return FileResponse(path, media_type="model/gltf-binary")
 
     @app.post("/api/crowds/{name}/export")
