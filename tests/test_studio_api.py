@@ -36,6 +36,40 @@ def test_form_errors_name_their_field(studio):
     assert r.status_code == 422 and "name" in r.json()["errors"]
     r = client.post("/api/crowds", json={"name": "y", "size": 3, "female": 50, "mix": {"atlantis": 100}})
     assert r.status_code == 422 and "atlantis" in r.json()["errors"]["mix"]
+    r = client.post("/api/crowds", json={"name": "z", "size": 3, "mix": {"3dfn-eur": 100}, "truncate": 0,
+                                         "asymmetry": 1.5, "solver": "magic"})
+    assert r.status_code == 422 and {"solver"} <= set(r.json()["errors"])
+    r = client.post("/api/crowds", json={"name": "z", "size": 3, "mix": {"3dfn-eur": 100}, "truncate": 0, "asymmetry": 1.5})
+    errors = r.json()["errors"]
+    assert r.status_code == 422 and "positive" in errors["truncate"] and "from 0" in errors["asymmetry"]
+    assert not any("--" in message for message in errors.values())
+
+
+def test_a_new_crowd_takes_its_truncation_asymmetry_and_solver(studio):
+    root, client = studio
+    r = client.post("/api/crowds", json={"name": "tuned", "size": 2, "mix": {"3dfn-eur": 100}, "truncate": 2,
+                                         "asymmetry": 0.25, "solver": "thesis", "sampler": "thesis"})
+    assert r.status_code == 200, r.text
+    for _ in range(600):
+        if client.get(f"/api/jobs/{r.json()['job']}").json()["state"] != "running":
+            break
+        time.sleep(0.1)
+    crowd = Crowd.load(root / "tuned")
+    assert (crowd.spec.truncate_sd, crowd.spec.asymmetry, crowd.faces.solver) == (2.0, 0.25, "thesis")
+
+
+def test_a_member_imported_through_the_api(studio):
+    root, client = studio
+    member_id = client.get("/api/crowds/plaza").json()["members"][1]["id"]
+    view = client.post(f"/api/crowds/plaza/members/{member_id}/import",
+                       json={"measurements_mm": {"g-op": 198.0, "eu-eu": 300.0}}).json()
+    rows = {row["id"]: row for row in view["measurements"]}
+    assert rows["g-op"]["requested"] == 198.0 and "eu-eu" in view["limited"]
+    assert abs(rows["g-op"]["achieved"] - 198.0) <= 2e-4
+    r = client.post(f"/api/crowds/plaza/members/{member_id}/import", json={"landmarks_mm": {"n": [0, 1]}})
+    assert r.status_code == 422 and "landmarks_mm" in r.json()["errors"]
+    r = client.post(f"/api/crowds/plaza/members/{member_id}/import", json={})
+    assert r.status_code == 422 and "one of them" in r.json()["error"]
 
 
 def test_browse_edit_persist(studio):

@@ -17,6 +17,8 @@ app = typer.Typer(add_completion=False, no_args_is_help=True,
 populations_app = typer.Typer(add_completion=False, invoke_without_command=True,
                               help="List the populations, or import a published table.")
 app.add_typer(populations_app, name="populations")
+member_app = typer.Typer(add_completion=False, no_args_is_help=True, help="Edit one member of a crowd.")
+app.add_typer(member_app, name="member")
 
 
 def fail(message: str) -> None:
@@ -181,6 +183,88 @@ def studio(crowd_dir: Path = typer.Argument(Path("crowds"), help="The studio's c
         raise CrowdfaceError(f"--port must be between 1 and 65535, got {port}")
     root = crowd_dir.parent if (crowd_dir / CROWD_FILE).exists() else crowd_dir
     serve(root, host=host, port=port)
+
+
+def read_member_file(path: Path) -> dict:
+    """A member file as ImportRequest's fields. JSON: {"measurements_mm": {id: mm}} or
+    {"landmarks_mm": {id: [x, y, z]}}. CSV with a header: `id,value_mm` (measurements) or
+    `id,x_mm,y_mm,z_mm` (landmarks)."""
+    import csv
+
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise CrowdfaceError(f"cannot read {path}: {exc}") from None
+    if path.suffix.lower() == ".json":
+        try:
+            doc = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise CrowdfaceError(f"{path} is not JSON: {exc}") from None
+        if not isinstance(doc, dict):
+            raise CrowdfaceError(f"{path}: expected an object with measurements_mm or landmarks_mm")
+        return doc
+    if path.suffix.lower() != ".csv":
+        raise CrowdfaceError(f"{path}: give a .json or a .csv file")
+    rows = [row for row in csv.reader(text.splitlines()) if row and any(cell.strip() for cell in row)]
+    header = [cell.strip().lower() for cell in rows[0]] if rows else []
+    if header == ["id", "value_mm"]:
+        kind, width = "measurements_mm", 2
+    elif header == ["id", "x_mm", "y_mm", "z_mm"]:
+        kind, width = "landmarks_mm", 4
+    else:
+        raise CrowdfaceError(f"{path}: the first line must be id,value_mm (measurements) or id,x_mm,y_mm,z_mm (landmarks)")
+    out: dict = {}
+    for number, row in enumerate(rows[1:], start=2):
+        if len(row) != width:
+            raise CrowdfaceError(f"{path}, line {number}: expected {width} fields, got {len(row)}")
+        try:
+            numbers = [float(cell) for cell in row[1:]]
+        except ValueError:
+            raise CrowdfaceError(f"{path}, line {number}: {', '.join(row[1:])} is not a number in mm") from None
+        out[row[0].strip()] = numbers[0] if width == 2 else numbers
+    return {kind: out}
+
+
+@member_app.command("import")
+@guarded
+def member_import(crowd_dir: Path = typer.Argument(..., help="A crowd directory (with crowd.json)."),
+                  member: str = typer.Argument(..., help="The member to make, e.g. m0003 (its sex and population stay)."),
+                  source: Path = typer.Argument(..., help="Measurements or landmarks (mm), .json or .csv."),
+                  align: bool = typer.Option(True, "--align/--no-align",
+                                             help="Landmarks in any frame (moved rigidly onto the population's mean "
+                                                  "face), or already in the base mesh's frame."),
+                  allow_extreme: bool = typer.Option(False, "--allow-extreme",
+                                                     help="Keep measurements beyond 4 SD of the norms.")) -> None:
+    """Make a member from a person's measured values or a scan's landmarks (mm); the missing
+    ones are filled in from the member's population. Meshes already exported are written again."""
+    from pydantic import ValidationError
+
+    from crowdface import edit
+    from crowdface.atomic import folder_lock
+    from crowdface.crowd import CONTACT_SHEET_FILE, CROWD_FILE, GALLERY_FILE, Crowd
+    from crowdface.pipeline import export_meshes, save_with_exports
+    from crowdface.studio.models import ImportRequest, field_errors
+
+    if not (crowd_dir / CROWD_FILE).is_file():
+        raise CrowdfaceError(f"{crowd_dir} is not a crowd folder (give the folder that holds crowd.json)")
+    try:
+        request = ImportRequest(**{**read_member_file(source), "align": align, "allow_extreme": allow_extreme})
+    except (ValidationError, TypeError) as exc:
+        errors = field_errors(exc.errors()) if isinstance(exc, ValidationError) else {"file": str(exc)}
+        raise CrowdfaceError(f"{source}: " + "; ".join(f"{k}: {v}" for k, v in errors.items())) from None
+    with folder_lock(crowd_dir):
+        crowd, notes = edit.import_member(Crowd.load(crowd_dir / CROWD_FILE), member, **request.model_dump())
+        if crowd.exports:
+            crowd, _written = export_meshes(crowd, crowd_dir, formats=list(crowd.exports.formats),
+                                            gallery=(crowd_dir / GALLERY_FILE).exists(),
+                                            contact_sheet=(crowd_dir / CONTACT_SHEET_FILE).exists())
+        save_with_exports(crowd, crowd_dir)
+    for note in notes.values():
+        typer.echo(f"note: {note}", err=True)
+    i = crowd.index_of(member)
+    typer.echo(f"{member} ({crowd.sexes[i]}, {crowd.member_populations[i]}) made from {source.name}: "
+               f"{len(crowd.measurement_ids)} measurements, requested = achieved within "
+               f"{np.abs(crowd.achieved[i] - crowd.requested[i]).max():.4f} mm")
 
 
 if __name__ == "__main__":  # pragma: no cover

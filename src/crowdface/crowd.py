@@ -102,6 +102,15 @@ def parse_mix(text: str) -> dict[str, float]:
     return mix
 
 
+def valid_truncation(sd) -> bool:
+    return isinstance(sd, (int, float)) and not isinstance(sd, bool) and bool(np.isfinite(sd)) and sd > 0
+
+
+def valid_asymmetry(strength) -> bool:
+    return (isinstance(strength, (int, float)) and not isinstance(strength, bool) and bool(np.isfinite(strength))
+            and 0 <= strength <= 1)
+
+
 @dataclass(frozen=True)
 class CrowdSpec:
     """What the artist asked for: values in percent, the seed, the sampler."""
@@ -122,10 +131,9 @@ class CrowdSpec:
             raise CrowdfaceError(f"the crowd name {self.name!r} must be 1-200 printable characters without / or \\")
         if not isinstance(self.seed, (int, np.integer)) or isinstance(self.seed, bool) or not 0 <= self.seed < 2**63:
             raise CrowdfaceError(f"the seed must be a whole number from 0 to 2^63 - 1, got {self.seed}")
-        if not (isinstance(self.truncate_sd, (int, float)) and np.isfinite(self.truncate_sd) and self.truncate_sd > 0):
+        if not valid_truncation(self.truncate_sd):
             raise CrowdfaceError(f"--truncate must be a positive, finite number of SDs, got {self.truncate_sd}")
-        if not (isinstance(self.asymmetry, (int, float)) and not isinstance(self.asymmetry, bool)
-                and np.isfinite(self.asymmetry) and 0 <= self.asymmetry <= 1):
+        if not valid_asymmetry(self.asymmetry):
             raise CrowdfaceError(f"--asymmetry must be a strength from 0 (none) to 1 (the thesis's +/- 5 %), "
                                  f"got {self.asymmetry}")
         if not (isinstance(self.female_percent, (int, float)) and np.isfinite(self.female_percent)):

@@ -13,7 +13,8 @@ from __future__ import annotations
 import numpy as np
 
 from crowdface.anthropometry.populations import complete_norms, load_populations
-from crowdface.anthropometry.sampling import MEASURE_STREAM, CrowdSampler
+from crowdface.anthropometry.sampling import CrowdSampler
+from crowdface.anthropometry.streams import MEASURE_STREAM, MemberStreams
 from crowdface.crowd import STORED_DECIMALS, Crowd, NormTable, stored, stored_array
 from crowdface.errors import CrowdfaceError
 
@@ -96,7 +97,8 @@ def set_requested(crowd: Crowd, member_id: str, values: dict[str, float]) -> Cro
     return _with_requested(crowd, i, requested_row(crowd, i, values))
 
 
-def _sampler(crowd: Crowd) -> CrowdSampler:
+def _sampler(crowd: Crowd, sampler: str | None = None) -> CrowdSampler:
+    """The crowd's own sampler (or `sampler`, with the crowd's seed, truncation and asymmetry)."""
     pops = load_populations()
     missing = sorted(pid for pid in crowd.populations if pid not in pops)
     if missing:
@@ -108,9 +110,16 @@ def _sampler(crowd: Crowd) -> CrowdSampler:
             raise CrowdfaceError(f"the norms of {population} ({sex}) changed since the crowd was made: "
                                  "a draw would come from other norms than its crowd")
     spec = crowd.spec
-    return CrowdSampler(spec.size, spec.female_percent, spec.mix, spec.seed, spec.sampler, crowd.base_values, pops,
-                        spec.truncate_sd, structure=crowd.engine.landmark_structure if spec.sampler == "gaussian" else None,
+    sampler = sampler or spec.sampler
+    return CrowdSampler(spec.size, spec.female_percent, spec.mix, spec.seed, sampler, crowd.base_values, pops,
+                        spec.truncate_sd, structure=crowd.engine.landmark_structure if sampler == "gaussian" else None,
                         asymmetry=spec.asymmetry)
+
+
+def _landmark_model(crowd: Crowd, i: int):
+    """Member i's population model in landmark space (also for a crowd the thesis sampler drew)."""
+    population, sex = crowd.groups[i]
+    return _sampler(crowd, "gaussian").model(population, sex)
 
 
 def _drawn(crowd: Crowd, i: int, rerolls: int) -> tuple[np.ndarray, np.ndarray]:
@@ -142,14 +151,23 @@ def reset_member(crowd: Crowd, member_id: str, ids: list[str] | None = None) -> 
 
 def reroll_member(crowd: Crowd, member_id: str, locked: list[str]) -> Crowd:
     """Draw the member anew (a fresh, reproducible stream per re-roll). Locked measurements
-    keep their values: the fresh face is solved, from where it was drawn, to meet them."""
+    keep their values: in landmark space the fresh draw is conditioned on them (what they
+    imply for the rest follows, as in the population: a locked long face brings its
+    correlated measures along), then the joint solver meets them exactly."""
     i = crowd.index_of(member_id)
     for mid in locked:
         crowd.mset.get(mid)
     rerolls = int(crowd.rerolls[i]) + 1
-    landmarks, values = _drawn(crowd, i, rerolls)
-    fresh = crowd.with_member(i, landmarks=stored_array(landmarks), requested=stored_array(values), rerolls=rerolls)
     keep = np.isin(crowd.measurement_ids, locked)
+    if crowd.spec.sampler == "gaussian" and keep.any():
+        model = _landmark_model(crowd, i)
+        z, a, _X, _values = model.bounded_draws(MemberStreams(crowd.spec.seed, [i], MEASURE_STREAM + rerolls))
+        rows = np.flatnonzero(keep)
+        z = model.condition(z, a, _observe_measurements(model.mset, rows), crowd.requested[i][rows][None])
+        landmarks, values = (v[0] for v in model.configurations(z, a))
+    else:
+        landmarks, values = _drawn(crowd, i, rerolls)
+    fresh = crowd.with_member(i, landmarks=stored_array(landmarks), requested=stored_array(values), rerolls=rerolls)
     sampled = np.where(keep, crowd.sampled[i], stored_array(values))
     if not keep.any():
         if crowd.spec.sampler == "gaussian":
@@ -158,6 +176,114 @@ def reroll_member(crowd: Crowd, member_id: str, locked: list[str]) -> Crowd:
         return fresh.with_member(i, sampled=sampled, requested=sampled, achieved=stored_array(geometry.achieved))
     requested = np.where(keep, crowd.requested[i], stored_array(values))
     return _with_requested(fresh, i, requested, sampled=sampled)
+
+
+def _observe_measurements(mset, rows: np.ndarray):
+    """For LandmarkModel.condition: the measurements in `rows` and their Jacobian."""
+    def observe(X):
+        return mset.measure(X)[:, rows], mset.jacobians(X)[:, rows]
+    return observe
+
+
+def _observe_coordinates(coordinates: np.ndarray):
+    """For LandmarkModel.condition: landmark coordinates (flat indices into (L, 3)), linear."""
+    def observe(X):
+        flat = X.reshape(len(X), -1)
+        jac = np.zeros((len(X), len(coordinates), flat.shape[1]))
+        jac[:, np.arange(len(coordinates)), coordinates] = 1.0
+        return flat[:, coordinates], jac
+    return observe
+
+
+# A scan's landmarks are aligned by a rigid motion only: their scale is the person's size.
+# At least 3 landmarks, spread over more than a line, fix that motion.
+MIN_IMPORTED_LANDMARKS = 3
+
+
+def import_measurements(crowd: Crowd, member_id: str, values: dict[str, float],
+                        limit_sd: float = PLAUSIBLE_SD) -> tuple[Crowd, dict[str, str]]:
+    """Member `member_id` made from measured values (mm), a person's or a caliper session's:
+    those given are met exactly; those missing are filled in from the member's population
+    (sex and population stay the member's): its landmark model's most probable face given the
+    values (the conditional mean, conditioning as in a locked re-roll). Values beyond
+    `limit_sd` of the norms are limited as an edit's are; the notes say which."""
+    i = crowd.index_of(member_id)
+    if not values:
+        raise CrowdfaceError("measurements: give at least one measurement id and its value in mm")
+    kept, notes = within_norms(crowd, member_id, values, limit_sd)
+    model = _landmark_model(crowd, i)
+    rows = np.array([crowd.column(mid) for mid in kept])
+    targets = np.array([kept[mid] for mid in kept])[None]
+    K, R = model.G.shape[1], len(model.regions[0])
+    z = model.condition(np.zeros((1, K)), np.zeros((1, R)), _observe_measurements(model.mset, rows), targets)
+    landmarks, filled = (v[0] for v in model.configurations(z, np.zeros((1, R))))
+    requested = stored_array(filled)
+    requested[rows] = targets[0]
+    at = crowd.with_member(i, landmarks=stored_array(landmarks), requested=stored_array(filled))
+    return _with_requested(at, i, requested), notes
+
+
+def import_landmarks(crowd: Crowd, member_id: str, positions: dict[str, list[float]],
+                     align: bool = True) -> Crowd:
+    """Member `member_id` made from landmark positions (mm), a scan's for example: those given
+    are where the face has them; the others are filled in from the member's population (its
+    landmark model's most probable configuration given them). With `align` the positions may
+    be in any frame: a rigid motion (no scaling: the size is the person's) takes them onto
+    the population's mean face first; without it they are in the base mesh's frame (mm,
+    Y up, Z forward, feet at y = 0)."""
+    i = crowd.index_of(member_id)
+    mset = crowd.mset
+    unknown = sorted(lid for lid in positions if lid not in mset.landmark_index)
+    if unknown:
+        raise CrowdfaceError(f"landmarks: unknown landmark(s) {', '.join(unknown[:5])} (see 'crowdface measurements')")
+    ids = [lid for lid in mset.landmark_ids if lid in positions]
+    try:
+        P = np.array([positions[lid] for lid in ids], dtype=float).reshape(len(ids), 3)
+    except (TypeError, ValueError, OverflowError):
+        raise CrowdfaceError("landmarks: each landmark needs three numbers (x, y, z) in mm") from None
+    if not np.isfinite(P).all() or (len(P) and np.abs(P).max() > MAX_COORDINATE_MM):
+        raise CrowdfaceError(f"landmarks: positions must be finite numbers in mm within {MAX_COORDINATE_MM:g} mm of the origin")
+    k = np.array([mset.landmark_index[lid] for lid in ids], dtype=int)
+    model = _landmark_model(crowd, i)
+    K, R = model.G.shape[1], len(model.regions[0])
+    mean_face = model.configurations(np.zeros((1, K)), np.zeros((1, R)))[0][0]
+    if align:
+        if len(ids) < MIN_IMPORTED_LANDMARKS or np.linalg.matrix_rank(P - P.mean(0), tol=1.0) < 2:
+            raise CrowdfaceError(f"landmarks: aligning needs at least {MIN_IMPORTED_LANDMARKS} landmarks not on one "
+                                 "line (or give them in the base mesh's frame, without alignment)")
+        P = rigid_onto(P, mean_face[k])
+    elif not ids:
+        raise CrowdfaceError("landmarks: give at least one landmark's position in mm")
+    given = np.full(3 * len(mset.landmark_ids), np.nan)
+    given[(3 * k[:, None] + np.arange(3)).reshape(-1)] = P.reshape(-1)
+    # What the model leaves to rules stays theirs: a midline landmark's x is 0, a pupil's depth
+    # follows its fissure (the eyeball keeps its place behind the lids).
+    coordinates = np.array([c for c in model.structure.free if np.isfinite(given[c])], dtype=int)
+    z = model.condition(np.zeros((1, K)), np.zeros((1, R)), _observe_coordinates(coordinates),
+                        given[coordinates][None])
+    X = model.configurations(z, np.zeros((1, R)))[0]
+    X.reshape(1, -1)[0, coordinates] = given[coordinates]
+    return _with_landmarks(crowd, i, model.place_pupils(X)[0])
+
+
+def import_member(crowd: Crowd, member_id: str, measurements_mm: dict[str, float] | None = None,
+                  landmarks_mm: dict[str, list[float]] | None = None, align: bool = True,
+                  allow_extreme: bool = False) -> tuple[Crowd, dict[str, str]]:
+    """`import_measurements` or `import_landmarks`, whichever is given; notes of limited values."""
+    if (measurements_mm is None) == (landmarks_mm is None):
+        raise CrowdfaceError("give measurements or landmarks to import (one of them)")
+    if measurements_mm is not None:
+        return import_measurements(crowd, member_id, measurements_mm, np.inf if allow_extreme else PLAUSIBLE_SD)
+    return import_landmarks(crowd, member_id, landmarks_mm, align), {}
+
+
+def rigid_onto(P: np.ndarray, Q: np.ndarray) -> np.ndarray:
+    """P (n, 3) moved by the rotation and translation that take it nearest Q (Kabsch 1976,
+    "A solution for the best rotation to relate two sets of vectors", Acta Cryst. A32), mm."""
+    p0, q0 = P.mean(axis=0), Q.mean(axis=0)
+    U, _s, Vt = np.linalg.svd((P - p0).T @ (Q - q0))
+    d = np.sign(np.linalg.det(U @ Vt))
+    return (P - p0) @ (U @ np.diag([1.0, 1.0, d]) @ Vt) + q0
 
 
 def move_landmark(crowd: Crowd, member_id: str, landmark: str, position_mm) -> Crowd:

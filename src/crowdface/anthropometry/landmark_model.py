@@ -10,7 +10,7 @@ The model of one population and sex:
 
     X = mean + A (G z)  (+ the thesis's per-region asymmetry, + the eye rule)
 
-- `z` (K,) independent standard normals, each truncated at +/- k (redrawn beyond);
+- `z` (K,) independent standard normals, each truncated at +/- k (by the inverse CDF);
 - `G` (d, K): factors in the *symmetric* landmark subspace (a pair moves as mirror images,
   midline landmarks stay on x = 0), so left and right vary together and the asymmetry is
   the thesis's: one draw per region (thesis 3.1.4.4), bounded at +/- 5 %;
@@ -35,12 +35,13 @@ from dataclasses import dataclass, field
 from functools import cached_property
 
 import numpy as np
-from scipy.special import ndtr
+from scipy.special import ndtr, ndtri
 
 from crowdface.anthropometry.measurements import MeasurementSet
 from crowdface.anthropometry.populations import Norm, nearest_correlation
+from crowdface.anthropometry.streams import MemberStreams
 
-LANDMARK_MODEL_VERSION = "landmark-1"  # part of the disk-cache key: bump when fit() computes something else
+LANDMARK_MODEL_VERSION = "landmark-2"  # part of the disk-cache key: bump when fit() computes something else
 # Thesis 3.1.4.4: the percentage-of-asymmetry range of a region stays inside +/- 5 %.
 ASYMMETRY_LIMIT = 0.05
 # The fit's own sample: 8,192 members, whitened, so its linear part meets the targets exactly
@@ -87,6 +88,12 @@ MEAN_ASYMMETRY_STIFFNESS = 100.0
 # A rigid motion of the whole head costs this many times a free deformation of the same size
 # (see LandmarkStructure.rigid_projector): in effect, the head neither turns nor shifts.
 RIGID_STIFFNESS = 1e4
+# Conditioning (LandmarkModel.condition): Gauss-Newton steps, the miss (mm) at which it stops
+# (far below the 1e-4 mm crowds store), and the pseudo-inverse's relative cut-off, which drops
+# directions the observed values cannot tell apart (a locked pair's left/right difference).
+CONDITION_STEPS = 12
+CONDITION_TOLERANCE_MM = 1e-7
+CONDITION_RCOND = 1e-8
 # Gauss-Newton steps for the mean configuration (each with a backtracking line search).
 MEAN_STEPS = 30
 
@@ -95,27 +102,24 @@ def derivation_of(norm: Norm) -> str:
     return norm.method if norm.derived else "data"
 
 
-def truncated_normal(rng: np.random.Generator, shape, k: float) -> np.ndarray:
-    """Standard normals truncated at +/- k: each one beyond is redrawn (in order, from `rng`)."""
-    z = rng.standard_normal(shape)
-    for _attempt in range(1000):
-        out = np.abs(z) > k
-        if not out.any():
-            break
-        z[out] = rng.standard_normal(int(out.sum()))
-    return z
+def truncated_normal(u: np.ndarray, k: float) -> np.ndarray:
+    """Standard normals truncated at +/- k from uniforms u in [0, 1) (the inverse CDF: exact,
+    one uniform each, nothing redrawn)."""
+    tail = ndtr(-k)
+    return np.clip(ndtri(tail + (1 - 2 * tail) * u), -k, k)
 
 
-def asymmetry_range(rng: np.random.Generator, shape, limit: float) -> tuple[np.ndarray, np.ndarray]:
+def asymmetry_range(u_low: np.ndarray, u_high: np.ndarray, limit: float) -> tuple[np.ndarray, np.ndarray]:
     """Thesis 3.1.4.4: per region a percentage-of-asymmetry range [lo, hi], lo < 0 < hi,
-    inside +/- limit (fractions, not percent)."""
-    return -limit * rng.random(shape), limit * rng.random(shape)
+    inside +/- limit (fractions, not percent), from two uniforms."""
+    return -limit * u_low, limit * u_high
 
 
-def region_asymmetry(rng: np.random.Generator, shape, limit: float) -> np.ndarray:
-    """One draw inside each region's range (asymmetry_range): what the landmark model scales by."""
-    lo, hi = asymmetry_range(rng, shape, limit)
-    return lo + (hi - lo) * rng.random(shape)
+def region_asymmetry(u: np.ndarray, limit: float) -> np.ndarray:
+    """One draw inside each region's range (asymmetry_range) from uniforms u (..., 3, R):
+    what the landmark model scales by."""
+    lo, hi = asymmetry_range(u[..., 0, :], u[..., 1, :], limit)
+    return lo + (hi - lo) * u[..., 2, :]
 
 
 def truncated_variance(k: float) -> float:
@@ -200,10 +204,14 @@ class LandmarkStructure:
                      for p, f in zip(self.eyes.pupil, self.eyes.fissure))
 
     def configuration(self, q: np.ndarray) -> np.ndarray:
-        """Free coordinates (..., F) -> landmarks (..., L, 3)."""
-        # einsum, not a BLAS product: a row's result must not depend on the batch it is in
-        # (member i depends only on the seed and i, bit for bit, however the crowd is split).
-        return (np.einsum("...f,cf->...c", q, self.A) + self.c).reshape(*q.shape[:-1], -1, 3)
+        """Free coordinates (..., F) -> landmarks (..., L, 3): `A q + c` as a scatter (A is a
+        selection but for the pupils' depths), so a row's result is its own, bit for bit,
+        whatever batch it is in."""
+        flat = np.zeros(q.shape[:-1] + (len(self.base) * 3,))
+        flat[..., self.free] = q
+        for pupil, fissure, depth in zip(self.eyes.pupil, self.eyes.fissure, self.pupil_depth_mm):
+            flat[..., 3 * pupil + 2] = flat[..., [3 * k + 2 for k in fissure]].mean(axis=-1) + depth
+        return flat.reshape(*q.shape[:-1], -1, 3)
 
     @cached_property
     def prior(self) -> np.ndarray:
@@ -266,26 +274,30 @@ class LandmarkModel:
 
     # ------------------------------------------------------------ sampling
 
-    def configurations(self, z: np.ndarray, a: np.ndarray) -> np.ndarray:
-        """Landmarks (N, L, 3) for factor draws z (N, K) and region asymmetries a (N, R).
+    def configurations(self, z: np.ndarray, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Landmarks (N, L, 3) mm for factor draws z (N, K) and region asymmetries a (N, R),
+        and their measurements (N, M) mm.
 
         Where a member's left/right pair would differ by more than the limit (the published
         side means, a chord across regions), its asymmetry is halved until none does."""
-        q = self.mean_q + np.einsum("nk,fk->nf", z, self.G)  # batch-independent, as in configuration()
+        # One (1, K) x (K, F) product per member (a stacked matmul): a row's result does not
+        # depend on the batch it is in, as one product over the batch's rows need not.
+        q = self.mean_q + np.matmul(z[:, None, :], self.G.T)[:, 0]
         symmetric = self.structure.configuration(q)
         X = self.place_pupils(self.apply_asymmetry(symmetric, a))
+        values = self.mset.measure(X)
         limit = ASYMMETRY_LIMIT * max(self.asymmetry, 1e-9)
         a = np.array(a, dtype=float)
         todo = np.arange(len(X))
         for _halving in range(ASYMMETRY_HALVINGS):
-            values = self.mset.measure(X[todo])
-            L, R = values[:, self.mset.left_rows], values[:, self.mset.right_rows]
+            L, R = values[todo][:, self.mset.left_rows], values[todo][:, self.mset.right_rows]
             todo = todo[(np.abs(L - R) / np.maximum(np.maximum(L, R), 1e-9) > limit).any(axis=1)]
             if not len(todo):
                 break
             a[todo] /= 2
             X[todo] = self.place_pupils(self.apply_asymmetry(symmetric[todo], a[todo]))
-        return X
+            values[todo] = self.mset.measure(X[todo])
+        return X, values
 
     def place_pupils(self, X: np.ndarray) -> np.ndarray:
         """Each pupil's depth from its fissure again (after the asymmetry moved the fissure)."""
@@ -339,42 +351,66 @@ class LandmarkModel:
                 X[..., idx, :] = centre + (X[..., idx, :] - centre) * (1 + sign * a[..., r, None, None] / 2)
         return X
 
-    def draw(self, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-        """One member's factor draw z (K,) and region asymmetries a (R,) from its own stream."""
-        z = truncated_normal(rng, self.G.shape[1], self.truncate_sd)
-        return z, region_asymmetry(rng, len(self.regions[0]), ASYMMETRY_LIMIT * self.asymmetry)
+    def draw(self, streams: MemberStreams, block: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """Members' factor draws z (N, K) and region asymmetries a (N, R): block `block` of
+        each member's own stream (draw t of a member is its block t)."""
+        K, R = self.G.shape[1], len(self.regions[0])
+        u = streams.uniforms(block, K + 3 * R)
+        z = truncated_normal(u[:, :K], self.truncate_sd)
+        return z, region_asymmetry(u[:, K:].reshape(-1, 3, R), ASYMMETRY_LIMIT * self.asymmetry)
 
-    def sample(self, rng: np.random.Generator) -> np.ndarray:
-        """One member's landmarks (L, 3) mm (see `sample_batch`)."""
-        return self.sample_batch([rng])[0]
+    def sample_batch(self, streams: MemberStreams) -> tuple[np.ndarray, np.ndarray]:
+        """Members' landmarks (N, L, 3) mm and their measurements (N, M) mm (see `bounded_draws`)."""
+        return self.bounded_draws(streams)[2:]
 
-    def sample_batch(self, rngs: list[np.random.Generator]) -> np.ndarray:
-        """Members' landmarks (N, L, 3) mm, each from its own stream, every measurement within
-        +/- k SD of the model's spread: a member outside is redrawn from its stream, up to
+    def bounded_draws(self, streams: MemberStreams) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Members' draws z (N, K) and a (N, R), their landmarks (N, L, 3) mm and measurements
+        (N, M) mm, each member from its own stream, every measurement within +/- k SD of the
+        model's spread: a member outside is drawn again from its stream's next block, up to
         REDRAWS draws in all, then its last draw is pulled toward the mean until it is inside.
-        The batch only groups the arithmetic: each member's draws are its stream's alone."""
-        draws = [self.draw(rng) for rng in rngs]
-        z = np.array([d[0] for d in draws])
-        a = np.array([d[1] for d in draws])
-        X = self.configurations(z, a)
-        todo = np.where(~self.within_bounds(X))[0]
-        for _attempt in range(1, REDRAWS):
+        The batch only groups the arithmetic: each member's numbers are its stream's alone."""
+        z, a = self.draw(streams)
+        X, values = self.configurations(z, a)
+        todo = np.where(~self.within_bounds(values))[0]
+        for attempt in range(1, REDRAWS):
             if not len(todo):
-                return X
-            again = [self.draw(rngs[k]) for k in todo]
-            z[todo] = [d[0] for d in again]
-            a[todo] = [d[1] for d in again]
-            X[todo] = self.configurations(z[todo], a[todo])
-            todo = todo[~self.within_bounds(X[todo])]
+                return z, a, X, values
+            z[todo], a[todo] = self.draw(streams[todo], attempt)
+            X[todo], values[todo] = self.configurations(z[todo], a[todo])
+            todo = todo[~self.within_bounds(values[todo])]
         for shrink in np.linspace(0.95, 0.0, 20):
             if not len(todo):
                 break
-            X[todo] = self.configurations(z[todo] * shrink, a[todo] * shrink)
-            todo = todo[~self.within_bounds(X[todo])]
-        return X
+            z[todo], a[todo] = z[todo] * shrink, a[todo] * shrink
+            X[todo], values[todo] = self.configurations(z[todo], a[todo])
+            todo = todo[~self.within_bounds(values[todo])]
+        return z, a, X, values
 
-    def within_bounds(self, X: np.ndarray) -> np.ndarray:
-        values = self.mset.measure(X)
+    def condition(self, z0: np.ndarray, a: np.ndarray, observe, targets: np.ndarray) -> np.ndarray:
+        """The factor draws nearest z0 (N, K) whose configurations (with asymmetries a) show
+        `targets` (N, R) in `observe(X) -> (values (N, R), d values / d coordinates (N, R, 3L))`.
+
+        For a Gaussian z0 and linear observations this is an exact draw from the conditional
+        distribution given the observed values (conditioning by kriging: z0 + C'(CC')^+ (t - C z0),
+        C = d observation / d z); chords are not linear, so the correction is repeated at the
+        current z (Gauss-Newton on the nearest point), CONDITION_STEPS at most. Values the
+        symmetric factors cannot show (a locked left/right difference) are met as closely as
+        they allow (the pseudo-inverse); the joint solver makes them exact afterwards."""
+        z = np.array(z0, dtype=float)
+        AG = self.structure.A @ self.G  # (3L, K)
+        for _step in range(CONDITION_STEPS):
+            X, _values = self.configurations(z, a)
+            seen, jac = observe(X)
+            miss = targets - seen
+            if np.abs(miss).max(initial=0.0) < CONDITION_TOLERANCE_MM:
+                break
+            C = jac @ AG  # (N, R, K)
+            rhs = miss + np.einsum("nrk,nk->nr", C, z - z0)
+            z = z0 + np.einsum("nkr,nr->nk", np.linalg.pinv(C, rcond=CONDITION_RCOND), rhs)
+        return z
+
+    def within_bounds(self, values: np.ndarray) -> np.ndarray:
+        """Which members' measurements (N, M) lie within +/- k SD of the model's spread."""
         z = np.abs(values - self.bound_mean) / self.bound_sd
         return (z <= self.truncate_sd).all(axis=-1)
 
@@ -430,7 +466,7 @@ def fit_landmark_model(structure: LandmarkStructure, mset: MeasurementSet, norms
     # Fixed whitened truncated normals: the linear part of the fit meets its targets exactly.
     rng = np.random.Generator(np.random.PCG64(FIT_SEED))
     K = M
-    Z = truncated_normal(rng, (FIT_SAMPLE, K), truncate_sd)
+    Z = truncated_normal(rng.random((FIT_SAMPLE, K)), truncate_sd)
     Z -= Z.mean(axis=0)
     cov = Z.T @ Z / FIT_SAMPLE
     Z = Z @ np.linalg.inv(np.linalg.cholesky(cov)).T * np.sqrt(truncated_variance(truncate_sd))
@@ -462,16 +498,15 @@ def fit_landmark_model(structure: LandmarkStructure, mset: MeasurementSet, norms
         G = st.S @ G1
         model = LandmarkModel(st, mset, q.copy(), G, mu, sd, bound_mean, bound_sd, truncate_sd)
         if zero_a is None:
-            zero_a = region_asymmetry(rng, (FIT_SAMPLE, len(model.regions[0])), ASYMMETRY_LIMIT)
-        X = model.configurations(Z, zero_a)
-        values = mset.measure(X)
+            zero_a = region_asymmetry(rng.random((FIT_SAMPLE, 3, len(model.regions[0]))), ASYMMETRY_LIMIT)
+        X, values = model.configurations(Z, zero_a)
         # The bounds follow the model's own spread of each measurement (a derived norm's SD
         # is a guess the geometry may not share); for measured norms the two agree once fitted.
         # Settled halfway, so the last rounds correct a fixed distribution, not a moving one.
         if iteration <= FIT_ITERATIONS // 2:
             bound_mean, bound_sd = values.mean(axis=0), values.std(axis=0)
         model.bound_mean, model.bound_sd = bound_mean, bound_sd
-        keep = model.within_bounds(X)
+        keep = model.within_bounds(values)
         values = values[keep]
         got_mu, got_sd = values.mean(axis=0), values.std(axis=0)
         got_R = np.corrcoef(values.T)

@@ -116,20 +116,23 @@ class MeasurementSet:
         return out
 
     def jacobian_rows(self, landmarks: np.ndarray) -> np.ndarray:
-        """d(value)/d(landmark coordinates) for one face: (M, L*3)."""
-        J = np.zeros((len(self), len(self.landmark_ids) * 3))
-        for k, m in enumerate(self.measurements):
-            a, b = self._a[k], self._b[k]
-            if self._axis[k] >= 0:
-                ax = self._axis[k]
-                J[k, 3 * a + ax] += 1.0
-                J[k, 3 * b + ax] -= 1.0
-            else:
-                d = landmarks[a] - landmarks[b]
-                u = d / max(np.linalg.norm(d), 1e-9)
-                J[k, 3 * a:3 * a + 3] += u
-                J[k, 3 * b:3 * b + 3] -= u
-        return J
+        """d(value)/d(landmark coordinates) for one face (L, 3): (M, L*3)."""
+        return self.jacobians(np.asarray(landmarks)[None])[0]
+
+    def jacobians(self, landmarks: np.ndarray) -> np.ndarray:
+        """d(value)/d(landmark coordinates) for faces (N, L, 3): (N, M, L*3). A chord's row is
+        the unit vector from B to A (at A; its negative at B), an axis measure's the axis."""
+        lm = np.asarray(landmarks, dtype=float)
+        n, M = len(lm), len(self)
+        d = lm[:, self._a] - lm[:, self._b]
+        u = d / np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-9)
+        axis = self._axis_rows
+        u[:, axis] = np.eye(3)[self._axis[axis]]
+        J = np.zeros((n, M, len(self.landmark_ids), 3))
+        rows = np.arange(M)
+        J[:, rows, self._a] += u  # a row's two ends differ, so no entry is written twice
+        J[:, rows, self._b] -= u
+        return J.reshape(n, M, -1)
 
     @property
     def used_landmarks(self) -> set[str]:

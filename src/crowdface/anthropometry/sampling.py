@@ -1,8 +1,8 @@
 """From a crowd request to measurements: demographics, then one of two samplers.
 
-Randomness: member i draws only from the stream SeedSequence([seed, i, tag]), so a crowd is
-the same member by member however it is generated (all at once, in chunks, one by one).
-The demographic table draws from SeedSequence([seed, DEMOGRAPHICS]).
+Randomness (see anthropometry.streams): member i draws only from its own stream, a function
+of (seed, i, tag), so a crowd is the same member by member however it is generated (all at
+once, in chunks, one by one). The demographic table draws from SeedSequence([seed, DEMOGRAPHICS]).
 
 Samplers (values in mm):
 - `thesis`: the thesis's method exactly (3.1.4.3 and 3.1.4.4): see `ThesisModel`.
@@ -21,6 +21,7 @@ import numpy as np
 
 from crowdface.anthropometry.landmark_model import (ASYMMETRY_LIMIT, LANDMARK_MODEL_VERSION, LandmarkModel,
                                                     LandmarkStructure, asymmetry_range, fit_landmark_model)
+from crowdface.anthropometry.streams import MEASURE_STREAM, MemberStreams, member_rng
 from crowdface.anthropometry.landmark_model import __file__ as landmark_model_file
 from crowdface.anthropometry.measurements import MeasurementSet, load_measurement_set
 from crowdface.anthropometry.populations import (Population, complete_norms, correlation_pairs, definitions_of)
@@ -30,12 +31,7 @@ from crowdface.errors import CrowdfaceError
 
 SAMPLERS = ("gaussian", "thesis")
 DEMOGRAPHICS = 0x5EED_D3E0
-MEASURE_STREAM = 1
 THESIS_RANGE_P = np.array([2 / 9, 5 / 9, 2 / 9])  # 22.222 % / 55.556 % / 22.222 %
-
-
-def member_rng(seed: int, index: int, stream: int = MEASURE_STREAM) -> np.random.Generator:
-    return np.random.Generator(np.random.PCG64(np.random.SeedSequence([seed, index, stream])))
 
 
 # ---------------------------------------------------------------- demographics
@@ -163,7 +159,8 @@ class ThesisModel:
         # Thesis 3.1.4.4: per region a percentage-of-asymmetry range [lo, hi], lo < 0 < hi,
         # inside +/- 5 %; per pair a draw from it; its sign picks the larger side, and the
         # other side is set to the larger one reduced by that percentage.
-        lo, hi = asymmetry_range(rng, len(self.regions), ASYMMETRY_LIMIT * self.asymmetry)
+        n = len(self.regions)
+        lo, hi = asymmetry_range(rng.random(n), rng.random(n), ASYMMETRY_LIMIT * self.asymmetry)
         a = rng.uniform(lo[self.pair_region], hi[self.pair_region])
         lrows, rrows = self.mset.left_rows, self.mset.right_rows
         left, right = values[lrows], values[rrows]
@@ -278,13 +275,11 @@ class CrowdSampler:
             groups.setdefault((pop_id, sex), []).append(i)
         for (pop_id, sex), members in groups.items():
             model = self.model(pop_id, sex)
-            rngs = [member_rng(self.seed, i, stream) for i in members]
             if isinstance(model, ThesisModel):
-                for i, rng in zip(members, rngs):
-                    out[i] = MemberDraw(i, sex, pop_id, model.sample(rng))
+                for i in members:
+                    out[i] = MemberDraw(i, sex, pop_id, model.sample(member_rng(self.seed, i, stream)))
                 continue
-            X = model.sample_batch(rngs)
-            values = model.measure(X)
+            X, values = model.sample_batch(MemberStreams(self.seed, members, stream))
             for k, i in enumerate(members):
                 out[i] = MemberDraw(i, sex, pop_id, values[k], X[k])
         return [out[i] for i in indices]

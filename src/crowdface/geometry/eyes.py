@@ -70,17 +70,20 @@ def slide_lids(positions: np.ndarray, balls: list[Eyeball]) -> np.ndarray:
     a millimetre instead of creasing the lid where a hard projection would fold it."""
     reach = np.array([b.radius_mm for b in balls]) + LID_CLEARANCE_MM
     for ball, r in zip(balls, reach):
-        centre = positions[:, ball.vertices].mean(axis=1, keepdims=True)  # (N, 1, 3)
-        v = positions[:, ball.lid] - centre
-        dist = np.linalg.norm(v, axis=-1, keepdims=True)
-        touching = (dist < r).any(axis=(1, 2))
-        if not touching.any():
+        # Axis-first (3, N, B) arrays: the arithmetic then runs along the lid's vertices, not
+        # along an axis of 3 (which numpy's loops handle several times slower).
+        centre = positions[:, ball.vertices].mean(axis=1).T[:, :, None]
+        lid = np.ascontiguousarray(np.moveaxis(positions[:, ball.lid], -1, 0))
+        v = lid - centre
+        dist = np.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+        if not (dist < r).any():
             continue
-        eased = np.where(dist < r + LID_EASE_MM, r + LID_EASE_MM * np.exp((dist - r) / LID_EASE_MM - 1), dist)
-        moved = centre + v / np.maximum(dist, 1e-9) * eased
-        sub = positions[:, ball.lid]
-        sub[touching] = moved[touching]
-        positions[:, ball.lid] = sub
+        eased = r + LID_EASE_MM * np.exp((dist - r) / LID_EASE_MM - 1)
+        # Only vertices inside the ease move (p + v (s - 1)), and only in members where one
+        # is inside the globe: the rest keep their bits.
+        inside = (dist < r + LID_EASE_MM) & (dist < r).any(axis=1, keepdims=True)
+        stretch = np.where(inside, eased / np.maximum(dist, 1e-9) - 1, 0.0).astype(positions.dtype)
+        positions[:, ball.lid] = np.moveaxis(lid + v * stretch, 0, -1)
     return positions
 
 

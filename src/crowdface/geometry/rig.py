@@ -82,17 +82,25 @@ class Rig:
         (`moving`; all others keep the base mesh's): one matrix product per batch. float32
         (what a GPU takes) keeps 0.1 um on a 1.8 m body and halves the work."""
         n, L = landmarks.shape[:2]
-        operator, base = (self.operator, self.base_positions[self.moving]) if dtype == np.float64 else self._single
-        # One (K, L) x (L, N*3) product for the whole batch, the base added in place while it is
-        # contiguous, read back as (N, K, 3) without a copy.
-        flat = (landmarks - self.base_landmarks).transpose(1, 0, 2).reshape(L, n * 3).astype(dtype)
-        moved = (operator @ flat).reshape(len(self.moving), n, 3)
-        moved += base[:, None, :]
+        # One (K, L + 3) x (L + 3, N*3) product for the whole batch, read back as (N, K, 3)
+        # without a copy. The base positions ride in the product as three extra columns, one
+        # per axis, against indicator rows: a broadcast add of a (K, 1, 3) base afterwards
+        # took twice as long as the product itself (an inner axis of 3 defeats SIMD).
+        operator = self._augmented if dtype == np.float64 else self._augmented_single
+        flat = np.empty((L + 3, n, 3), dtype=dtype)
+        flat[:L] = (landmarks - self.base_landmarks).transpose(1, 0, 2)
+        flat[L:] = np.eye(3, dtype=dtype)[:, None, :]
+        moved = (operator @ flat.reshape(L + 3, n * 3)).reshape(len(self.moving), n, 3)
         return moved.transpose(1, 0, 2)
 
     @cached_property
-    def _single(self) -> tuple[np.ndarray, np.ndarray]:
-        return self.operator.astype(np.float32), self.base_positions[self.moving].astype(np.float32)
+    def _augmented(self) -> np.ndarray:
+        """(K, L + 3): the operator, then the moving vertices' base positions (mm) per axis."""
+        return np.c_[self.operator, self.base_positions[self.moving]]
+
+    @cached_property
+    def _augmented_single(self) -> np.ndarray:
+        return self._augmented.astype(np.float32)
 
     @cached_property
     def operator(self) -> np.ndarray:

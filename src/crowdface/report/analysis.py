@@ -20,6 +20,7 @@ from scipy.spatial import cKDTree
 from crowdface.anthropometry.measurements import MeasurementSet
 from crowdface.anthropometry.populations import correlation_pairs, load_populations
 from crowdface.anthropometry.sampling import CrowdSampler
+from crowdface.anthropometry.streams import MemberStreams
 from crowdface.geometry.eyes import penetration_mm
 from crowdface.crowd import Crowd, NormTable, group_key
 from crowdface.errors import CrowdfaceError
@@ -45,6 +46,7 @@ CORRELATION_MIN_MEMBERS = 10
 # estimated from 4,000 draws (each 0.5 % tail then holds 20 of them) of the crowd's own model.
 INDEX_RANGE_PERCENT = (0.5, 99.5)
 INDEX_RANGE_DRAWS = 4000
+INDEX_RANGE_SEED = 0  # the Monte Carlo's own streams, apart from any crowd's (members 0..DRAWS-1 of seed 0)
 # Nearest neighbours over the head use every third skin vertex: ~1,700 of 5,000, a faithful
 # RMS at a third of the cost of the N x N distance products.
 HEAD_VERTEX_STRIDE = 3
@@ -116,9 +118,7 @@ def index_ranges(data: CrowdData) -> dict:
                            spec.truncate_sd, structure=data.crowd.engine.landmark_structure)
     for group in data.norms:
         model = sampler.model(*group)
-        rng = np.random.default_rng(0)
-        draws = [model.draw(rng) for _ in range(INDEX_RANGE_DRAWS)]
-        X = model.measure(model.configurations(np.array([z for z, _ in draws]), np.array([a for _, a in draws])))
+        X = model.sample_batch(MemberStreams(INDEX_RANGE_SEED, range(INDEX_RANGE_DRAWS)))[1]
         for name, (a, b) in INDICES.items():
             ratio = 100 * X[:, data.mset.ids.index(a)] / X[:, data.mset.ids.index(b)]
             out[(group, name)] = tuple(float(v) for v in np.percentile(ratio, INDEX_RANGE_PERCENT))

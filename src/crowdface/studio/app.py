@@ -20,12 +20,13 @@ from pathlib import Path
 import numpy as np
 
 from crowdface.atomic import folder_lock
-from crowdface.crowd import CROWD_FILE, GALLERY_FILE, Crowd, CrowdSpec, check_output_dir, recover_interrupted_runs
+from crowdface.crowd import (CROWD_FILE, GALLERY_FILE, Crowd, CrowdSpec, FaceSettings, check_output_dir,
+                             recover_interrupted_runs, valid_asymmetry, valid_truncation)
 from crowdface.errors import CrowdfaceError, NotFound
 # At module level: FastAPI reads the (postponed) annotations of the routes from these globals.
 from crowdface.studio.guard import LOOPBACK_NAMES, StudioGuard
-from crowdface.studio.models import (CrowdRequest, DirectionRequest, ExportRequest, LandmarkRequest, RerollRequest,
-                                     ResetRequest, ValuesRequest, field_errors)
+from crowdface.studio.models import (CrowdRequest, DirectionRequest, ExportRequest, ImportRequest, LandmarkRequest,
+                                     RerollRequest, ResetRequest, ValuesRequest, field_errors)
 
 STATIC_DIR = Path(__file__).parent / "static"
 STUDIO_MAX_SIZE = 5000  # members per crowd generated from the page: about 25 s on 2 cores (README: 10,000 in 48 s)
@@ -94,7 +95,7 @@ class Studio:
         """The crowd just written to crowd.json, kept so the next read need not parse it."""
         self._crowds[name] = (self._stamp(name), crowd)
 
-    def start_generation(self, spec: CrowdSpec) -> str:
+    def start_generation(self, spec: CrowdSpec, faces: FaceSettings = FaceSettings()) -> str:
         from crowdface.anthropometry.populations import load_populations
         from crowdface.anthropometry.sampling import validate_request
         from crowdface.pipeline import generate_crowd
@@ -120,7 +121,8 @@ class Studio:
 
         def work() -> None:
             try:
-                generate_crowd(spec, out, formats=[], gallery=True, contact_sheet=False, progress=progress)
+                generate_crowd(spec, out, formats=[], solver=faces.solver, gallery=True, contact_sheet=False,
+                               progress=progress)
                 self.jobs[job]["state"] = "done"
             except JobStopped as stop:
                 self.jobs[job].update(state="cancelled", error=str(stop))
@@ -204,13 +206,17 @@ def create_app(root: Path, host: str = "127.0.0.1", token: str | None = None):
         for field, message in request_errors(size, float(body.female), mix, load_populations(),
                                              STUDIO_MAX_SIZE).items():
             errors.setdefault(field, message)
+        if not valid_truncation(body.truncate):
+            errors["truncate"] = f"the truncation must be a positive number of SDs (3 keeps 99.7 %), got {body.truncate:g}"
+        if not valid_asymmetry(body.asymmetry):
+            errors["asymmetry"] = f"the asymmetry must be from 0 (none) to 1 (the thesis's +/- 5 %), got {body.asymmetry:g}"
         if errors:
             return JSONResponse(status_code=422, content={"error": "; ".join(f"{k}: {v}" for k, v in errors.items()),
                                                           "errors": errors})
         spec = CrowdSpec(name=name, size=size, female_percent=float(body.female), mix=mix, seed=body.seed,
-                         sampler=body.sampler)
+                         sampler=body.sampler, truncate_sd=float(body.truncate), asymmetry=float(body.asymmetry))
         try:
-            job = studio.start_generation(spec)
+            job = studio.start_generation(spec, FaceSettings(solver=body.solver))
         except CrowdfaceError as exc:
             message = str(exc)
             field = "name" if "exists" in message or "being generated" in message else \
@@ -310,6 +316,17 @@ def create_app(root: Path, host: str = "127.0.0.1", token: str | None = None):
     @app.post("/api/crowds/{name}/members/{member_id}/reroll")
     def reroll(name: str, member_id: str, body: RerollRequest = RerollRequest()):
         return saved(name, member_id, lambda crowd: edit.reroll_member(crowd, member_id, body.locked))
+
+    @app.post("/api/crowds/{name}/members/{member_id}/import")
+    def import_member(name: str, member_id: str, body: ImportRequest):
+        notes: dict[str, str] = {}
+
+        def change(crowd: Crowd) -> Crowd:
+            crowd, found = edit.import_member(crowd, member_id, **body.model_dump())
+            notes.update(found)
+            return crowd
+
+        return {**saved(name, member_id, change), "limited": notes}
 
     @app.post("/api/crowds/{name}/members/{member_id}/landmark")
     def landmark(name: str, member_id: str, body: LandmarkRequest):

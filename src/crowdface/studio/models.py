@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from typing import Annotated, Literal, Optional, Union
 
-from pydantic import BaseModel, ConfigDict, Field, StrictFloat, StrictInt
+from pydantic import BaseModel, ConfigDict, Field, StrictFloat, StrictInt, model_validator
 
 # Numbers JSON can carry but a float cannot (a 400-digit integer) are refused here.
 Length = Annotated[Union[StrictInt, StrictFloat], Field(ge=-1e300, le=1e300)]  # mm
@@ -25,6 +25,9 @@ class CrowdRequest(Body):
     female: Length = 50.0  # percent
     mix: dict[str, Length]  # percent per population id
     sampler: Literal["gaussian", "thesis"] = "gaussian"
+    truncate: Length = 3.0  # SD: the gaussian sampler's truncation
+    asymmetry: Length = 1.0  # 0 (none) to 1 (the thesis's +/- 5 % per region)
+    solver: Literal["joint", "thesis"] = "joint"
     seed: Annotated[StrictInt, Field(ge=0, lt=2**63)] = 0  # numpy's SeedSequence takes non-negative seeds
 
 
@@ -53,6 +56,24 @@ class DirectionRequest(Body):
     values: dict[str, Length] = {}
 
 
+Position = Annotated[list[Length], Field(min_length=3, max_length=3)]  # x, y, z in mm
+
+
+class ImportRequest(Body):
+    """A member made from measured values or from landmark positions (mm), one or the other;
+    what is missing is filled in from the member's population (`crowdface member import`)."""
+    measurements_mm: Optional[dict[str, Length]] = None
+    landmarks_mm: Optional[dict[str, Position]] = None
+    align: bool = True  # landmarks in any frame, moved rigidly onto the population's mean face
+    allow_extreme: bool = False  # measurements beyond edit.PLAUSIBLE_SD SD are kept, not limited
+
+    @model_validator(mode="after")
+    def one_kind(self) -> "ImportRequest":
+        if (self.measurements_mm is None) == (self.landmarks_mm is None):
+            raise ValueError("give measurements_mm or landmarks_mm (one of them)")
+        return self
+
+
 class ExportRequest(Body):
     formats: Annotated[list[Literal["obj", "glb"]], Field(min_length=1)] = ["obj", "glb"]
 
@@ -63,11 +84,19 @@ FIELD_MESSAGES = {
     "female": "the share of women must be a number (percent)",
     "mix": "each population share must be a number (percent)",
     "sampler": "the sampler is gaussian or thesis",
+    "truncate": "the truncation must be a number of SDs",
+    "asymmetry": "the asymmetry must be a number from 0 to 1",
+    "solver": "the solver is joint or thesis",
     "seed": "the seed must be a whole number, 0 or more",
     "formats": "choose at least one format: obj, glb",
     "values": "each value must be a number in mm",
     "position": "the position must be three numbers in mm",
+    "measurements_mm": "each measurement must be a number in mm",
+    "landmarks_mm": "each landmark must be three numbers (x, y, z) in mm",
 }
+
+
+KEYED_FIELDS = ("values", "mix", "measurements_mm", "landmarks_mm")
 
 
 def field_errors(errors: list[dict]) -> dict[str, str]:
@@ -76,7 +105,9 @@ def field_errors(errors: list[dict]) -> dict[str, str]:
     for error in errors:
         loc = [str(part) for part in error.get("loc", ()) if part != "body"]
         field = loc[0] if loc else "body"
-        detail = ".".join(loc[1:])
-        message = FIELD_MESSAGES.get(field, error.get("msg", "invalid value"))
-        out.setdefault(field, f"{message} ({detail})" if detail and field in ("values", "mix") else message)
+        # The key inside a mapping names the culprit; what follows it is pydantic's own
+        # (the union member it tried, an index into a position).
+        detail = loc[1] if len(loc) > 1 and field in KEYED_FIELDS else ""
+        message = FIELD_MESSAGES.get(field, str(error.get("msg", "invalid value")).removeprefix("Value error, "))
+        out.setdefault(field, f"{message} ({detail})" if detail else message)
     return out

@@ -71,12 +71,15 @@ test("create a crowd, edit a member, export, restart and find the edit", { timeo
     await page.fill('input[name="size"]', "2.5");
     const mixInputs = page.locator("#mix-table input");
     await mixInputs.nth(0).fill("60");
+    await page.fill('input[name="asymmetry"]', "1.5");
     await page.click("#generate");
     await page.waitForFunction(() => document.querySelector('.error[data-field="mix"]').textContent.includes("not 100")
-      && document.querySelector('.error[data-field="size"]').textContent.includes("whole number"));
+      && document.querySelector('.error[data-field="size"]').textContent.includes("whole number")
+      && document.querySelector('.error[data-field="asymmetry"]').textContent.includes("from 0"));
     assert.ok(!(await page.textContent("#tab-new")).includes("--"), "no command-line flags in the form's messages");
     await page.screenshot({ path: join(artifacts, "studio-new-crowd-error.png") });
     await page.fill('input[name="size"]', "6");
+    await page.fill('input[name="asymmetry"]', "0.5");
     await mixInputs.nth(1).fill("40");
     assert.equal(await page.textContent("#mix-total"), "100");
     await page.screenshot({ path: join(artifacts, "studio-new-crowd.png") });
