@@ -1,4 +1,5 @@
 import json
+import sys
 
 import pytest
 from typer.testing import CliRunner
@@ -149,7 +150,6 @@ def test_a_killed_generation_leaves_the_old_crowd_or_the_new_one(tmp_path):
     import os
     import signal
     import subprocess
-    import sys
     import time
 
     out = tmp_path / "c"
@@ -213,3 +213,25 @@ def test_meshes_without_a_format_are_refused(tmp_path):
     result = run("report", str(tmp_path / "nothing.json"))
     assert result.exit_code == 2 and "not a crowd folder" in result.output
 
+
+
+def test_progress_as_json_lines_and_quiet(tmp_path):
+    import subprocess
+
+    out = tmp_path / "p"
+    proc = subprocess.run([sys.executable, "-m", "crowdface.cli", "generate", "--out", str(out), "--size", "300",
+                           "--formats", "glb", "--no-contact-sheet", "--progress", "json"],
+                          capture_output=True, text=True, check=True)
+    steps = [json.loads(line) for line in proc.stderr.splitlines() if line.strip()]
+    assert {"stage", "done", "total", "unit", "rate_per_s", "eta_s", "message"} <= set(steps[0])
+    faces = [s for s in steps if s["stage"] == "faces"]
+    assert len(faces) >= 2 and [s["done"] for s in faces] == sorted(s["done"] for s in faces)
+    assert faces[-1]["done"] == faces[-1]["total"] == 300 and faces[-1]["eta_s"] == 0
+    assert all(s["rate_per_s"] > 0 for s in faces) and faces[0]["eta_s"] > 0
+    assert [s["stage"] for s in steps][0] == "sampling" and steps[-1]["stage"] == "meshes"
+    quiet = subprocess.run([sys.executable, "-m", "crowdface.cli", "generate", "--out", str(tmp_path / "q"),
+                            "--size", "4", "--no-meshes", "--quiet"], capture_output=True, text=True, check=True)
+    assert quiet.stdout == "" and quiet.stderr == "" and (tmp_path / "q" / "crowd.json").exists()
+    result = runner.invoke(app, ["generate", "--out", str(tmp_path / "r"), "--size", "4", "--progress", "fancy"])
+    assert result.exit_code == 2 and "--progress must be one of" in result.output
+    assert not (tmp_path / "r").exists()

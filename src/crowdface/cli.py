@@ -136,10 +136,14 @@ def generate(
         base_mesh: Optional[Path] = typer.Option(None, help="A base mesh OBJ (needs --landmarks)."),
         landmarks: Optional[Path] = typer.Option(None, help="The landmark file for --base-mesh."),
         force: bool = typer.Option(False, "--force", help="Overwrite an existing crowd in --out."),
+        progress: str = typer.Option("auto", help="auto (a bar on a terminal, text lines elsewhere), bar, lines, "
+                                                  "json (one object per line on stderr, for farm tools) or none."),
+        quiet: bool = typer.Option(False, "--quiet", help="No progress at all (the same as --progress none)."),
 ) -> None:
     """Generate a crowd: sample faces (landmarks and their measurements), deform the base mesh, export."""
     from crowdface.crowd import CrowdSpec, parse_mix
     from crowdface.pipeline import generate_crowd
+    from crowdface.progress import reporter
 
     if not out_text.strip():
         raise CrowdfaceError("--out needs a folder name (an empty one would write into the current folder)")
@@ -151,11 +155,12 @@ def generate(
         raise CrowdfaceError("--base-mesh and --landmarks go together (a mesh OBJ and its landmark file)")
     spec = CrowdSpec(name=name or out.resolve().name, size=size, female_percent=female, mix=parse_mix(mix),
                      seed=seed, sampler=sampler, truncate_sd=truncate, asymmetry=asymmetry)
-    _crowd, summary = generate_crowd(spec, out, force=force, meshes=not no_meshes, formats=fmt, solver=solver,
-                             gallery=gallery, contact_sheet=contact_sheet, head_only=head_only,
-                             mesh_path=base_mesh, landmark_path=landmarks,
-                             progress=lambda msg: typer.echo(msg, err=True))
-    typer.echo(summary)
+    with reporter("none" if quiet else progress) as show:
+        _crowd, summary = generate_crowd(spec, out, force=force, meshes=not no_meshes, formats=fmt, solver=solver,
+                                         gallery=gallery, contact_sheet=contact_sheet, head_only=head_only,
+                                         mesh_path=base_mesh, landmark_path=landmarks, progress=show)
+    if not quiet:
+        typer.echo(summary)
 
 
 @app.command()

@@ -9,7 +9,6 @@ import os
 import shutil
 import time
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -25,16 +24,12 @@ from crowdface.exchange.gltf import gallery_glb, member_glb
 from crowdface.exchange.obj import MTL_NAME, mtl_text, obj_text
 from crowdface.exchange.render import render_contact_sheet
 from crowdface.exchange.topology import SKIN_MATERIAL, SKIN_RGBA, bust_topology, full_topology, landmark_file_for
+from crowdface.progress import Progress, Step, quiet
 
 FORMATS = ("obj", "glb")
 CONTACT_SHEET_MEMBERS = 16  # a 4 x 4 sheet: enough faces to judge variety at a glance
 UNIT_MM = {"obj": 1.0, "glb": 1000.0}  # mm per file unit: OBJ in millimetres, glTF in metres
 
-Progress = Callable[[str], None]
-
-
-def _quiet(_message: str) -> None:
-    pass
 
 
 def sample_crowd(spec: CrowdSpec, faces: FaceSettings = FaceSettings(),
@@ -71,21 +66,21 @@ def sample_crowd(spec: CrowdSpec, faces: FaceSettings = FaceSettings(),
 
 
 def export_meshes(crowd: Crowd, out_dir: Path, *, formats: list[str], gallery: bool = True,
-                  contact_sheet: bool = True, progress: Progress = _quiet) -> tuple[Crowd, list[Path]]:
+                  contact_sheet: bool = True, progress: Progress = quiet) -> tuple[Crowd, list[Path]]:
     """Solve, deform, re-measure and write every member; the crowd with its achieved values
     and a record of the files comes back (nothing is saved to crowd.json here)."""
     out_dir = Path(out_dir)
     formats = list(dict.fromkeys(formats))
     started = time.perf_counter()
     engine = crowd.engine
-    progress(f"base mesh and rig ready in {time.perf_counter() - started:.2f} s")
+    n = len(crowd)
+    progress(Step("rig", n, n, f"base mesh and rig ready in {time.perf_counter() - started:.2f} s"))
     bust = bust_topology(engine)
     topology = bust if crowd.faces.head_only else full_topology(engine)
     mesh_dir = out_dir / MESH_DIR
     written: list[Path] = []
     gallery_members: list[tuple[str, np.ndarray]] = []
     sheet_members: list[tuple[str, np.ndarray]] = []
-    n = len(crowd)
     achieved = np.zeros(crowd.requested.shape)
     t0 = time.perf_counter()
     for start, positions in crowd.mesh_batches():
@@ -106,7 +101,8 @@ def export_meshes(crowd: Crowd, out_dir: Path, *, formats: list[str], gallery: b
             if contact_sheet and len(sheet_members) < CONTACT_SHEET_MEMBERS:
                 sheet_members.append((f"{member.id}  {member.sex[0].upper()}  {member.population}", pos))
         done = start + len(positions)
-        progress(f"faces {done}/{n} ({(time.perf_counter() - t0) / done * 1000:.1f} ms per member, exports included)")
+        progress(Step("faces", done, n, f"faces {done}/{n} ({(time.perf_counter() - t0) / done * 1000:.1f} ms per member, "
+                                        "exports included)"))
     if "obj" in formats:
         atomic_write_text(mesh_dir / MTL_NAME, mtl_text(SKIN_MATERIAL, SKIN_RGBA))
     files = {}
@@ -121,6 +117,7 @@ def export_meshes(crowd: Crowd, out_dir: Path, *, formats: list[str], gallery: b
         path = out_dir / GALLERY_FILE
         atomic_write_bytes(path, gallery_glb(bust, gallery_members, engine.ground_mm))
         written.append(path)
+        progress(Step("gallery", n, n, f"gallery of {n} busts written ({path.stat().st_size / 2**20:.1f} MB)"))
         doc = landmark_file_for(engine.base, bust, UNIT_MM["glb"], f"{GALLERY_FILE} (each mesh)")
         atomic_write_text(out_dir / GALLERY_LANDMARK_FILE, json.dumps(doc, indent=1) + "\n")
         files["gallery"] = ExportedFiles("metres", UNIT_MM["glb"], GALLERY_LANDMARK_FILE, layout="grid of busts",
@@ -130,11 +127,12 @@ def export_meshes(crowd: Crowd, out_dir: Path, *, formats: list[str], gallery: b
         path = out_dir / CONTACT_SHEET_FILE
         render_contact_sheet(engine, sheet_members, path)
         written.append(path)
+        progress(Step("contact sheet", n, n, f"contact sheet of {len(sheet_members)} faces rendered"))
     residual = np.abs(achieved - crowd.requested)
     exports = ExportRecord(tuple(formats), MESH_DIR, files, round(float(residual.mean()), 4),
                            round(float(residual.max()), 4))
-    progress(f"meshes done in {time.perf_counter() - started:.1f} s; |achieved - requested| mean "
-             f"{residual.mean():.3f} mm, max {residual.max():.2f} mm")
+    progress(Step("meshes", n, n, f"meshes done in {time.perf_counter() - started:.1f} s; |achieved - requested| mean "
+                                  f"{residual.mean():.3f} mm, max {residual.max():.2f} mm"))
     return crowd.with_achieved(achieved, exports), written
 
 
@@ -150,7 +148,7 @@ def save_with_exports(crowd: Crowd, out_dir: Path) -> None:
 def generate_crowd(spec: CrowdSpec, out_dir: Path, *, force: bool = False, meshes: bool = True,
                    formats: list[str] | None = None, solver: str = "joint", gallery: bool = True,
                    contact_sheet: bool = True, head_only: bool = False, mesh_path: Path | None = None,
-                   landmark_path: Path | None = None, progress: Progress = _quiet) -> tuple[Crowd, str]:
+                   landmark_path: Path | None = None, progress: Progress = quiet) -> tuple[Crowd, str]:
     """`crowdface generate`: sample, then (with `meshes`) export, then save crowd.json.
     Returns the crowd and a one-line summary."""
     formats = list(FORMATS) if formats is None else formats
@@ -161,7 +159,8 @@ def generate_crowd(spec: CrowdSpec, out_dir: Path, *, force: bool = False, meshe
     check_output_dir(out_dir, force)
     started = time.perf_counter()
     crowd = sample_crowd(spec, FaceSettings(solver, head_only), BaseMeshRef(mesh_path, landmark_path))
-    progress(f"sampled {len(crowd)} members in {time.perf_counter() - started:.2f} s")
+    progress(Step("sampling", len(crowd), len(crowd), f"sampled {len(crowd)} members in "
+                                                      f"{time.perf_counter() - started:.2f} s"))
     made_folder = not out_dir.exists()
     try:
         return _write_crowd_folder(crowd, out_dir, force, meshes, formats, gallery, contact_sheet, progress, started)

@@ -111,13 +111,13 @@ class Studio:
 
         started = time.monotonic()
 
-        def progress(message: str) -> None:
+        def progress(step) -> None:
             # The generation reports between batches; a cancel or a timeout stops it there.
             if self.jobs[job].get("cancel"):
                 raise JobStopped("cancelled")
             if time.monotonic() - started > STUDIO_JOB_TIMEOUT_S:
                 raise JobStopped(f"stopped after {STUDIO_JOB_TIMEOUT_S} s")
-            self.jobs[job]["messages"].append(message)
+            self.jobs[job]["messages"].append(str(step))
 
         def work() -> None:
             try:
