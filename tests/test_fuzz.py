@@ -136,7 +136,7 @@ def fuzz_studio(tmp_path_factory):
 
 
 ROUTES = ["PUT /members/{m}", "POST /members/{m}/preview", "POST /members/{m}/direction", "POST /members/{m}/reset",
-          "POST /members/{m}/reroll", "POST /members/{m}/landmark", "POST /export", "POST /new"]
+          "POST /members/{m}/reroll", "POST /members/{m}/landmark", "POST /members/{m}/import", "POST /export", "POST /new"]
 
 
 @settings(max_examples=150, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.function_scoped_fixture])
@@ -148,7 +148,15 @@ ROUTES = ["PUT /members/{m}", "POST /members/{m}/preview", "POST /members/{m}/di
            "locked": json_values, "landmark": st.sampled_from(["prn", "en_l", "zz", ""]),
            "position": st.lists(numbers, max_size=4), "formats": json_values,
            "name": st.text(max_size=10), "size": json_values, "mix": json_values, "female": json_values,
-           "seed": json_values})))
+           "seed": json_values, "truncate": json_values, "asymmetry": json_values, "solver": json_values,
+           "measurements_mm": st.dictionaries(st.sampled_from(["g-op", "eu-eu", "nose"]), json_values, max_size=2),
+           "landmarks_mm": st.dictionaries(st.sampled_from(["n", "prn", "en_l", "ex_r", "zz"]),
+                                           st.one_of(st.lists(numbers, min_size=3, max_size=3), json_values), max_size=5),
+           "align": json_values})))
+@example("POST /members/{m}/import", {"landmarks_mm": {"n": [0, 0, 0], "prn": [0, 0, 1e-9], "en_l": [0, 0, 2e-9]}})
+@example("POST /members/{m}/import", {"landmarks_mm": {"n": [0, 1e3, 0], "prn": [1e3, 0, 0], "en_l": [0, 0, 1e3]}})
+@example("POST /members/{m}/import", {"measurements_mm": {"g-op": 1e-300}})
+@example("POST /members/{m}/import", {"landmarks_mm": {"n": [0, 0, 0]}, "align": False})
 @example("POST /members/{m}/landmark", {"landmark": "prn", "position": [float("nan")] * 3}).via("issue 13")
 @example("POST /members/{m}/landmark", {"landmark": "prn", "position": None})
 @example("POST /members/{m}/landmark", {"landmark": "prn", "position": [0, 1e9, 1e9]})
