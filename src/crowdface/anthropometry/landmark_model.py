@@ -209,9 +209,13 @@ class LandmarkStructure:
         whatever batch it is in."""
         flat = np.zeros(q.shape[:-1] + (len(self.base) * 3,))
         flat[..., self.free] = q
+        return self.place_pupils(flat.reshape(*q.shape[:-1], -1, 3))
+
+    def place_pupils(self, X: np.ndarray) -> np.ndarray:
+        """Each pupil's depth (in place) its base distance in front of its fissure's mean depth."""
         for pupil, fissure, depth in zip(self.eyes.pupil, self.eyes.fissure, self.pupil_depth_mm):
-            flat[..., 3 * pupil + 2] = flat[..., [3 * k + 2 for k in fissure]].mean(axis=-1) + depth
-        return flat.reshape(*q.shape[:-1], -1, 3)
+            X[..., pupil, 2] = X[..., list(fissure), 2].mean(axis=-1) + depth
+        return X
 
     @cached_property
     def prior(self) -> np.ndarray:
@@ -301,12 +305,7 @@ class LandmarkModel:
 
     def place_pupils(self, X: np.ndarray) -> np.ndarray:
         """Each pupil's depth from its fissure again (after the asymmetry moved the fissure)."""
-        st = self.structure
-        X = X.copy()
-        for side in range(2):
-            fissure = list(st.eyes.fissure[side])
-            X[..., st.eyes.pupil[side], 2] = X[..., fissure, 2].mean(axis=-1) + st.pupil_depth_mm[side]
-        return X
+        return self.structure.place_pupils(X.copy())
 
     @cached_property
     def regions(self) -> tuple[list[str], list[np.ndarray], list[np.ndarray]]:
