@@ -1,0 +1,439 @@
+"""Whole bodies: MakeHuman's CC0 body targets solved so the mesh meets a member's body measures.
+
+A member's mesh is the base mesh plus a body offset, then the face rig:
+
+    offset = sex shape + sum_k c_k target_k          (MakeHuman targets, mm)
+    mesh   = base + offset + rig(landmarks + t - base landmarks - landmarks(offset))
+
+- The **sex shape** is MakeHuman's young adult of that sex, race-balanced: the mean of its
+  three `{african,asian,caucasian}-{sex}-young` macro targets, which is what MakeHuman itself
+  applies by default (ethnicity sliders at 1/3 each). It gives men and women their own brow,
+  jaw, chest and hips where the landmarks do not reach. No ethnic target is weighted
+  unequally: those are artists' averages, not data.
+- The **controls** `c` are MakeHuman's macro height, weight and muscle targets and its
+  `measure-*` targets, each a signed weight (the decr target below 0, the incr target
+  above), solved per member so that the body measures below, taken on the mesh, meet the
+  member's values (`BodyShaper.solve`).
+- The **face rig** then places the landmarks exactly where the face pipeline put them, moved
+  by `t`, the mean motion the body gave the head's landmarks (the head rides on the body):
+  landmark measurements are invariant to that translation, so the face stays exact, and the
+  rig's neck fade joins the two with no seam.
+
+Body measures on the mesh (mm; weight in kg), each as close to ANSUR II's definition
+(Hotzman et al. 2011, as summarised in ../shared/data/ansur2/README.md) as a mesh in
+MakeHuman's A pose allows, and marked where the rule is crowdface's own:
+- stature: highest skin point above the lowest (the soles), standing;
+- weight: the skin's enclosed volume x BODY_DENSITY;
+- chest, waist, hip and neck circumference: a tape's path, the convex hull of the body's
+  cross-section (a tape bridges hollows) in the horizontal plane through a reference vertex,
+  over the edge ring that plane cuts on the base mesh (so it follows every member);
+- biacromial breadth: between the skin points straight above the two shoulder joints;
+- crotch height: the lowest midline skin point of the trunk above the floor;
+- arm length: acromion to radiale to stylion (ANSUR's acromion-radiale plus radiale-stylion
+  lengths), at the skin points nearest the elbow and wrist joints;
+- foot length: heel to toe tip along the foot's long axis (z).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from functools import cached_property, lru_cache
+
+import numpy as np
+from scipy.optimize import lsq_linear
+from scipy.sparse.csgraph import connected_components
+import scipy.sparse as sp
+from scipy.spatial import ConvexHull
+
+from crowdface.cache import cached_arrays, file_digest, key_of
+from crowdface.errors import CrowdfaceError
+from crowdface.geometry.basemesh import BaseMesh, anny_data_dir, default_mesh_path
+from crowdface.geometry.objfile import read_obj
+
+BODY_VERSION = "body-1"  # part of the cache key: bump when the targets or measures are read otherwise
+TARGETS_IN_ANNY = "mpfb2/targets"
+JOINTS_IN_ANNY = "mpfb2/mesh_metadata/basemesh_vertex_groups.json"
+# anny 0.6.2's own convention (anny/anthropometry.py, Anthropometry.mass: "density of 980
+# kg/m^3"); derived: no source here measured body volume. Real whole-body density lies
+# between Siri's (1961) fat (900) and fat-free (1,100) densities.
+BODY_DENSITY_KG_PER_MM3 = 980.0 * 1e-9
+# anny 0.6.2's waist loop (anny/anthropometry.py, BASE_MESH_WAIST_VERTICES): OBJ vertex
+# indices of MakeHuman's hm08 base mesh, around the waist at the navel.
+WAIST_LOOP_OBJ = (4121, 10763, 10760, 10757, 10777, 10776, 10779, 10780, 10778, 10781, 10771, 10773, 10772, 10775,
+                  10774, 10814, 10834, 10816, 10817, 10818, 10819, 10820, 10821, 4181, 4180, 4179, 4178, 4177,
+                  4176, 4175, 4196, 4173, 4131, 4132, 4129, 4130, 4128, 4138, 4135, 4137, 4136, 4133, 4134, 4108,
+                  4113, 4118)
+# The sex shape: MakeHuman's three ethnic macro targets, equally weighted (its default).
+RACES = ("african", "asian", "caucasian")
+# Controls: name -> (decr target, incr target) under TARGETS_IN_ANNY; {sex} is the member's.
+CONTROLS = {
+    "height": ("macrodetails/height/{sex}-young-averagemuscle-averageweight-minheight",
+               "macrodetails/height/{sex}-young-averagemuscle-averageweight-maxheight"),
+    "weight": ("macrodetails/universal-{sex}-young-averagemuscle-minweight",
+               "macrodetails/universal-{sex}-young-averagemuscle-maxweight"),
+    "muscle": ("macrodetails/universal-{sex}-young-minmuscle-averageweight",
+               "macrodetails/universal-{sex}-young-maxmuscle-averageweight"),
+    "bust": ("torso/measure-bust-circ-decr", "torso/measure-bust-circ-incr"),
+    "waist": ("torso/measure-waist-circ-decr", "torso/measure-waist-circ-incr"),
+    "hips": ("torso/measure-hips-circ-decr", "torso/measure-hips-circ-incr"),
+    "shoulders": ("torso/measure-shoulder-dist-decr", "torso/measure-shoulder-dist-incr"),
+    "neck": ("neck/measure-neck-circ-decr", "neck/measure-neck-circ-incr"),
+    # MakeHuman's men have a thick neck (437 mm on the sex shape, ANSUR's men 398 +/- 26):
+    # its neck-circ target alone cannot thin it enough.
+    "neck_width": ("neck/neck-scale-horiz-decr", "neck/neck-scale-horiz-incr"),
+    "neck_depth": ("neck/neck-scale-depth-decr", "neck/neck-scale-depth-incr"),
+    "neck_height": ("neck/measure-neck-height-decr", "neck/measure-neck-height-incr"),
+    "upper_leg": ("legs/measure-upperleg-height-decr", "legs/measure-upperleg-height-incr"),
+    "lower_leg": ("legs/measure-lowerleg-height-decr", "legs/measure-lowerleg-height-incr"),
+    "upper_arm": ("arms/measure-upperarm-length-decr", "arms/measure-upperarm-length-incr"),
+    "lower_arm": ("arms/measure-lowerarm-length-decr", "arms/measure-lowerarm-length-incr"),
+    # No measure here fixes these; they carry the weight the girths above leave unmet
+    # (MakeHuman's weight macro adds 6-7 kg at most; the records' heavy members need more).
+    "thighs": ("legs/measure-thigh-circ-decr", "legs/measure-thigh-circ-incr"),
+    "upper_arm_girth": ("arms/measure-upperarm-circ-decr", "arms/measure-upperarm-circ-incr"),
+    "torso_depth": ("torso/torso-scale-depth-decr", "torso/torso-scale-depth-incr"),
+    "calves": ("legs/measure-calf-circ-decr", "legs/measure-calf-circ-incr"),
+    "feet": (("feet/l-foot-scale-depth-decr", "feet/r-foot-scale-depth-decr"),
+             ("feet/l-foot-scale-depth-incr", "feet/r-foot-scale-depth-incr")),
+}
+# MakeHuman's sliders run from -1 to 1. Its macro targets (height, weight, muscle) stay
+# inside; its local measure-* targets may go to twice their modelled extent, which the
+# records need (a soldier's waist reaches 3 SD, the targets 1 SD or so) and which keeps
+# them smooth, as they are linear offsets (checked on the lineup picture).
+MACRO_LIMIT = 1.0
+MEASURE_LIMIT = 2.0
+# The band about the shoulder joint's depth in which the acromion is sought.
+ACROMION_PLANE_MM = 15.0
+# What the solve weighs a miss by: the issue's tolerances (stature 2 mm, circumferences 1 %,
+# breadths and lengths 2 mm; weight 1 %, by analogy with the girths), so each measure's miss
+# counts in units of what it may miss by.
+TOLERANCE_MM = 2.0
+TOLERANCE_FRACTION = 0.01
+# The controls' own cost, per unit weight, against measures weighed in tolerances: small, so
+# that it only picks among controls the measures leave free.
+CONTROL_PRIOR = 0.05
+SOLVE_ITERATIONS = 12
+CONTROL_LIMITS = np.array([MACRO_LIMIT if name in ("height", "weight", "muscle") else MEASURE_LIMIT
+                           for name in CONTROLS])
+# A section is cut this far above its reference vertex, so that no vertex lies in its plane
+# (a symmetric mesh has mirror vertices at exactly the reference height, which would split
+# the ring); far below any measurement's precision.
+SECTION_EPSILON_MM = 1e-3
+
+
+@dataclass(frozen=True)
+class BodyMeasure:
+    id: str
+    unit: str  # "mm" or "kg"
+    kind: str  # "length", "girth" or "mass": how its tolerance is counted
+    how: str  # how it is taken on the mesh
+
+
+BODY_MEASURES = (
+    BodyMeasure("stature", "mm", "length", "highest skin point above the soles"),
+    BodyMeasure("weight", "kg", "mass", "skin volume x 980 kg/m^3 (anny's convention; derived)"),
+    BodyMeasure("chest_circumference", "mm", "girth",
+                "convex hull of the trunk's section through the nipples (the breast's most forward point)"),
+    BodyMeasure("waist_circumference", "mm", "girth", "convex hull of anny's waist loop at the navel"),
+    BodyMeasure("hip_circumference", "mm", "girth",
+                "convex hull of the section through the buttocks' most backward point"),
+    BodyMeasure("biacromial_breadth", "mm", "length", "skin points straight above the shoulder joints"),
+    BodyMeasure("crotch_height", "mm", "length", "lowest midline skin point of the trunk above the soles"),
+    BodyMeasure("arm_length", "mm", "length", "acromion to the skin nearest the elbow, then the wrist joint"),
+    BodyMeasure("neck_circumference", "mm", "girth",
+                "convex hull of the neck's section at the height of MakeHuman's neck joint"),
+    BodyMeasure("foot_length", "mm", "length", "heel to toe tip along the foot's axis, left foot"),
+)
+BODY_IDS = tuple(m.id for m in BODY_MEASURES)
+
+
+def tolerance(values: np.ndarray) -> np.ndarray:
+    """(..., B) what each measure may miss by, in its unit: 2 mm for lengths, 1 % otherwise."""
+    kinds = np.array([m.kind for m in BODY_MEASURES])
+    return np.where(kinds == "length", TOLERANCE_MM, TOLERANCE_FRACTION * np.abs(values))
+
+
+def read_gz_target(path) -> tuple[np.ndarray, np.ndarray]:
+    """A MakeHuman .target(.gz) file: (OBJ vertex indices, offsets in the OBJ's unit); empty
+    files (targets equal to the base) give no rows."""
+    rows = np.loadtxt(path, comments="#", ndmin=2)
+    if rows.size == 0:
+        return np.zeros(0, np.int64), np.zeros((0, 3))
+    return rows[:, 0].astype(np.int64), rows[:, 1:4]
+
+
+@dataclass(frozen=True)
+class Section:
+    """A horizontal cut: the edges (a, b) it crosses on the base mesh, at the height of `ref`."""
+
+    a: np.ndarray
+    b: np.ndarray
+    ref: int
+
+    def points(self, P: np.ndarray) -> np.ndarray:
+        """(N, E, 2) the cut's points (x, z) on meshes (N, V, 3), at each mesh's own ref height."""
+        h = P[:, self.ref, 1][:, None] + SECTION_EPSILON_MM
+        ya, yb = P[:, self.a, 1], P[:, self.b, 1]
+        t = np.clip((h - ya) / np.where(np.abs(yb - ya) < 1e-9, 1e-9, yb - ya), 0, 1)[..., None]
+        pts = P[:, self.a] + t * (P[:, self.b] - P[:, self.a])
+        return pts[..., [0, 2]]
+
+
+def _around_axis(points: np.ndarray, label: np.ndarray) -> int:
+    """The component of a cut that holds its most forward point on the midline: the trunk or
+    the neck, not an arm beside it."""
+    midline = np.flatnonzero(np.abs(points[:, 0]) < np.abs(points[:, 0]).min() + 1.0)
+    return int(label[midline[np.argmax(points[midline, 2])]])
+
+
+def hull_perimeter(points: np.ndarray) -> float:
+    """A tape's length around 2D points: the perimeter of their convex hull (scipy's 2D
+    `area` is the perimeter)."""
+    return float(ConvexHull(points).area)
+
+
+def skin_section(P: np.ndarray, tris: np.ndarray, height: float, ref: int, keep) -> Section:
+    """The edge ring a horizontal plane cuts through the skin triangles, the one component
+    (connected through shared triangles) that `keep(points)` picks."""
+    y = P[:, 1] - SECTION_EPSILON_MM  # just above `height`, so no vertex lies in the plane
+    edges = np.concatenate([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [2, 0]]])
+    edges = np.unique(np.sort(edges, axis=1), axis=0)
+    crossing = (y[edges[:, 0]] - height) * (y[edges[:, 1]] - height) < 0
+    edges = edges[crossing]
+    index = {tuple(e): k for k, e in enumerate(edges)}
+    # Two crossed edges of one triangle are neighbours on the cut.
+    rows, cols = [], []
+    for t in tris:
+        ks = [index.get(tuple(sorted((t[i], t[(i + 1) % 3])))) for i in range(3)]
+        ks = [k for k in ks if k is not None]
+        if len(ks) == 2:
+            rows.append(ks[0])
+            cols.append(ks[1])
+    graph = sp.coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(len(edges), len(edges)))
+    _n, label = connected_components(graph, directed=False)
+    a, b = edges[:, 0], edges[:, 1]
+    t = ((height - y[a]) / (y[b] - y[a]))[:, None]
+    pts = P[a] + t * (P[b] - P[a])
+    chosen = keep(pts, label)
+    return Section(a[label == chosen], b[label == chosen], ref)
+
+
+@dataclass(eq=False)
+class BodyShaper:
+    """MakeHuman's body targets and the body measures on its mesh, read once per base mesh."""
+
+    base: BaseMesh
+    targets: dict[str, np.ndarray]  # name -> (V, 3) mm offsets over the kept mesh
+    joints: dict[str, np.ndarray]  # name -> (3,) mm on the base mesh
+
+    # ------------------------------------------------------------ the measures
+
+    @cached_property
+    def skin_tris(self) -> np.ndarray:
+        return self.base.skin_triangles
+
+    @cached_property
+    def _points(self) -> dict[str, int | np.ndarray]:
+        """The measures' reference vertices on the base mesh (skin vertex indices)."""
+        P = self.base.positions[:self.base.skin_vertex_count]
+        j = self.joints
+        out: dict[str, int | np.ndarray] = {}
+        for side, sign in (("l", 1), ("r", -1)):
+            # The shoulder's corner: in the joint's coronal plane, lateral of the joint, the skin
+            # point furthest up and out at 45 degrees, where the shoulder's top turns into the arm.
+            shoulder = j[f"joint-{side}-shoulder"]
+            plane = np.flatnonzero((np.abs(P[:, 2] - shoulder[2]) < ACROMION_PLANE_MM) & (P[:, 1] > shoulder[1])
+                                   & (sign * P[:, 0] > sign * shoulder[0]))
+            out[f"acromion_{side}"] = int(plane[np.argmax(sign * P[plane, 0] + P[plane, 1])])
+            out[f"radiale_{side}"] = int(np.argmin(np.linalg.norm(P - j[f"joint-{side}-elbow"], axis=1)))
+            out[f"stylion_{side}"] = int(np.argmin(np.linalg.norm(P - j[f"joint-{side}-hand"], axis=1)))
+        knee = j["joint-l-knee"][1]
+        midline = np.flatnonzero((np.abs(P[:, 0]) < 1e-3) & (P[:, 1] > knee))
+        out["crotch"] = int(midline[np.argmin(P[midline, 1])])
+        # The left breast's most forward point between the elbow's and the shoulder's height.
+        band = np.flatnonzero((P[:, 0] > 0) & (P[:, 0] < j["joint-l-shoulder"][0])
+                              & (P[:, 1] > j["joint-l-elbow"][1]) & (P[:, 1] < j["joint-l-shoulder"][1]))
+        out["nipple"] = int(band[np.argmax(P[band, 2])])
+        # The buttocks' most backward point between the upper leg joint and the crotch... below the pelvis.
+        seat = np.flatnonzero((np.abs(P[:, 0]) < j["joint-l-upper-leg"][0])
+                              & (P[:, 1] < j["joint-pelvis"][1]) & (P[:, 1] > P[out["crotch"], 1]))
+        out["buttock"] = int(seat[np.argmin(P[seat, 2])])
+        foot = np.flatnonzero((P[:, 0] > 0) & (P[:, 1] < j["joint-l-ankle"][1]))
+        out["foot"] = foot
+        return out
+
+    @cached_property
+    def sections(self) -> dict[str, Section]:
+        P = self.base.positions
+        pts = self._points
+        tris = self.skin_tris
+
+        out = {"chest": skin_section(P, tris, P[pts["nipple"], 1], pts["nipple"], _around_axis),
+               "hip": skin_section(P, tris, P[pts["buttock"], 1], pts["buttock"], _around_axis)}
+        obj_to_kept = self._kept_of_obj
+        loop = obj_to_kept[np.array(WAIST_LOOP_OBJ)]
+        out["waist"] = Section(loop, loop, int(loop[0]))
+        out["neck"] = self._neck_section
+        return out
+
+    @cached_property
+    def _kept_of_obj(self) -> np.ndarray:
+        kept = np.full(int(self.base.obj_vertex.max()) + 1, -1)
+        kept[self.base.obj_vertex] = np.arange(len(self.base.obj_vertex))
+        return kept
+
+    @cached_property
+    def _neck_section(self) -> Section:
+        """The neck's section at the height of MakeHuman's neck joint: ANSUR measures the
+        neck at its middle, just below the larynx; lower, MakeHuman's trapezius already
+        slopes into the shoulders, higher the jaw's underside begins."""
+        P = self.base.positions
+        height = self.joints["joint-neck"][1]
+        front = np.flatnonzero((np.abs(P[:self.base.skin_vertex_count, 0]) < 1e-3)
+                               & (P[:self.base.skin_vertex_count, 2] > self.joints["joint-neck"][2]))
+        ref = int(front[np.argmin(np.abs(P[front, 1] - height))])
+        return skin_section(P, self.skin_tris, P[ref, 1], ref, _around_axis)
+
+    def measure(self, meshes: np.ndarray) -> np.ndarray:
+        """Body measures (N, B) of meshes (N, V, 3) mm, in BODY_IDS order (weight in kg)."""
+        meshes = np.asarray(meshes, dtype=float)
+        n_skin = self.base.skin_vertex_count
+        pts = self._points
+        out = np.zeros((len(meshes), len(BODY_MEASURES)))
+        skin = meshes[:, :n_skin]
+        floor = skin[:, :, 1].min(axis=1)
+        out[:, 0] = skin[:, :, 1].max(axis=1) - floor
+        out[:, 1] = self.volume(meshes) * BODY_DENSITY_KG_PER_MM3
+        for col, name in ((2, "chest"), (3, "waist"), (4, "hip"), (8, "neck")):
+            section = self.sections[name]
+            points = section.points(meshes) if name != "waist" else meshes[:, section.a][..., [0, 2]]
+            out[:, col] = [hull_perimeter(p) for p in points]
+        out[:, 5] = np.linalg.norm(meshes[:, pts["acromion_l"]] - meshes[:, pts["acromion_r"]], axis=1)
+        out[:, 6] = meshes[:, pts["crotch"], 1] - floor
+        out[:, 7] = (np.linalg.norm(meshes[:, pts["acromion_l"]] - meshes[:, pts["radiale_l"]], axis=1)
+                     + np.linalg.norm(meshes[:, pts["radiale_l"]] - meshes[:, pts["stylion_l"]], axis=1))
+        foot = meshes[:, pts["foot"], 2]
+        out[:, 9] = foot.max(axis=1) - foot.min(axis=1)
+        return out
+
+    def volume(self, meshes: np.ndarray) -> np.ndarray:
+        """(N,) mm^3 enclosed by the skin (divergence theorem about each mesh's centroid, so the
+        few open rims, at the eyes and mouth, cost little)."""
+        tris = self.skin_tris
+        c = meshes[:, :self.base.skin_vertex_count].mean(axis=1, keepdims=True)
+        a, b, d = (meshes[:, tris[:, k]] - c for k in range(3))
+        return np.abs(np.einsum("ntc,ntc->n", np.cross(a, b), d) / 6.0)
+
+    # ------------------------------------------------------------ the shape
+
+    def sex_shape(self, sex: str) -> np.ndarray:
+        """(V, 3) mm: MakeHuman's race-balanced young adult of that sex."""
+        return self.targets[f"sex/{sex}"]
+
+    def control_matrix(self, sex: str) -> np.ndarray:
+        """(2C, V, 3): each control's decr target, then its incr target, for that sex."""
+        return self._controls(sex)
+
+    @lru_cache(maxsize=2)
+    def _controls(self, sex: str) -> np.ndarray:
+        out = []
+        for name in CONTROLS:
+            out.append(self.targets[f"{name}/{sex}/decr"])
+            out.append(self.targets[f"{name}/{sex}/incr"])
+        return np.array(out)
+
+    def offsets(self, sex: str, controls: np.ndarray) -> np.ndarray:
+        """(N, V, 3) mm body offsets of signed control weights (N, C)."""
+        controls = np.atleast_2d(controls)
+        split = np.zeros((len(controls), 2 * len(CONTROLS)))
+        split[:, 0::2] = np.maximum(-controls, 0)
+        split[:, 1::2] = np.maximum(controls, 0)
+        return self.sex_shape(sex)[None] + np.einsum("nk,kvc->nvc", split, self._controls(sex))
+
+    @lru_cache(maxsize=2)
+    def jacobian(self, sex: str) -> tuple[np.ndarray, np.ndarray]:
+        """(B,) the sex shape's measures and (B, C) their change per unit of each control
+        (central differences of one unit each way: MakeHuman's targets are linear per side)."""
+        base = self.base.positions[None] + self.sex_shape(sex)[None]
+        m0 = self.measure(base)[0]
+        cols = []
+        for k in range(len(CONTROLS)):
+            e = np.zeros(len(CONTROLS))
+            e[k] = 0.5
+            plus, minus = (self.measure(self.base.positions[None] + self.offsets(sex, s * e))[0] for s in (1, -1))
+            cols.append((plus - minus) / 1.0)
+        return m0, np.array(cols).T
+
+    def solve(self, sex: str, targets: np.ndarray, face=None) -> tuple[np.ndarray, np.ndarray]:
+        """Signed control weights (N, C) and the body measures (N, B) they reach, for body
+        values (N, B). `face(offsets) -> meshes` finishes a mesh (the face rig); without it
+        the base head is used. Chord iterations: the sex's Jacobian, each step corrected by
+        the measures of the mesh itself."""
+        targets = np.atleast_2d(np.asarray(targets, dtype=float))
+        m0, J = self.jacobian(sex)
+        finish = face or (lambda offsets: self.base.positions[None] + offsets)
+        c = np.zeros((len(targets), len(CONTROLS)))
+        reached = np.repeat(m0[None], len(targets), axis=0)
+        for _ in range(SOLVE_ITERATIONS):
+            for i in range(len(targets)):
+                scale = 1.0 / tolerance(targets[i])
+                A = np.vstack([J * scale[:, None], CONTROL_PRIOR * np.eye(len(CONTROLS))])
+                rhs = np.r_[(targets[i] - reached[i]) * scale + (J * scale[:, None]) @ c[i],
+                            np.zeros(len(CONTROLS))]
+                c[i] = lsq_linear(A, rhs, bounds=(-CONTROL_LIMITS, CONTROL_LIMITS)).x
+            reached = self.measure(finish(self.offsets(sex, c)))
+        return c, reached
+
+
+def _joint_positions(base: BaseMesh) -> dict[str, np.ndarray]:
+    """MakeHuman's joint centres (mm): the mean of each joint's helper cube in the OBJ."""
+    groups = json.loads((anny_data_dir() / JOINTS_IN_ANNY).read_text())
+    obj = read_obj(base.mesh_file).positions * base.mesh_unit_mm
+    return {name: obj[np.concatenate([np.arange(a, b + 1) for a, b in ranges])].mean(axis=0)
+            for name, ranges in groups.items() if name.startswith("joint-")}
+
+
+def _read_targets(base: BaseMesh) -> dict[str, np.ndarray]:
+    folder = anny_data_dir() / TARGETS_IN_ANNY
+    kept = np.full(int(base.obj_vertex.max()) + 1, -1)
+    kept[base.obj_vertex] = np.arange(len(base.obj_vertex))
+
+    def read(name: str) -> np.ndarray:
+        path = folder / f"{name}.target.gz"
+        if not path.exists():
+            raise CrowdfaceError(f"the anny wheel lacks body target {path}; reinstall anny==0.6.2")
+        ids, offsets = read_gz_target(path)
+        out = np.zeros(base.positions.shape)
+        ok = (ids < len(kept))
+        ids, offsets = ids[ok], offsets[ok]
+        k = kept[ids]
+        out[k[k >= 0]] = offsets[k >= 0] * base.mesh_unit_mm
+        return out
+
+    arrays = {}
+    for sex in ("female", "male"):
+        arrays[f"sex/{sex}"] = np.mean([read(f"macrodetails/{race}-{sex}-young") for race in RACES], axis=0)
+        for name, (decr, incr) in CONTROLS.items():
+            for side, names in (("decr", decr), ("incr", incr)):
+                names = (names,) if isinstance(names, str) else names
+                arrays[f"{name}/{sex}/{side}"] = sum(read(n.format(sex=sex)) for n in names)
+    return arrays
+
+
+@lru_cache(maxsize=2)
+def body_shaper(engine) -> BodyShaper:
+    """The body shaper of an engine's base mesh: MakeHuman's mesh only (its targets are
+    modelled on it)."""
+    base = engine.base
+    if base.mesh_file.resolve() != default_mesh_path().resolve():
+        raise CrowdfaceError("body shapes are modelled on MakeHuman's base mesh; a custom base mesh keeps its own body")
+    key = key_of([BODY_VERSION, file_digest(__file__), base.fingerprint])
+    names = ["sex/female", "sex/male"] + [f"{n}/{s}/{d}" for s in ("female", "male") for n in CONTROLS
+                                          for d in ("decr", "incr")]
+
+    def build():
+        return _read_targets(base)
+
+    arrays = cached_arrays("bodies", key, build, valid=lambda a: all(n in a for n in names))
+    return BodyShaper(base, {n: arrays[n] for n in names}, _joint_positions(base))
