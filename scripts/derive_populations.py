@@ -89,6 +89,22 @@ ANSUR_COLUMNS = {
     "interpupillarybreadth": (["p-p"], 0.1, "pupillometer (file stores 0.1 mm)"),
 }
 ANSUR_GROUPS = {1: "White", 2: "Black", 3: "Hispanic", 4: "Asian"}
+# ANSUR II columns -> (crowdface body measure, columns summed per record, scale to the unit,
+# unit, technique). Techniques paraphrase ../shared/data/ansur2/README.md.
+ANSUR_BODY = {
+    "stature": (["stature"], 1.0, "mm", "anthropometer, floor to the top of the head, standing"),
+    "weight": (["weightkg"], 0.1, "kg", "scale (file stores 0.1 kg)"),
+    "chest_circumference": (["chestcircumference"], 1.0, "mm", "tape around the chest at the nipples"),
+    "waist_circumference": (["waistcircumference"], 1.0, "mm", "tape around the waist at the navel (omphalion)"),
+    "hip_circumference": (["buttockcircumference"], 1.0, "mm",
+                          "tape around the hips at the buttocks' greatest protrusion"),
+    "biacromial_breadth": (["biacromialbreadth"], 1.0, "mm", "anthropometer, between the two acromia"),
+    "crotch_height": (["crotchheight"], 1.0, "mm", "anthropometer, floor to the crotch"),
+    "arm_length": (["acromionradialelength", "radialestylionlength"], 1.0, "mm",
+                   "acromion-radiale plus radiale-stylion length (anthropometer), summed per record"),
+    "neck_circumference": (["neckcircumference"], 1.0, "mm", "tape around the neck just below the larynx"),
+    "foot_length": (["footlength"], 1.0, "mm", "heel to the tip of the longest toe"),
+}
 
 NIOSH_COLUMNS = {
     "HEADBR": (["eu-eu"], "spreading caliper"),
@@ -104,6 +120,22 @@ NIOSH_COLUMNS = {
     "INTPUPBR": (["p-p"], "pupillometer"),
 }
 NIOSH_GROUPS = {1: "White", 2: "African-American", 3: "Hispanic", 4: "Other"}
+# NIOSH 2003 body columns -> (crowdface body measure, unit, technique).
+NIOSH_BODY = {
+    "STATURE": ("stature", "mm", "anthropometer, standing height"),
+    "WEIGHTKG": ("weight", "kg", "scale"),
+    "NECKCIRC": ("neck_circumference", "mm", "tape around the neck"),
+}
+# Where a population's missing body measures come from: the ANSUR II group of the same
+# self-identified ancestry, same sex (a rule, so every number it gives is marked derived at
+# load time). NIOSH's "Other" has no ANSUR twin: it takes ANSUR's Asian group, the largest
+# group NIOSH files under Other; 3DFN's US European ancestry takes ANSUR's White group.
+BODY_REFERENCE = {"3dfn-eur": "ansur2-white", "niosh2003-white": "ansur2-white",
+                  "niosh2003-african-american": "ansur2-black", "niosh2003-hispanic": "ansur2-hispanic",
+                  "niosh2003-other": "ansur2-asian"}
+BODY_REFERENCE_RULE = ("body measures this source lacks come from the ANSUR II group of the same self-identified "
+                       "ancestry and sex (NIOSH Other: ANSUR Asian; 3DFN European ancestry: ANSUR White), "
+                       "conditioned on the measures both share")
 MIN_GROUP_N = 50  # smallest sample per sex that gets its own population
 
 
@@ -124,6 +156,12 @@ def definition_of(technique: str) -> str:
 def stat(mean: float, sd: float, n: int, technique: str, source: str, method: str) -> dict:
     return {"mean": round(float(mean), 3), "sd": round(float(sd), 3), "n": int(n),
             "technique": technique, "definition": definition_of(technique), "source": source, "method": method}
+
+
+def body_stat(mean: float, sd: float, n: int, unit: str, technique: str, source: str) -> dict:
+    return {"mean": round(float(mean), 3), "sd": round(float(sd), 3), "n": int(n), "unit": unit,
+            "technique": technique, "source": source,
+            "method": "computed from the individual records by scripts/derive_populations.py"}
 
 
 def correlation_block(columns: dict[str, np.ndarray], ids_of: dict[str, list[str]], source: str) -> dict:
@@ -227,7 +265,8 @@ def derive_ansur(data: Path, min_group_n: int = MIN_GROUP_N) -> list[dict]:
             ages = [int(r["Age"]) for r in rows]
             sexes[sex] = {"n": len(rows), "age_min": min(ages), "age_max": max(ages), "stats": stats,
                           "correlation": correlation_block(columns, {c: v[0] for c, v in ANSUR_COLUMNS.items()},
-                                                           f"ANSUR II, DODRace {code} ({group}), {sex}")}
+                                                           f"ANSUR II, DODRace {code} ({group}), {sex}"),
+                          "body": ansur_body(rows, columns, f"ANSUR II, DODRace {code} ({group}), {sex}")}
         ages = [s[k] for s in sexes.values() for k in ("age_min", "age_max")]
         pops.append({
             "id": f"ansur2-{group.lower()}",
@@ -240,6 +279,31 @@ def derive_ansur(data: Path, min_group_n: int = MIN_GROUP_N) -> list[dict]:
             "sexes": sexes,
         })
     return pops
+
+
+def ansur_body(rows: list[dict], head: dict[str, np.ndarray], source: str) -> dict:
+    """The body measures of one group and sex, with their correlations to each other and to
+    the head measures of the same records (one column per head measure: the right side)."""
+    body = {bid: np.sum([np.array([float(r[c]) for r in rows]) for c in cols], axis=0) * scale
+            for bid, (cols, scale, _unit, _t) in ANSUR_BODY.items()}
+    stats = {bid: body_stat(x.mean(), x.std(ddof=1), len(x), ANSUR_BODY[bid][2], ANSUR_BODY[bid][3],
+                            f"ANSUR II column(s) {' + '.join(ANSUR_BODY[bid][0])}") for bid, x in body.items()}
+    columns = {**body, **head}
+    ids_of = {**{bid: [bid] for bid in body}, **{c: [v[0][0]] for c, v in ANSUR_COLUMNS.items()}}
+    return {"n": len(rows), "stats": stats, "correlation": correlation_block(columns, ids_of, source)}
+
+
+def niosh_body(sel: list[dict], num, source: str) -> dict:
+    """Stature, weight and neck girth of one group and sex (complete cases over these and the
+    face columns), with their correlations to the face measures of the same records."""
+    names = list(NIOSH_BODY) + list(NIOSH_COLUMNS)
+    columns = {c: np.array([num(r[c]) for r in sel]) for c in names}
+    complete = np.all([~np.isnan(v) for v in columns.values()], axis=0)
+    columns = {c: v[complete] for c, v in columns.items()}
+    stats = {bid: body_stat(columns[c].mean(), columns[c].std(ddof=1), len(columns[c]), unit, technique,
+                            f"NIOSH 2003 column {c}") for c, (bid, unit, technique) in NIOSH_BODY.items()}
+    ids_of = {**{c: [bid] for c, (bid, _u, _t) in NIOSH_BODY.items()}, **{c: [v[0][0]] for c, v in NIOSH_COLUMNS.items()}}
+    return {"n": int(complete.sum()), "stats": stats, "correlation": correlation_block(columns, ids_of, source)}
 
 
 def derive_niosh(data: Path, min_group_n: int = MIN_GROUP_N) -> list[dict]:
@@ -270,9 +334,11 @@ def derive_niosh(data: Path, min_group_n: int = MIN_GROUP_N) -> list[dict]:
                     stats[mid] = stat(x.mean(), x.std(ddof=1), len(x), technique, f"NIOSH 2003 column {c}",
                                       "computed from the individual records (complete cases) by scripts/derive_populations.py")
             groups = sorted({age_of[r["AGEGRP"]] for r in sel})
+            source = f"NIOSH 2003, RACEGRP {code} ({group}), {sex}"
             sexes[sex] = {"n": n, "age_groups": groups, "stats": stats,
                           "correlation": correlation_block(columns, {c: v[0] for c, v in NIOSH_COLUMNS.items()},
-                                                           f"NIOSH 2003, RACEGRP {code} ({group}), {sex}")}
+                                                           source),
+                          "body": niosh_body(sel, num, source)}
         pops.append({
             "id": f"niosh2003-{group.lower()}",
             "label": f"NIOSH 2003 US respirator users: {group}",
@@ -290,6 +356,9 @@ def derive_populations(data: Path, min_group_n: int = MIN_GROUP_N,
     """Every population document, as main() writes it, in the order it writes them.
     min_group_n and tdfn_fields exist so that a small synthetic data folder can be derived."""
     pops = [derive_3dfn(data, tdfn_fields)] + derive_ansur(data, min_group_n) + derive_niosh(data, min_group_n)
+    for pop in pops:
+        if pop["id"] in BODY_REFERENCE:
+            pop["body_reference"] = {"population": BODY_REFERENCE[pop["id"]], "rule": BODY_REFERENCE_RULE}
     return [{"format": "crowdface-population/1", **pop, "generated_by": "scripts/derive_populations.py"}
             for pop in pops]
 

@@ -35,13 +35,14 @@ import io
 import json
 import os
 import shutil
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, field, replace
 from functools import cached_property
 from pathlib import Path
 
 import numpy as np
 
 from crowdface import __version__
+from crowdface.anthropometry.body import BODY_IDS, BODY_MEASURES, BodyNorms
 from crowdface.anthropometry.measurements import DEFINITIONS, MeasurementSet, load_measurement_set
 from crowdface.anthropometry.populations import (SEXES, Norm, Population, complete_norms, definitions_of,
                                                  load_populations)
@@ -52,11 +53,13 @@ from crowdface.errors import CrowdfaceError, NotFound
 from crowdface.atomic import atomic_write_bytes, atomic_write_text, folder_lock
 from crowdface.geometry.basemesh import DEFAULT_MESH_IN_ANNY, base_values, read_landmark_file
 from crowdface.geometry.engine import BATCH, FaceEngine, MemberGeometry, SolverWeights, face_engine
+from crowdface.geometry.body import CONTROLS, body_shaper
 from crowdface.geometry.solver import SOLVERS
 
-CROWD_FORMAT = "crowdface-crowd/3"
+CROWD_FORMAT = "crowdface-crowd/4"
 LEGACY_FORMAT_1 = "crowdface-crowd/1"
 LEGACY_FORMAT_2 = "crowdface-crowd/2"
+FORMAT_3 = "crowdface-crowd/3"  # format 4 without bodies: loads as a crowd whose members keep the base body
 CROWD_FILE = "crowd.json"
 CSV_FILE = "measurements.csv"
 BASE_MESH_DIR = "base_mesh"
@@ -339,6 +342,10 @@ class Member:
     requested: np.ndarray
     achieved: np.ndarray  # NaN until a mesh was measured
     norms: NormTable
+    body_requested: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (B,) mm, weight kg; empty: no body
+    body_achieved: np.ndarray = field(default_factory=lambda: np.zeros(0))  # NaN until a mesh was measured
+    body_controls: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (C,) MakeHuman target weights
+    body_norms: BodyNorms | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -360,9 +367,30 @@ class Crowd:
     achieved: np.ndarray  # (N, M) mm, NaN rows where no mesh was measured
     exports: ExportRecord | None = None  # what the last export wrote
     measurement_set_version: str | None = None  # digest of the measurement file it was made with (None: this one)
+    # Bodies (anthropometry.body, geometry.body): none (an older crowd, a custom base mesh) or
+    # per member the body measures (N, B; mm, weight kg) it asks for and reaches, and the
+    # MakeHuman target weights (N, C) that shape it, in BODY_IDS and CONTROLS order.
+    body_norms: dict[str, BodyNorms] = field(default_factory=dict)  # per group_key(population, sex)
+    body_requested: np.ndarray | None = None
+    body_achieved: np.ndarray | None = None
+    body_controls: np.ndarray | None = None
 
     def __post_init__(self):
         n, m = len(self.ids), len(self.measurement_ids)
+        b, c = (len(BODY_IDS), len(CONTROLS)) if self.body_norms else (0, 0)
+        for name, width, fill in (("body_requested", b, 0.0), ("body_achieved", b, np.nan),
+                                  ("body_controls", c, 0.0)):
+            array = getattr(self, name)
+            array = None if array is None else np.asarray(array, dtype=float)
+            if array is None or (array.size == 0 and width):  # none yet: not measured, not shaped
+                array = np.full((n, width), fill)
+            if array.shape != (n, width):
+                raise CrowdfaceError(f"crowd '{self.spec.name}': {name} has shape {array.shape}, expected ({n}, {width})")
+            object.__setattr__(self, name, _frozen(array))
+        if self.body_norms:
+            missing = sorted({group_key(p, s) for p, s in zip(self.member_populations, self.sexes)} - set(self.body_norms))
+            if missing:
+                raise CrowdfaceError(f"crowd '{self.spec.name}': no body norms for {', '.join(missing)}")
         for name in ("sampled", "requested", "achieved"):
             array = getattr(self, name)
             if array.shape != (n, m):
@@ -397,7 +425,9 @@ class Crowd:
     def member(self, which: int | str) -> Member:
         i = self.index_of(which) if isinstance(which, str) else int(which)
         return Member(i, self.ids[i], self.sexes[i], self.member_populations[i], int(self.rerolls[i]),
-                      self.landmarks[i], self.sampled[i], self.requested[i], self.achieved[i], self.norms_of(i))
+                      self.landmarks[i], self.sampled[i], self.requested[i], self.achieved[i], self.norms_of(i),
+                      self.body_requested[i], self.body_achieved[i], self.body_controls[i],
+                      self.body_norms.get(group_key(self.member_populations[i], self.sexes[i])))
 
     def members(self) -> list[Member]:
         return [self.member(i) for i in range(len(self))]
@@ -428,6 +458,7 @@ class Crowd:
         mesh and the disk cache, rather than receiving tens of MB with every crowd)."""
         state = dict(self.__dict__)
         state.pop("engine", None)
+        state.pop("body", None)
         return state
 
     @property
@@ -439,21 +470,82 @@ class Crowd:
         return self.norms_of(i).mset
 
     def geometry(self, i: int, requested: np.ndarray | None = None) -> MemberGeometry:
-        """Member i's face; given `requested` values (mm), the face solved from member i's
-        landmarks by the change from its current requests (what an edit would make): values
-        left as they are keep the face as it is, also where a thesis-sampled face does not
-        meet its request."""
+        """Member i's face, on its body; given `requested` values (mm), the face solved from
+        member i's landmarks by the change from its current requests (what an edit would
+        make): values left as they are keep the face as it is, also where a thesis-sampled
+        face does not meet its request."""
         table = self.norms_of(i)
+        offsets = self.body_offsets([i])
+        offsets = None if offsets is None else offsets[0]
         if requested is None or np.array_equal(np.asarray(requested, dtype=float), self.requested[i]):
-            return self.engine.member_geometry(self.landmarks[i], table.mset)
+            return self.engine.member_geometry(self.landmarks[i], table.mset, offsets=offsets)
         target = table.mset.measure(self.landmarks[i]) + (np.asarray(requested, dtype=float) - self.requested[i])
-        return self.engine.member_geometry(self.landmarks[i], table.mset, target, table.weights, self.faces.solver)
+        return self.engine.member_geometry(self.landmarks[i], table.mset, target, table.weights, self.faces.solver,
+                                           offsets=offsets)
+
+    @property
+    def has_bodies(self) -> bool:
+        return bool(self.body_norms)
+
+    @cached_property
+    def body(self):
+        """The body shaper of this crowd's base mesh (geometry.body), or None without bodies."""
+        return body_shaper(self.engine) if self.has_bodies else None
+
+    def body_offsets(self, rows, controls: np.ndarray | None = None) -> np.ndarray | None:
+        """(N, V, 3) mm: the bodies of members `rows` (their sex shape and target weights, or
+        `controls` (N, C) in their place); None for a crowd without bodies."""
+        if not self.has_bodies:
+            return None
+        rows = np.asarray(rows, dtype=int)
+        controls = self.body_controls[rows] if controls is None else np.atleast_2d(controls)
+        out = np.zeros((len(rows), len(self.engine.base.positions), 3))
+        for sex in set(self.sexes[i] for i in rows):
+            mine = np.array([k for k, i in enumerate(rows) if self.sexes[i] == sex])
+            out[mine] = self.body.offsets(sex, controls[mine])
+        return out
+
+    def meshes(self, start: int, stop: int, landmarks: np.ndarray | None = None) -> np.ndarray:
+        """(stop - start, V, 3) mm: members start..stop-1, faces on their bodies, standing on
+        the base mesh's floor (the body frame of full-body exports)."""
+        landmarks = self.landmarks[start:stop] if landmarks is None else landmarks
+        return self.engine.deform_with(landmarks, self.body_offsets(np.arange(start, stop)))
+
+    def head_frame(self, meshes: np.ndarray, start: int) -> np.ndarray:
+        """Meshes of members start.. in the head frame (busts, head-only exports, the studio):
+        each moved so that its landmarks are the member's `landmarks`."""
+        if not self.has_bodies:
+            return meshes
+        return self.engine.head_frame_of(meshes, self.landmarks[start:start + len(meshes)])
 
     def mesh_batches(self):
         """(first member index, meshes (B, V, 3) mm) of every member, B at a time, so a large
         crowd never holds all its meshes at once."""
         for start in range(0, len(self), BATCH):
-            yield start, self.engine.deform(self.landmarks[start:start + BATCH])
+            yield start, self.meshes(start, min(start + BATCH, len(self)))
+
+    def solve_bodies(self, rows, requested: np.ndarray, landmarks: np.ndarray | None = None) -> np.ndarray:
+        """(N, C) target weights that shape members `rows` to body values `requested` (N, B),
+        with their faces (`landmarks` (N, L, 3) mm, default theirs) on top: stature includes
+        the head the face pipeline made."""
+        rows = np.asarray(rows, dtype=int)
+        requested = np.atleast_2d(requested)
+        landmarks = self.landmarks[rows] if landmarks is None else np.asarray(landmarks)
+        controls = np.zeros((len(rows), len(CONTROLS)))
+        for sex in sorted(set(self.sexes[i] for i in rows)):
+            mine = np.array([k for k, i in enumerate(rows) if self.sexes[i] == sex])
+            for start in range(0, len(mine), BATCH):
+                chunk = mine[start:start + BATCH]
+
+                def face(offsets, chunk=chunk):
+                    return self.engine.deform_with(landmarks[chunk], offsets)
+
+                controls[chunk], _reached = self.body.solve(sex, requested[chunk], face)
+        return controls
+
+    def measure_bodies(self, meshes: np.ndarray) -> np.ndarray:
+        """(N, B) body measures (mm, weight kg) of member meshes (N, V, 3); (N, 0) without bodies."""
+        return self.body.measure(meshes) if self.has_bodies else np.zeros((len(meshes), 0))
 
     def measure(self, landmarks: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
         """Values (N, M) mm of landmark configurations (N, L, 3) of members `rows` (default:
@@ -478,10 +570,11 @@ class Crowd:
     # ------------------------------------------------------------ editing (a new crowd each time)
 
     def with_member(self, i: int, *, landmarks=None, sampled=None, requested=None, achieved=None,
-                    rerolls=None) -> "Crowd":
+                    rerolls=None, body_requested=None, body_achieved=None, body_controls=None) -> "Crowd":
         changes = {}
         for name, row in (("landmarks", landmarks), ("sampled", sampled), ("requested", requested),
-                          ("achieved", achieved)):
+                          ("achieved", achieved), ("body_requested", body_requested),
+                          ("body_achieved", body_achieved), ("body_controls", body_controls)):
             if row is not None:
                 array = np.array(getattr(self, name))
                 array[i] = row
@@ -492,8 +585,11 @@ class Crowd:
             changes["rerolls"] = counts
         return replace(self, **changes)
 
-    def with_achieved(self, achieved: np.ndarray, exports: ExportRecord | None = None) -> "Crowd":
-        return replace(self, achieved=stored_array(achieved), exports=self.exports if exports is None else exports)
+    def with_achieved(self, achieved: np.ndarray, exports: ExportRecord | None = None,
+                      body_achieved: np.ndarray | None = None) -> "Crowd":
+        changes = {} if body_achieved is None else {"body_achieved": stored_array(body_achieved)}
+        return replace(self, achieved=stored_array(achieved), exports=self.exports if exports is None else exports,
+                       **changes)
 
     # ------------------------------------------------------------ files
 
@@ -503,14 +599,20 @@ class Crowd:
         with_achieved = self.has_achieved
         buffer = io.StringIO()
         writer = csv.writer(buffer, lineterminator="\n")
+        body_units = [m.unit for m in BODY_MEASURES] if self.has_bodies else []
+        body_ids = BODY_IDS if self.has_bodies else ()
         header = ["id", "sex", "population"] + [f"{mid}_mm" for mid in self.measurement_ids]
+        header += [f"{bid}_{unit}" for bid, unit in zip(body_ids, body_units)]
         if with_achieved:
             header += [f"{mid}_achieved_mm" for mid in self.measurement_ids]
+            header += [f"{bid}_achieved_{unit}" for bid, unit in zip(body_ids, body_units)]
         writer.writerow(header)
         for i in range(len(self)):
             row = [self.ids[i], self.sexes[i], self.member_populations[i]] + [f"{v:.3f}" for v in self.requested[i]]
+            row += [f"{v:.3f}" for v in self.body_requested[i]]
             if with_achieved:
                 row += [f"{v:.3f}" if np.isfinite(v) else "" for v in self.achieved[i]]
+                row += [f"{v:.3f}" if np.isfinite(v) else "" for v in self.body_achieved[i]]
             writer.writerow(row)
         return buffer.getvalue()
 
@@ -540,9 +642,20 @@ class Crowd:
                          "rerolls": int(self.rerolls[i]), "landmarks_mm": self.landmarks[i].tolist(),
                          "sampled_mm": self.sampled[i].tolist(),
                          "requested_mm": self.requested[i].tolist(),
-                         "achieved_mm": self.achieved[i].tolist() if np.isfinite(self.achieved[i]).all() else None}
+                         "achieved_mm": self.achieved[i].tolist() if np.isfinite(self.achieved[i]).all() else None,
+                         **(self._body_json(i) if self.has_bodies else {})}
                         for i in range(len(self))],
+            **({"bodies": {"ids": list(BODY_IDS), "units": [m.unit for m in BODY_MEASURES],
+                           "controls": list(CONTROLS),
+                           "norms": {key: norms.as_json() for key, norms in self.body_norms.items()}}}
+               if self.has_bodies else {}),
         }
+
+    def _body_json(self, i: int) -> dict:
+        achieved = self.body_achieved[i]
+        return {"body_requested": self.body_requested[i].tolist(),
+                "body_achieved": achieved.tolist() if np.isfinite(achieved).all() else None,
+                "body_controls": self.body_controls[i].tolist()}
 
     def faces_json(self) -> dict:
         out = {"solver": self.faces.solver, "head_only": self.faces.head_only, "region": self.faces.region}
@@ -565,7 +678,7 @@ class Crowd:
             raise CrowdfaceError(f"cannot read {path}: {exc.strerror}") from exc
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise CrowdfaceError(f"{path} is not a valid crowd file: {exc}") from exc
-        if not isinstance(doc, dict) or doc.get("format") not in (CROWD_FORMAT, LEGACY_FORMAT_1, LEGACY_FORMAT_2):
+        if not isinstance(doc, dict) or doc.get("format") not in (CROWD_FORMAT, FORMAT_3, LEGACY_FORMAT_1, LEGACY_FORMAT_2):
             raise CrowdfaceError(f"{path} is not a crowd file (expected \"format\": \"{CROWD_FORMAT}\")")
         if not isinstance(doc.get("members"), list):
             raise CrowdfaceError(f"{path}: 'members' is missing or not a list")
@@ -580,7 +693,7 @@ class Crowd:
     @classmethod
     def from_json(cls, doc: dict, directory: Path) -> "Crowd":
         mset = load_measurement_set()
-        legacy = doc.get("format") != CROWD_FORMAT
+        legacy = doc.get("format") not in (CROWD_FORMAT, FORMAT_3)
         file_ids = list(doc["measurement_set"]["ids"])
         if not legacy and sorted(file_ids) != sorted(mset.ids):
             missing = sorted(set(mset.ids) - set(file_ids)) or sorted(set(file_ids) - set(mset.ids))
@@ -636,6 +749,7 @@ class Crowd:
             if group_key(pop, sex) not in norms:
                 raise CrowdfaceError(f"member {member.get('id')}: no norms recorded for {pop} {sex}")
         faces = doc.get("faces", {})
+        bodies = _bodies_from_json(doc.get("bodies"), members, set(zip(pops, sexes)))
         crowd = cls(spec=CrowdSpec.from_json(doc["spec"]),
                     faces=FaceSettings(str(faces.get("solver", "joint")), bool(faces.get("head_only", False))),
                     base_mesh=base_mesh, measurement_ids=tuple(mset.ids), base_values=base_vals,
@@ -646,7 +760,7 @@ class Crowd:
                     landmarks=np.zeros((len(members), n_lm, 3)) if legacy else landmark_array(),
                     sampled=matrix("sampled_mm"), requested=matrix("requested_mm"),
                     achieved=matrix("achieved_mm", measured=True), exports=ExportRecord.from_json(faces),
-                    measurement_set_version=doc["measurement_set"].get("version"))
+                    measurement_set_version=doc["measurement_set"].get("version"), **bodies)
         return crowd._solved_from_requests() if legacy else crowd
 
     def _solved_from_requests(self) -> "Crowd":
@@ -673,6 +787,39 @@ class Crowd:
         sampled[:, unknown] = measured[:, unknown]
         return replace(self, landmarks=stored_array(landmarks), requested=stored_array(requested),
                        sampled=stored_array(sampled), achieved=np.full(requested.shape, np.nan), exports=None)
+
+
+def _bodies_from_json(doc: dict | None, members: list, groups) -> dict:
+    """The Crowd fields of a crowd.json `bodies` block and its members' body rows (none: {})."""
+    if doc is None:
+        return {}
+    if list(doc.get("ids", [])) != list(BODY_IDS) or list(doc.get("controls", [])) != list(CONTROLS):
+        raise CrowdfaceError("this crowd's bodies were made with other body measures or MakeHuman targets than this "
+                             "crowdface has; regenerate it")
+    norms = {key: BodyNorms.from_json(table) for key, table in doc["norms"].items()}
+    missing = sorted({group_key(p, s) for p, s in groups} - set(norms))
+    if missing:
+        raise CrowdfaceError(f"bodies: no body norms recorded for {', '.join(missing)}")
+    b, c = len(BODY_IDS), len(CONTROLS)
+
+    def rows(key: str, width: int, optional: bool = False) -> np.ndarray:
+        out = []
+        for member in members:
+            row = member.get(key)
+            if row is None and optional:
+                out.append(np.full(width, np.nan))
+                continue
+            values = np.asarray(row, dtype=float)
+            if values.shape != (width,) or not np.isfinite(values).all():
+                raise CrowdfaceError(f"member {member.get('id')}: {key} must be {width} finite numbers")
+            out.append(values)
+        return np.array(out).reshape(len(members), width)
+
+    requested = rows("body_requested", b)
+    if (requested <= 0).any():
+        raise CrowdfaceError("bodies: every requested body measure must be positive (mm, weight kg)")
+    return {"body_norms": norms, "body_requested": requested, "body_achieved": rows("body_achieved", b, True),
+            "body_controls": rows("body_controls", c)}
 
 
 def _legacy_norms(groups, base: dict[str, float], mset: MeasurementSet) -> dict[str, NormTable]:
@@ -789,11 +936,12 @@ MESH_DIR = "meshes"
 GALLERY_FILE = "gallery.glb"
 GALLERY_LANDMARK_FILE = "gallery_landmarks.json"
 CONTACT_SHEET_FILE = "contact_sheet.png"
+LINEUP_FILE = "lineup.png"
 REPORT_DIR = "report"
 STAGING_PREFIX = ".crowdface-staging-"
 # Everything a crowd folder holds that describes one crowd: replaced together by a new one.
-CROWD_ENTRIES = (CROWD_FILE, CSV_FILE, MESH_DIR, GALLERY_FILE, GALLERY_LANDMARK_FILE, CONTACT_SHEET_FILE, BASE_MESH_DIR,
-                 REPORT_DIR)
+CROWD_ENTRIES = (CROWD_FILE, CSV_FILE, MESH_DIR, GALLERY_FILE, GALLERY_LANDMARK_FILE, CONTACT_SHEET_FILE, LINEUP_FILE,
+                 BASE_MESH_DIR, REPORT_DIR)
 
 
 SWAP_MANIFEST = "SWAPPING"  # in a staging folder: its crowd is complete and is being moved in

@@ -10,16 +10,17 @@ import os
 import shutil
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
+from crowdface.anthropometry.body import BODY_IDS, body_norms, draw_bodies
 from crowdface.anthropometry.measurements import load_measurement_set
 from crowdface.anthropometry.populations import load_populations
 from crowdface.anthropometry.sampling import CrowdSampler
 from crowdface import __version__
-from crowdface.crowd import (CONTACT_SHEET_FILE, CROWD_FILE, GALLERY_FILE, GALLERY_LANDMARK_FILE, MESH_DIR,
+from crowdface.crowd import (CONTACT_SHEET_FILE, CROWD_FILE, LINEUP_FILE, GALLERY_FILE, GALLERY_LANDMARK_FILE, MESH_DIR,
                              STAGING_PREFIX, SWAP_MANIFEST, BaseMeshRef, recover_interrupted_runs_one, swap_in, Crowd, CrowdSpec, ExportedFiles, ExportRecord, FaceSettings,
                              PopulationRecord, check_output_dir, group_key, member_id, norm_tables, stored_array)
 from crowdface.errors import CrowdfaceError
@@ -29,7 +30,7 @@ from crowdface.exchange.fbx import blender_python, convert_to_fbx
 from crowdface.exchange.gltf import DEFAULT_GALLERY_ENCODING, GALLERY_ENCODINGS, GalleryWriter, member_glb
 from crowdface.exchange.materials import eye_texture_png
 from crowdface.exchange.obj import MTL_NAME, eye_texture_name, mtl_text, obj_text
-from crowdface.exchange.render import render_contact_sheet
+from crowdface.exchange.render import render_contact_sheet, render_lineup
 from crowdface.exchange.usd import write_crowd_usd, write_member_usd
 from crowdface.exchange.topology import LOD_RATIOS, bust_topology, full_topology, landmark_file_for, lod_topology
 from crowdface.geometry.faceshapes import member_shapes
@@ -42,6 +43,7 @@ DEFAULT_FORMATS = ("obj", "glb")
 # Formats that carry the rig and morph targets (FBX is converted from the GLB, by Blender).
 RIGGED_FORMATS = ("glb", "usd", "fbx")
 CONTACT_SHEET_MEMBERS = 16  # a 4 x 4 sheet: enough faces to judge variety at a glance
+LINEUP_MEMBERS = 12  # two rows of six full bodies: builds and heights side by side
 # mm per file unit: OBJ in millimetres; glTF, USD (metersPerUnit 1) and FBX in metres
 UNIT_MM = {"obj": 1.0, "glb": 1000.0, "usd": 1000.0, "fbx": 1000.0}
 USD_CROWD_FILE = "crowd.usda"
@@ -83,13 +85,28 @@ def sample_crowd(spec: CrowdSpec, faces: FaceSettings = FaceSettings(),
             rows = np.array([i for i, (p, s) in enumerate(groups) if group_key(p, s) == key])
             landmarks[rows] = engine.solve(sampled[rows], table.weights, faces.solver, table.mset)
     sampled = stored_array(sampled)
-    return Crowd(spec=spec, faces=faces, base_mesh=base_mesh, measurement_ids=tuple(mset.ids),
-                 base_values=base_values, populations={pid: PopulationRecord.of(pops[pid]) for pid in spec.mix},
-                 norms=norms,
-                 ids=tuple(member_id(d.index, spec.size) for d in draws), sexes=tuple(d.sex for d in draws),
-                 member_populations=tuple(d.population for d in draws), rerolls=np.zeros(len(draws), int),
-                 landmarks=stored_array(landmarks), sampled=sampled, requested=sampled,
-                 achieved=np.full(sampled.shape, np.nan))
+    crowd = Crowd(spec=spec, faces=faces, base_mesh=base_mesh, measurement_ids=tuple(mset.ids),
+                  base_values=base_values, populations={pid: PopulationRecord.of(pops[pid]) for pid in spec.mix},
+                  norms=norms,
+                  ids=tuple(member_id(d.index, spec.size) for d in draws), sexes=tuple(d.sex for d in draws),
+                  member_populations=tuple(d.population for d in draws), rerolls=np.zeros(len(draws), int),
+                  landmarks=stored_array(landmarks), sampled=sampled, requested=sampled,
+                  achieved=np.full(sampled.shape, np.nan))
+    return with_bodies(crowd, pops) if base_mesh.default else crowd
+
+
+def with_bodies(crowd: Crowd, pops) -> Crowd:
+    """Every member's body: its measures drawn given its head (anthropometry.body), then the
+    MakeHuman target weights that shape the mesh to them (geometry.body), faces on top."""
+    norms = {group_key(p, s): body_norms(pops[p], s, crowd.measurement_ids, pops) for p, s in sorted(set(crowd.groups))}
+    requested = np.zeros((len(crowd), len(BODY_IDS)))
+    for key, table in norms.items():
+        rows = np.array([i for i, g in enumerate(crowd.groups) if group_key(*g) == key])
+        head = crowd.norms[key]
+        requested[rows] = draw_bodies(table, crowd.sampled[rows], head.mean, head.sd, crowd.measurement_ids,
+                                      crowd.spec.seed, rows, crowd.rerolls[rows], crowd.spec.truncate_sd)
+    crowd = replace(crowd, body_norms=norms, body_requested=stored_array(requested))
+    return replace(crowd, body_controls=stored_array(crowd.solve_bodies(np.arange(len(crowd)), crowd.body_requested)))
 
 
 def resolve_rig(base_mesh: BaseMeshRef, rig: str | None) -> str:
@@ -165,9 +182,11 @@ class WrittenBatch:
 
     start: int
     achieved: np.ndarray  # (B, M) mm, re-measured on the meshes
+    body_achieved: np.ndarray  # (B, body measures) mm (weight kg), re-measured on the meshes; (B, 0) without bodies
     written: list[Path]
     busts: list[tuple[str, np.ndarray]]  # (id, bust positions float32 mm) for the gallery
     sheet: list[tuple[str, np.ndarray]]  # (label, positions) of the first CONTACT_SHEET_MEMBERS
+    lineup: list[tuple[str, np.ndarray]]  # (label, positions) of the first LINEUP_MEMBERS, full bodies
 
 
 @dataclass(frozen=True)
@@ -241,10 +260,14 @@ class MemberWriter:
     def write(self, start: int, stop: int, files: bool = True) -> WrittenBatch:
         """Deform and measure members start..stop-1 and (with `files`) write their files."""
         crowd, engine = self.crowd, self.crowd.engine
-        positions = engine.deform(crowd.landmarks[start:stop])
+        bodies = crowd.meshes(start, stop)
+        heads = crowd.head_frame(bodies, start)
         rows = np.arange(start, stop)
-        achieved = crowd.measure(engine.landmarks_on(positions), rows)
-        written, busts, sheet = [], [], []
+        achieved = crowd.measure(engine.landmarks_on(bodies), rows)
+        body_achieved = crowd.measure_bodies(bodies)
+        # Head-only files, like the gallery's busts, keep the head where the face put it.
+        positions = heads if crowd.faces.head_only else bodies
+        written, busts, sheet, lineup = [], [], [], []
         rigged = any(f in self.formats for f in RIGGED_FORMATS)
         for k, pos in enumerate(positions):
             i = start + k
@@ -269,10 +292,14 @@ class MemberWriter:
                                                             shapes, look, globe_radius_mm=self.globe_radius_mm))
                     written.append(path)
             if self.gallery:  # only the bust, in float32, for the gallery writer
-                busts.append((member.id, pos[self.bust.vertices].astype(np.float32)))
+                busts.append((member.id, heads[k][self.bust.vertices].astype(np.float32)))
             if self.contact_sheet and i < CONTACT_SHEET_MEMBERS:
-                sheet.append((f"{member.id}  {member.sex[0].upper()}  {member.population}", pos))
-        return WrittenBatch(start, achieved, written, busts, sheet)
+                sheet.append((f"{member.id}  {member.sex[0].upper()}  {member.population}", heads[k]))
+            if self.contact_sheet and crowd.has_bodies and not crowd.faces.head_only and i < LINEUP_MEMBERS:
+                stature, weight = member.body_requested[:2]
+                lineup.append((f"{member.id} {member.sex[0].upper()} {member.population}\n"
+                               f"{stature:.0f} mm, {weight:.1f} kg", bodies[k]))
+        return WrittenBatch(start, achieved, body_achieved, written, busts, sheet, lineup)
 
 
 _WORKER_WRITER: MemberWriter | None = None
@@ -345,7 +372,9 @@ def export_meshes(crowd: Crowd, out_dir: Path, *, formats: list[str], gallery: b
                                    globe_radius_mm=globe, encoding=gallery_encoding,
                                    spill_dir=out_dir) if gallery else None
     sheet_members: list[tuple[str, np.ndarray]] = []
+    lineup_members: list[tuple[str, np.ndarray]] = []
     achieved = np.zeros(crowd.requested.shape)
+    body_achieved = np.zeros(crowd.body_requested.shape)
     t0 = time.perf_counter()
     done = batch_log.done if batch_log else frozenset()
     for batch in writer.run(workers, scheduler, done):
@@ -353,10 +382,12 @@ def export_meshes(crowd: Crowd, out_dir: Path, *, formats: list[str], gallery: b
             batch_log.finished(batch.start)
         rows = np.arange(batch.start, batch.start + len(batch.achieved))
         achieved[rows] = batch.achieved
+        body_achieved[rows] = batch.body_achieved
         written += batch.written
         for k, (name, bust) in enumerate(batch.busts):
             gallery_writer.add(name, bust, looks[batch.start + k])
         sheet_members += batch.sheet
+        lineup_members += batch.lineup
         done = int(rows[-1]) + 1
         progress(Step("faces", done, n, f"faces {done}/{n} ({(time.perf_counter() - t0) / done * 1000:.1f} ms per member, "
                                         "exports included)"))
@@ -400,13 +431,18 @@ def export_meshes(crowd: Crowd, out_dir: Path, *, formats: list[str], gallery: b
         render_contact_sheet(engine, sheet_members, path)
         written.append(path)
         progress(Step("contact sheet", n, n, f"contact sheet of {len(sheet_members)} faces rendered"))
+    if contact_sheet and lineup_members:
+        path = out_dir / LINEUP_FILE
+        render_lineup(engine, lineup_members, path)
+        written.append(path)
+        progress(Step("lineup", n, n, f"lineup of {len(lineup_members)} bodies rendered"))
     residual = np.abs(achieved - crowd.requested)
     exports = ExportRecord(tuple(formats), MESH_DIR, files, round(float(residual.mean()), 4),
                            round(float(residual.max()), 4), rig if rigged else "none", morphs,
                            gallery_encoding, lods if "glb" in formats else 0, gallery_lod)
     progress(Step("meshes", n, n, f"meshes done in {time.perf_counter() - started:.1f} s; |achieved - requested| mean "
                                   f"{residual.mean():.3f} mm, max {residual.max():.2f} mm"))
-    return crowd.with_achieved(achieved, exports), written
+    return crowd.with_achieved(achieved, exports, body_achieved), written
 
 
 def save_with_exports(crowd: Crowd, out_dir: Path) -> None:

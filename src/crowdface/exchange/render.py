@@ -58,11 +58,19 @@ def render_view(positions: np.ndarray, triangles: np.ndarray, yaw_degrees: float
     normals = np.cross(b - a, c - a)
     lengths = np.linalg.norm(normals, axis=1)
     keep = (normals[:, 2] > 0) & (lengths > 0)  # back-face culling: counter-clockwise faces the camera
+    # Smooth (Gouraud) shading: each vertex lit by its area-weighted normal, the light
+    # interpolated across the triangle, so the mesh's facets do not show (a faceted face
+    # reads older and rougher than the surface it stands for).
+    vertex_normals = np.zeros_like(p)
+    for k in range(3):
+        np.add.at(vertex_normals, tri[:, k], normals)
+    vertex_normals /= np.maximum(np.linalg.norm(vertex_normals, axis=1, keepdims=True), 1e-12)
     tri = tri[keep]
-    normals = normals[keep] / lengths[keep, None]
     key = KEY_LIGHT / np.linalg.norm(KEY_LIGHT)
     fill = FILL_LIGHT / np.linalg.norm(FILL_LIGHT)
-    shade = AMBIENT + KEY_WEIGHT * np.clip(normals @ key, 0, 1) + FILL_WEIGHT * np.clip(normals @ fill, 0, 1)
+    lit = (AMBIENT + KEY_WEIGHT * np.clip(vertex_normals @ key, 0, 1)
+           + FILL_WEIGHT * np.clip(vertex_normals @ fill, 0, 1))
+    shade = lit[tri]  # (T, 3): per corner
 
     zbuf, image = _rasterise(sx, sy, depth, tri, shade, size)
     rgb = image[..., None] * np.array(SKIN_TINT)
@@ -87,7 +95,8 @@ _PAIR_CHUNK = 1 << 18
 
 def _rasterise(sx: np.ndarray, sy: np.ndarray, depth: np.ndarray, tri: np.ndarray,
                shade: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
-    """Z-buffer `tri` (already culled) into a (size, size) depth buffer and shade image.
+    """Z-buffer `tri` (already culled) into a (size, size) depth buffer and shade image;
+    `shade` (T, 3) per corner is interpolated across each triangle.
 
     Hand-written on purpose: no maintained pure-numpy rasteriser fits, and the usual
     renderers (pyrender, moderngl, Open3D) need OpenGL or a display, which headless
@@ -95,8 +104,7 @@ def _rasterise(sx: np.ndarray, sy: np.ndarray, depth: np.ndarray, tri: np.ndarra
 
     Every triangle's bounding box is flattened into one sequence of candidate pairs in
     triangle order, processed in fixed-size chunks so memory does not grow with the
-    mesh or the image. The arithmetic is the same expression, in the same order, as the
-    per-triangle loop this replaces, so the output is bit-identical to it.
+    mesh or the image.
     """
     zbuf = np.full(size * size, -np.inf)
     image = np.full(size * size, 0.93)
@@ -159,7 +167,9 @@ def _rasterise(sx: np.ndarray, sy: np.ndarray, depth: np.ndarray, tri: np.ndarra
         # Chunks are in triangle order too, so a later chunk must beat earlier ones strictly.
         win = z_best > zbuf[pix_best]
         zbuf[pix_best[win]] = z_best[win]
-        image[pix_best[win]] = shade[t[best[win]]]
+        chosen = best[win]
+        image[pix_best[win]] = (w0[chosen] * shade[t[chosen], 0] + w1[chosen] * shade[t[chosen], 1]
+                                + w2[chosen] * shade[t[chosen], 2])
     return zbuf.reshape(size, size), image.reshape(size, size)
 
 
@@ -191,11 +201,61 @@ def save_png(image: Image.Image, path: Path) -> None:
     atomic_write_bytes(Path(path), buffer.getvalue())
 
 
-def render_contact_sheet(engine, members: list[tuple[str, np.ndarray]], path: Path, size: int = 220) -> None:
-    """Members (label, positions mm) front and profile, framed alike by the engine's head frame."""
+# Contact-sheet views: 300 px a side shows a face's features (lids, alae, lip line) at
+# about 1.2 px per mm; the 220 px sheet before blurred them.
+CONTACT_SHEET_SIZE = 300
+# Lineup: one square view per member and side, cropped to the body's width (front: arms in
+# MakeHuman's A pose; side: the body's depth), 560 px high: about 3 px per cm of stature.
+LINEUP_SIZE = 560
+LINEUP_CROP = {0.0: 0.62, 90.0: 0.36}
+LINEUP_LABEL_H = 34
+LINEUP_COLUMNS = 6
+
+
+def render_contact_sheet(engine, members: list[tuple[str, np.ndarray]], path: Path,
+                         size: int = CONTACT_SHEET_SIZE) -> None:
+    """Members (label, positions mm) front and profile, framed alike by the engine's head
+    frame, each head brought to the base head's place (a body carries its head up or down)."""
     tris, centre, extent = engine.head_frame
     tiles = []
     for name, positions in members:
+        positions = positions - head_ride(engine, positions)
         views = [render_view(positions, tris, yaw, size=size, centre=centre, extent=extent) for yaw in (0.0, 90.0)]
         tiles.append((name, views))
     save_png(contact_sheet(tiles, columns=4), path)
+
+
+def head_ride(engine, positions: np.ndarray) -> np.ndarray:
+    """(3,) mm: how far a member's head sits from the base head (the mean of its landmarks')."""
+    return (engine.landmarks_on(positions[None])[0] - engine.base_landmarks).mean(axis=0)
+
+
+def render_lineup(engine, members: list[tuple[str, np.ndarray]], path: Path, size: int = LINEUP_SIZE) -> None:
+    """Members (label, positions mm) standing side by side, front and side views at one
+    scale, feet on one floor: what differs in build and height shows as it would in a crowd."""
+    tris = engine.base.skin_triangles
+    floors = [positions[:engine.base.skin_vertex_count, 1].min() for _label, positions in members]
+    tallest = max(p[:engine.base.skin_vertex_count, 1].max() - f for (_l, p), f in zip(members, floors))
+    extent = 0.5 * tallest * (1 + 2 * AUTO_FRAME_MARGIN)
+    tiles = []
+    for (label, positions), floor in zip(members, floors):
+        centre = np.array([0.0, floor + extent - AUTO_FRAME_MARGIN * tallest, 0.0])  # the feet near the bottom
+        views = []
+        for yaw, keep in LINEUP_CROP.items():
+            image = render_view(positions, tris, yaw, size=size, centre=centre, extent=extent)
+            margin = int(size * (1 - keep) / 2)
+            views.append(image.crop((margin, 0, size - margin, size)))
+        tiles.append((label, views))
+    width = sum(v.width for v in tiles[0][1])
+    columns = min(len(tiles), LINEUP_COLUMNS)
+    rows = math.ceil(len(tiles) / columns)
+    height = size + LINEUP_LABEL_H
+    sheet = Image.new("RGB", (width * columns, height * rows), (255, 255, 255))
+    draw = ImageDraw.Draw(sheet)
+    for k, (label, views) in enumerate(tiles):
+        x, y = (k % columns) * width, (k // columns) * height
+        draw.multiline_text((x + 4, y + size + 2), label, fill=(20, 20, 20), spacing=2)
+        for view in views:
+            sheet.paste(view, (x, y))
+            x += view.width
+    save_png(sheet, path)

@@ -46,6 +46,7 @@ from scipy.sparse.csgraph import connected_components
 import scipy.sparse as sp
 from scipy.spatial import ConvexHull
 
+from crowdface.anthropometry.body import BODY_MEASURES, tolerance
 from crowdface.cache import cached_arrays, file_digest, key_of
 from crowdface.errors import CrowdfaceError
 from crowdface.geometry.basemesh import BaseMesh, anny_data_dir, default_mesh_path
@@ -105,11 +106,6 @@ MACRO_LIMIT = 1.0
 MEASURE_LIMIT = 2.0
 # The band about the shoulder joint's depth in which the acromion is sought.
 ACROMION_PLANE_MM = 15.0
-# What the solve weighs a miss by: the issue's tolerances (stature 2 mm, circumferences 1 %,
-# breadths and lengths 2 mm; weight 1 %, by analogy with the girths), so each measure's miss
-# counts in units of what it may miss by.
-TOLERANCE_MM = 2.0
-TOLERANCE_FRACTION = 0.01
 # The controls' own cost, per unit weight, against measures weighed in tolerances: small, so
 # that it only picks among controls the measures leave free.
 CONTROL_PRIOR = 0.05
@@ -120,38 +116,6 @@ CONTROL_LIMITS = np.array([MACRO_LIMIT if name in ("height", "weight", "muscle")
 # (a symmetric mesh has mirror vertices at exactly the reference height, which would split
 # the ring); far below any measurement's precision.
 SECTION_EPSILON_MM = 1e-3
-
-
-@dataclass(frozen=True)
-class BodyMeasure:
-    id: str
-    unit: str  # "mm" or "kg"
-    kind: str  # "length", "girth" or "mass": how its tolerance is counted
-    how: str  # how it is taken on the mesh
-
-
-BODY_MEASURES = (
-    BodyMeasure("stature", "mm", "length", "highest skin point above the soles"),
-    BodyMeasure("weight", "kg", "mass", "skin volume x 980 kg/m^3 (anny's convention; derived)"),
-    BodyMeasure("chest_circumference", "mm", "girth",
-                "convex hull of the trunk's section through the nipples (the breast's most forward point)"),
-    BodyMeasure("waist_circumference", "mm", "girth", "convex hull of anny's waist loop at the navel"),
-    BodyMeasure("hip_circumference", "mm", "girth",
-                "convex hull of the section through the buttocks' most backward point"),
-    BodyMeasure("biacromial_breadth", "mm", "length", "skin points straight above the shoulder joints"),
-    BodyMeasure("crotch_height", "mm", "length", "lowest midline skin point of the trunk above the soles"),
-    BodyMeasure("arm_length", "mm", "length", "acromion to the skin nearest the elbow, then the wrist joint"),
-    BodyMeasure("neck_circumference", "mm", "girth",
-                "convex hull of the neck's section at the height of MakeHuman's neck joint"),
-    BodyMeasure("foot_length", "mm", "length", "heel to toe tip along the foot's axis, left foot"),
-)
-BODY_IDS = tuple(m.id for m in BODY_MEASURES)
-
-
-def tolerance(values: np.ndarray) -> np.ndarray:
-    """(..., B) what each measure may miss by, in its unit: 2 mm for lengths, 1 % otherwise."""
-    kinds = np.array([m.kind for m in BODY_MEASURES])
-    return np.where(kinds == "length", TOLERANCE_MM, TOLERANCE_FRACTION * np.abs(values))
 
 
 def read_gz_target(path) -> tuple[np.ndarray, np.ndarray]:

@@ -22,6 +22,7 @@ import numpy as np
 
 from crowdface.anthropometry.landmark_model import Eyes, LandmarkStructure
 from crowdface.anthropometry.measurements import MeasurementSet, load_measurement_set
+from crowdface.cache import bytes_digest
 from crowdface.errors import CrowdfaceError
 from crowdface.geometry.basemesh import BaseMesh, load_base_mesh
 from crowdface.geometry.eyes import ADULT_GLOBE_RADIUS_MM, eyeballs, slide_lids
@@ -56,7 +57,8 @@ class SolverWeights:
 
 @dataclass(frozen=True)
 class MemberGeometry:
-    """One member's solved face: landmarks (L, 3) mm, mesh (V, 3) mm, achieved values (M,) mm."""
+    """One member's solved face: landmarks (L, 3) mm, mesh (V, 3) mm (on a body: moved so that
+    its landmarks are `landmarks`, engine.head_frame_of), achieved values (M,) mm."""
 
     landmarks: np.ndarray
     positions: np.ndarray
@@ -109,6 +111,28 @@ class FaceEngine:
         """Meshes (N, V, 3) mm for landmarks (N, L, 3) mm: the rig, then the lids onto the globes."""
         return slide_lids(self.rig.deform_batch(landmarks), self.eyeballs)
 
+    def deform_with(self, landmarks: np.ndarray, offsets: np.ndarray | None) -> np.ndarray:
+        """Meshes (N, V, 3) mm for landmarks (N, L, 3) mm on a base shaped by `offsets` (N, V,
+        3) mm (a body, geometry.body): the offsets, then the rig, which puts every landmark
+        where `landmarks` has it, moved by the mean motion the offsets gave the landmarks (the
+        head rides on the body; a translation changes no measurement), then the lids; the
+        whole stands with its soles on the base mesh's floor (`ground_mm`)."""
+        if offsets is None:
+            return self.deform(landmarks)
+        moved = self.landmarks_on(offsets)
+        ride = moved.mean(axis=1, keepdims=True)
+        meshes = slide_lids(self.rig.deform_batch(landmarks + ride - moved) + offsets, self.eyeballs)
+        # The soles back on the base mesh's floor (a body's targets move its feet too).
+        meshes[..., 1] += self.ground_mm - meshes[:, :self.base.skin_vertex_count, 1].min(axis=1)[:, None]
+        return meshes
+
+    def head_frame_of(self, meshes: np.ndarray, landmarks: np.ndarray) -> np.ndarray:
+        """Meshes (N, V, 3) moved so that their landmarks' mean is that of `landmarks` (N, L, 3):
+        a body-borne head back where its face's landmarks are (busts, contact sheets, the
+        studio), a translation only."""
+        ride = (self.landmarks_on(meshes) - landmarks).mean(axis=1, keepdims=True)
+        return meshes - ride
+
     def deform_head(self, landmarks: np.ndarray) -> np.ndarray:
         """Only the vertices the rig moves (`rig.moving`: head, neck, eyes, teeth), (N, K, 3) mm
         in float32, lids slid as in `deform`: what a real-time consumer of the heads needs,
@@ -124,20 +148,24 @@ class FaceEngine:
 
     def member_geometry(self, landmarks: np.ndarray, mset: MeasurementSet,
                         requested: np.ndarray | None = None, weights: SolverWeights | None = None,
-                        mode: str = "joint") -> MemberGeometry:
-        """One member's face (mm): its landmarks deformed, or, given `requested` values, the face
-        solved from those landmarks to meet them. Recent answers are reused (the studio asks
-        for one member's face several times per edit)."""
+                        mode: str = "joint", offsets: np.ndarray | None = None) -> MemberGeometry:
+        """One member's face (mm): its landmarks deformed (on a base shaped by `offsets` (V, 3)
+        mm, its body: `deform_with`), or, given `requested` values, the face solved from those
+        landmarks to meet them. Recent answers are reused (the studio asks for one member's
+        face several times per edit)."""
         landmarks = np.asarray(landmarks, dtype=float)
         key = (landmarks.tobytes(), mset.definitions, None if requested is None else
-               (mode, weights.key(), np.asarray(requested, dtype=float).tobytes()))
+               (mode, weights.key(), np.asarray(requested, dtype=float).tobytes()),
+               None if offsets is None else bytes_digest(np.ascontiguousarray(offsets).tobytes(), 16))
         hit = self._recent.get(key)
         if hit is not None:
             self._recent.move_to_end(key)
             return hit
         if requested is not None:
             landmarks = self.solve(np.asarray(requested, dtype=float)[None], weights, mode, mset, landmarks[None])[0]
-        positions = self.deform(landmarks[None])
+        positions = self.deform_with(landmarks[None], None if offsets is None else offsets[None])
+        if offsets is not None:
+            positions = self.head_frame_of(positions, landmarks[None])
         geometry = MemberGeometry(landmarks, positions[0], self.measure_meshes(positions, mset)[0])
         for array in (geometry.landmarks, geometry.positions, geometry.achieved):
             array.flags.writeable = False  # shared between callers

@@ -53,11 +53,14 @@ def measure_morphs(crowd, i: int, positions_mm: np.ndarray, measurement_ids=None
         sd = np.full(len(mset.ids), FREE_SD_MM)
         sd[col] = table.weights.sd[col]
         landmarks.append(solver.solve(target[None], sd, exact, exact, start=start)[0])
+    # Each morph is the face's change alone, the same on any body (the rig is linear in the
+    # landmarks; a body only adds its offsets under both), added to the member's own mesh.
     morphed = engine.deform(np.array(landmarks))
-    values = engine.measure_meshes(morphed, mset)
+    unmorphed = engine.deform(start)[0]
+    values = engine.measure_meshes(positions_mm[None] + (morphed - unmorphed), mset)
     out = []
     for k, (mid, col) in enumerate(zip(ids, columns)):
-        delta = morphed[k] - positions_mm
+        delta = morphed[k] - unmorphed
         moved = np.where(np.abs(delta).max(axis=1) > MORPH_ZERO_MM)[0]
         change = values[k] - rest_values
         others = np.delete(np.abs(change), col)
