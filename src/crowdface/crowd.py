@@ -537,8 +537,8 @@ class Crowd:
             for start in range(0, len(mine), BATCH):
                 chunk = mine[start:start + BATCH]
 
-                def face(offsets, chunk=chunk):
-                    return self.engine.deform_with(landmarks[chunk], offsets)
+                def face(offsets, rows, chunk=chunk):
+                    return self.engine.deform_with(landmarks[chunk[rows]], offsets)
 
                 controls[chunk], _reached = self.body.solve(sex, requested[chunk], face)
         return controls

@@ -15,7 +15,8 @@ import numpy as np
 from crowdface.anthropometry.populations import complete_norms, load_populations
 from crowdface.anthropometry.sampling import CrowdSampler
 from crowdface.anthropometry.streams import MEASURE_STREAM, MemberStreams
-from crowdface.crowd import STORED_DECIMALS, Crowd, NormTable, stored, stored_array
+from crowdface.anthropometry.body import BODY_IDS, BODY_MEASURES, draw_bodies
+from crowdface.crowd import STORED_DECIMALS, Crowd, NormTable, group_key, stored, stored_array
 from crowdface.errors import CrowdfaceError
 
 # No face is meant beyond these. The largest norm shipped, v-gn of NIOSH African-American
@@ -23,13 +24,16 @@ from crowdface.errors import CrowdfaceError
 MAX_MEASURE_MM = 500.0
 # A dragged landmark stays within 10 m of the base mesh's origin (the feet); a farther one is no drag.
 MAX_COORDINATE_MM = 10_000.0
+# An edit asks for a face within 4 SD of the member's own norms, the plausible range issue 9
+# sets as the default: the samplers stop at 3 SD, and beyond 4 the rig tears lips and chin.
+PLAUSIBLE_SD = 4.0
 
 
 def _with_requested(crowd: Crowd, i: int, requested: np.ndarray, **changes) -> Crowd:
     requested = stored_array(requested)
     geometry = crowd.geometry(i, requested)
-    return crowd.with_member(i, landmarks=stored_array(geometry.landmarks), requested=requested,
-                             achieved=stored_array(geometry.achieved), **changes)
+    return _reshaped(crowd.with_member(i, landmarks=stored_array(geometry.landmarks), requested=requested,
+                                       achieved=stored_array(geometry.achieved), **changes), i)
 
 
 def _with_landmarks(crowd: Crowd, i: int, landmarks: np.ndarray, **changes) -> Crowd:
@@ -41,7 +45,81 @@ def _with_landmarks(crowd: Crowd, i: int, landmarks: np.ndarray, **changes) -> C
     if (requested <= 0).any():
         bad = [crowd.measurement_ids[k] for k in np.where(requested <= 0)[0]]
         raise CrowdfaceError(f"that face would measure {', '.join(bad[:3])} as zero or less: not a face")
-    return at.with_member(i, requested=requested, achieved=stored_array(geometry.achieved), **changes)
+    return _reshaped(at.with_member(i, requested=requested, achieved=stored_array(geometry.achieved), **changes), i)
+
+
+def _reshaped(crowd: Crowd, i: int, body_requested: np.ndarray | None = None) -> Crowd:
+    """Member i's body solved again for its face (a new head changes the stature) and its
+    body values (`body_requested`, default its own), and measured on the mesh."""
+    if not crowd.has_bodies:
+        return crowd
+    requested = crowd.body_requested[i] if body_requested is None else stored_array(body_requested)
+    controls = stored_array(crowd.solve_bodies([i], requested[None])[0])
+    at = crowd.with_member(i, body_requested=requested, body_controls=controls)
+    achieved = at.measure_bodies(at.meshes(i, i + 1))[0]
+    return at.with_member(i, body_achieved=stored_array(achieved))
+
+
+def _body_drawn(crowd: Crowd, i: int, head_values: np.ndarray, rerolls: int) -> np.ndarray:
+    """Member i's body values (B,) as draw number `rerolls` makes them, given its head."""
+    key = group_key(crowd.member_populations[i], crowd.sexes[i])
+    head = crowd.norms[key]
+    return stored_array(draw_bodies(crowd.body_norms[key], np.asarray(head_values)[None], head.mean, head.sd,
+                                    crowd.measurement_ids, crowd.spec.seed, [i], rerolls, crowd.spec.truncate_sd)[0])
+
+
+def checked_body_value(body_id: str, value) -> float:
+    """A requested body value: a finite positive number (mm; weight in kg)."""
+    if body_id not in BODY_IDS:
+        raise CrowdfaceError(f"unknown body measure '{body_id}' (use one of {', '.join(BODY_IDS)})")
+    unit = BODY_MEASURES[BODY_IDS.index(body_id)].unit
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
+        raise CrowdfaceError(f"{body_id}: {value!r} is not a number of {unit}")
+    value = float(value)
+    if not np.isfinite(value) or stored(value) <= 0:
+        raise CrowdfaceError(f"{body_id}: {value} is not a positive number of {unit}")
+    return stored(value)
+
+
+def body_within_norms(crowd: Crowd, member_id: str, values: dict[str, float],
+                      limit_sd: float = PLAUSIBLE_SD) -> tuple[dict[str, float], dict[str, str]]:
+    """Body `values` limited to mean +/- limit_sd SD of the member's body norms, with notes."""
+    i = crowd.index_of(member_id)
+    if not crowd.has_bodies:
+        raise CrowdfaceError("this crowd has no bodies (an older crowd file or a custom base mesh)")
+    norms = crowd.member(i).body_norms
+    kept, notes = {}, {}
+    for bid, value in values.items():
+        value = checked_body_value(bid, value)
+        k = BODY_IDS.index(bid)
+        unit = BODY_MEASURES[k].unit
+        low = max(float(norms.mean[k] - limit_sd * norms.sd[k]), 10.0 ** -STORED_DECIMALS)
+        high = float(norms.mean[k] + limit_sd * norms.sd[k])
+        kept[bid] = min(max(value, low), high)
+        if kept[bid] != value:
+            notes[bid] = (f"{bid}: {value:g} {unit} is beyond {limit_sd:g} SD of the norm "
+                          f"({norms.mean[k]:.1f} +/- {norms.sd[k]:.1f} {unit}); limited to {kept[bid]:.1f} {unit}")
+    return kept, notes
+
+
+def set_body(crowd: Crowd, member_id: str, values: dict[str, float]) -> Crowd:
+    """Set body values (mm, weight kg) of one member: its body is solved again to meet them."""
+    i = crowd.index_of(member_id)
+    if not crowd.has_bodies:
+        raise CrowdfaceError("this crowd has no bodies (an older crowd file or a custom base mesh)")
+    row = np.array(crowd.body_requested[i])
+    for bid, value in values.items():
+        value = checked_body_value(bid, value)
+        row[BODY_IDS.index(bid)] = value
+    return _reshaped(crowd, i, row)
+
+
+def _with_body_drawn(crowd: Crowd, i: int, head_values: np.ndarray, rerolls: int) -> Crowd:
+    """The crowd with member i's body values as its draw makes them (solved by the face edit
+    that follows)."""
+    if not crowd.has_bodies:
+        return crowd
+    return crowd.with_member(i, body_requested=_body_drawn(crowd, i, head_values, rerolls))
 
 
 def checked_length(measurement_id: str, value) -> float:
@@ -66,10 +144,6 @@ def requested_row(crowd: Crowd, i: int, values: dict[str, float]) -> np.ndarray:
         row[crowd.column(mid)] = checked_length(mid, value)
     return row
 
-
-# An edit asks for a face within 4 SD of the member's own norms, the plausible range issue 9
-# sets as the default: the samplers stop at 3 SD, and beyond 4 the rig tears lips and chin.
-PLAUSIBLE_SD = 4.0
 
 
 def within_norms(crowd: Crowd, member_id: str, values: dict[str, float],
@@ -103,7 +177,8 @@ def _as_drawn(crowd: Crowd, i: int, landmarks: np.ndarray, values: np.ndarray, *
     if crowd.spec.sampler == "gaussian":
         return _with_landmarks(crowd, i, landmarks, **changes)
     at = crowd.with_member(i, landmarks=stored_array(landmarks))
-    return at.with_member(i, requested=stored_array(values), achieved=stored_array(at.geometry(i).achieved), **changes)
+    return _reshaped(at.with_member(i, requested=stored_array(values), achieved=stored_array(at.geometry(i).achieved),
+                                    **changes), i)
 
 
 def _sampler(crowd: Crowd, sampler: str | None = None) -> CrowdSampler:
@@ -149,6 +224,7 @@ def reset_member(crowd: Crowd, member_id: str, ids: list[str] | None = None) -> 
         crowd.mset.get(mid)
     if ids is None:
         landmarks, _values = _drawn(crowd, i, int(crowd.rerolls[i]))
+        crowd = _with_body_drawn(crowd, i, crowd.sampled[i], int(crowd.rerolls[i]))
         return _as_drawn(crowd, i, landmarks, crowd.sampled[i])
     reset = np.isin(crowd.measurement_ids, ids)
     return _with_requested(crowd, i, np.where(reset, crowd.sampled[i], crowd.requested[i]))
@@ -173,6 +249,7 @@ def reroll_member(crowd: Crowd, member_id: str, locked: list[str]) -> Crowd:
     else:
         landmarks, values = _drawn(crowd, i, rerolls)
     sampled = np.where(keep, crowd.sampled[i], stored_array(values))
+    crowd = _with_body_drawn(crowd, i, sampled, rerolls)
     if not keep.any():
         return _as_drawn(crowd, i, landmarks, sampled, sampled=sampled, rerolls=rerolls)
     fresh = crowd.with_member(i, landmarks=stored_array(landmarks), requested=stored_array(values), rerolls=rerolls)

@@ -34,11 +34,14 @@ from crowdface.errors import CrowdfaceError
 # face's MEASURE_STREAM + rerolls, so no number of re-rolls makes the two share a stream.
 BODY_STREAM = 0x424F4459  # "BODY"
 DEFAULT_BODY_REFERENCE = "ansur2-white"
-# What the solve weighs a miss by: the issue's tolerances (stature 2 mm, circumferences 1 %,
-# breadths and lengths 2 mm; weight 1 %, by analogy with the girths), so each measure's miss
-# counts in units of what it may miss by.
+# What a body measure may miss by (the issue's tolerances: stature, breadths and lengths
+# 2 mm, circumferences 1 %), and what the body solve weighs a miss in. Weight has no such
+# bound: a mesh whose girths and lengths are fixed leaves its volume little room, so weight
+# is met where MakeHuman's body allows; its 3 % (2 kg on 68 kg) only keeps it from pulling
+# the measures above off their tolerances.
 TOLERANCE_MM = 2.0
 TOLERANCE_FRACTION = 0.01
+WEIGHT_TOLERANCE_FRACTION = 0.03
 
 @dataclass(frozen=True)
 class BodyMeasure:
@@ -67,9 +70,11 @@ BODY_IDS = tuple(m.id for m in BODY_MEASURES)
 
 
 def tolerance(values: np.ndarray) -> np.ndarray:
-    """(..., B) what each measure may miss by, in its unit: 2 mm for lengths, 1 % otherwise."""
+    """(..., B) what each measure may miss by, in its unit: 2 mm for lengths, 1 % for girths,
+    3 % for weight."""
     kinds = np.array([m.kind for m in BODY_MEASURES])
-    return np.where(kinds == "length", TOLERANCE_MM, TOLERANCE_FRACTION * np.abs(values))
+    fraction = np.where(kinds == "mass", WEIGHT_TOLERANCE_FRACTION, TOLERANCE_FRACTION)
+    return np.where(kinds == "length", TOLERANCE_MM, fraction * np.abs(values))
 
 
 

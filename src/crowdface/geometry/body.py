@@ -109,7 +109,11 @@ ACROMION_PLANE_MM = 15.0
 # The controls' own cost, per unit weight, against measures weighed in tolerances: small, so
 # that it only picks among controls the measures leave free.
 CONTROL_PRIOR = 0.05
-SOLVE_ITERATIONS = 12
+# Iterations stop when every measure is within a tenth of its tolerance (what a stored
+# weight's rounding, 1e-4, and the export's float32 then leave well inside it), or after 20:
+# on 120 ANSUR II records (60 per sex) every one met every tolerance within 20.
+SOLVE_ITERATIONS = 20
+SOLVE_GOAL = 0.1
 CONTROL_LIMITS = np.array([MACRO_LIMIT if name in ("height", "weight", "muscle") else MEASURE_LIMIT
                            for name in CONTROLS])
 # A section is cut this far above its reference vertex, so that no vertex lies in its plane
@@ -282,12 +286,19 @@ class BodyShaper:
         return out
 
     def volume(self, meshes: np.ndarray) -> np.ndarray:
-        """(N,) mm^3 enclosed by the skin (divergence theorem about each mesh's centroid, so the
-        few open rims, at the eyes and mouth, cost little)."""
+        """(N,) mm^3 enclosed by the skin: the divergence theorem, sum of a . (b x c) / 6 over
+        its triangles, about each mesh's centroid (so the few open rims, at the eyes and
+        mouth, cost little). Written per coordinate on (N, T) arrays: np.cross on (N, T, 3)
+        gathers took ten times as long."""
         tris = self.skin_tris
-        c = meshes[:, :self.base.skin_vertex_count].mean(axis=1, keepdims=True)
-        a, b, d = (meshes[:, tris[:, k]] - c for k in range(3))
-        return np.abs(np.einsum("ntc,ntc->n", np.cross(a, b), d) / 6.0)
+        skin = meshes[:, :self.base.skin_vertex_count]
+        c = skin.mean(axis=1)
+        x, y, z = (skin[..., k] - c[:, k:k + 1] for k in range(3))
+        ax, ay, az = x[:, tris[:, 0]], y[:, tris[:, 0]], z[:, tris[:, 0]]
+        bx, by, bz = x[:, tris[:, 1]], y[:, tris[:, 1]], z[:, tris[:, 1]]
+        cx, cy, cz = x[:, tris[:, 2]], y[:, tris[:, 2]], z[:, tris[:, 2]]
+        det = ax * (by * cz - bz * cy) + ay * (bz * cx - bx * cz) + az * (bx * cy - by * cx)
+        return np.abs(det.sum(axis=1) / 6.0)
 
     # ------------------------------------------------------------ the shape
 
@@ -313,7 +324,9 @@ class BodyShaper:
         split = np.zeros((len(controls), 2 * len(CONTROLS)))
         split[:, 0::2] = np.maximum(-controls, 0)
         split[:, 1::2] = np.maximum(controls, 0)
-        return self.sex_shape(sex)[None] + np.einsum("nk,kvc->nvc", split, self._controls(sex))
+        targets = self._controls(sex)
+        # One BLAS product over the flattened targets (an einsum over (k, v, c) ran 10x slower).
+        return self.sex_shape(sex)[None] + (split @ targets.reshape(len(targets), -1)).reshape(len(split), -1, 3)
 
     @lru_cache(maxsize=2)
     def jacobian(self, sex: str) -> tuple[np.ndarray, np.ndarray]:
@@ -331,22 +344,42 @@ class BodyShaper:
 
     def solve(self, sex: str, targets: np.ndarray, face=None) -> tuple[np.ndarray, np.ndarray]:
         """Signed control weights (N, C) and the body measures (N, B) they reach, for body
-        values (N, B). `face(offsets) -> meshes` finishes a mesh (the face rig); without it
-        the base head is used. Chord iterations: the sex's Jacobian, each step corrected by
-        the measures of the mesh itself."""
+        values (N, B). `face(offsets, rows) -> meshes` finishes the meshes of members `rows`
+        (the face rig); without it the base head is used. Quasi-Newton iterations from the
+        sex's Jacobian, each step measured on the mesh itself, until every measure is within
+        SOLVE_GOAL of its tolerance (or SOLVE_ITERATIONS)."""
         targets = np.atleast_2d(np.asarray(targets, dtype=float))
-        m0, J = self.jacobian(sex)
-        finish = face or (lambda offsets: self.base.positions[None] + offsets)
-        c = np.zeros((len(targets), len(CONTROLS)))
-        reached = np.repeat(m0[None], len(targets), axis=0)
+        m0, J0 = self.jacobian(sex)
+        finish = face or (lambda offsets, rows: self.base.positions[None] + offsets)
+        n = len(targets)
+        c = np.zeros((n, len(CONTROLS)))
+        reached = np.repeat(m0[None], n, axis=0)
+        prior = CONTROL_PRIOR * np.eye(len(CONTROLS))
+        J = np.repeat(J0[None], n, axis=0)  # (N, B, C), each member's own from here
+        scale = 1.0 / tolerance(targets)  # (N, B)
         for _ in range(SOLVE_ITERATIONS):
-            for i in range(len(targets)):
-                scale = 1.0 / tolerance(targets[i])
-                A = np.vstack([J * scale[:, None], CONTROL_PRIOR * np.eye(len(CONTROLS))])
-                rhs = np.r_[(targets[i] - reached[i]) * scale + (J * scale[:, None]) @ c[i],
-                            np.zeros(len(CONTROLS))]
-                c[i] = lsq_linear(A, rhs, bounds=(-CONTROL_LIMITS, CONTROL_LIMITS)).x
-            reached = self.measure(finish(self.offsets(sex, c)))
+            rows = np.flatnonzero((np.abs(targets - reached) * scale > SOLVE_GOAL).any(axis=1))
+            if not len(rows):
+                break
+            A = J[rows] * scale[rows, :, None]  # (n, B, C)
+            rhs = (targets[rows] - reached[rows]) * scale[rows] + np.einsum("nbc,nc->nb", A, c[rows])
+            # The regularised normal equations of every member at once; a member whose answer
+            # leaves the controls' range is solved again with the bounds (scipy's lsq_linear).
+            normal = np.einsum("nbc,nbd->ncd", A, A) + prior.T @ prior
+            c_new = np.linalg.solve(normal, np.einsum("nbc,nb->nc", A, rhs)[..., None])[..., 0]
+            for k in np.flatnonzero((np.abs(c_new) > CONTROL_LIMITS).any(axis=1)):
+                c_new[k] = lsq_linear(np.vstack([A[k], prior]), np.r_[rhs[k], np.zeros(len(CONTROLS))],
+                                      bounds=(-CONTROL_LIMITS, CONTROL_LIMITS)).x
+            step = c_new - c[rows]
+            now = self.measure(finish(self.offsets(sex, c_new), rows))
+            # Broyden's update (Broyden 1965, Math. Comp. 19: 577-593): each member's Jacobian
+            # takes the change its step really made, so targets that act together (macro
+            # height with the leg and neck lengths) stop pulling the iteration round in circles.
+            norm = np.einsum("nc,nc->n", step, step)
+            moved = norm > 1e-12
+            update = (now - reached[rows] - np.einsum("nbc,nc->nb", J[rows], step))[:, :, None] * step[:, None, :]
+            J[rows[moved]] += update[moved] / norm[moved, None, None]
+            c[rows], reached[rows] = c_new, now
         return c, reached
 
 
