@@ -293,15 +293,18 @@ def corners_by_uv(obj: Obj, mesh: GlbMesh) -> tuple[np.ndarray, np.ndarray]:
 
 
 def check_against_obj(mesh: GlbMesh, obj: Obj, src_v: np.ndarray, src_vt: np.ndarray, offset_m: float,
-                      tol_m: float, grid_offset: bool) -> np.ndarray:
+                      tol_m: float, grid_offset: bool, head_frame: bool = False) -> np.ndarray:
     """Positions and UVs of `mesh` against the OBJ corners they came from; returns the
-    horizontal offset of the mesh (non-zero only where a gallery lays busts on a grid)."""
+    horizontal offset of the mesh (non-zero only where a gallery lays busts on a grid).
+    `head_frame`: the mesh is a bust of a full-body OBJ, its head brought back where its face
+    put it (a body carries the head up or down), so it may also sit higher or lower."""
     expected = obj.v[src_v] / 1000.0 + np.array([0.0, offset_m, 0.0])
     diff = mesh.positions - expected
     shift = np.zeros(3)
     if grid_offset:
-        # The grid cell is not recorded anywhere; it must at least be one rigid horizontal shift.
-        shift[[0, 2]] = (diff.max(axis=0)[[0, 2]] + diff.min(axis=0)[[0, 2]]) / 2
+        # The grid cell is not recorded anywhere; it must at least be one rigid shift.
+        axes = [0, 1, 2] if head_frame else [0, 2]
+        shift[axes] = (diff.max(axis=0)[axes] + diff.min(axis=0)[axes]) / 2
     err = np.abs(diff - shift).max()
     assert err <= tol_m, f"{mesh.name}: positions differ from the OBJ by up to {err * 1e6:.2f} um"
     expected_uv = np.c_[obj.vt[src_vt, 0], 1.0 - obj.vt[src_vt, 1]]
@@ -336,7 +339,8 @@ def test_gallery_positions_and_uvs_match_obj(crowd):
         else:
             assert not crowd.head_only, "a head-only crowd's gallery should hold the same bust as its OBJs"
             src_v, src_vt = corners_by_uv(obj, mesh)
-        shifts.append(check_against_obj(mesh, obj, src_v, src_vt, offset, GALLERY_TOL_M, grid_offset=True))
+        shifts.append(check_against_obj(mesh, obj, src_v, src_vt, offset, GALLERY_TOL_M, grid_offset=True,
+                                        head_frame=not crowd.head_only))
     shifts = np.array(shifts)
     gaps = np.linalg.norm(shifts[:, None, [0, 2]] - shifts[None, :, [0, 2]], axis=2)
     np.fill_diagonal(gaps, np.inf)

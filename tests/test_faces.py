@@ -181,7 +181,10 @@ def test_glb_is_metres_and_gallery_shares_buffers(small_crowd):
     restored = q + np.array(node["translation"])
     single = glb_accessor(gltf, blob, gltf["meshes"][0]["primitives"][0]["attributes"]["POSITION"])
     assert restored[:, 1].min() > 1.3  # busts stand at head height
-    assert abs(restored[:, 1].max() - single[:, 1].max()) < 1e-5
+    # ... where the member's face put its head: its body's ride (up for the tall) taken off.
+    body = doc.meshes(0, 1)
+    ride_m = float((body - doc.head_frame(body, 0))[0, 0, 1]) / 1000.0
+    assert abs(restored[:, 1].max() - (single[:, 1].max() - ride_m)) < 1e-5
 
 
 def test_crowd_records_what_its_meshes_measure(small_crowd):
@@ -302,7 +305,8 @@ def test_exported_members_have_no_folds_and_open_eyes(small_crowd, engine):
 
     out, doc = small_crowd
     meshes = np.array([read_obj(out / "meshes" / f"{member_id}.obj").positions for member_id in doc.ids])
-    assert not engine.flipped(meshes).any()
+    # Judged against each member's body with the base face: what the face rig did.
+    assert not engine.flipped(meshes, doc.rest_meshes(0, len(doc))).any()
     assert penetration_mm(meshes, engine.eyeballs).max() == 0.0
 
 
@@ -320,8 +324,8 @@ def test_members_to_3_sd_of_every_population_do_not_fold(engine):
         for sex in pop.sexes:
             crowd = sample_crowd(CrowdSpec(name="folds", size=20, female_percent=female[sex], mix={pop_id: 100},
                                            seed=31, truncate_sd=3.0))
-            for _start, meshes in crowd.mesh_batches():
-                assert not engine.flipped(meshes).any(), (pop_id, sex)
+            for start, meshes in crowd.mesh_batches():
+                assert not engine.flipped(meshes, crowd.rest_meshes(start, start + len(meshes))).any(), (pop_id, sex)
                 assert penetration_mm(meshes, engine.eyeballs).max() == 0.0, (pop_id, sex)
             k = MSET.ids.index("ps-pi_l")
             assert crowd.requested[:, k].min() > 0.5 * crowd.norms_of(0).mean[k], (pop_id, sex)

@@ -12,7 +12,8 @@ from crowdface.exchange.render import render_view, rotation_y
 
 def reference_render_view(positions, triangles, yaw_degrees=0.0, size=256, centre=None, extent=None,
                           markers=None):
-    """The original per-triangle loop, kept verbatim so the fast path has a fixed oracle."""
+    """The original per-triangle loop, kept as the fast path's oracle; its lighting is smooth
+    (each vertex lit by its area-weighted normal, the light interpolated across the triangle)."""
     rot = rotation_y(yaw_degrees)
     used = np.unique(triangles)
     if centre is None:
@@ -30,13 +31,17 @@ def reference_render_view(positions, triangles, yaw_degrees=0.0, size=256, centr
     normals = np.cross(b - a, c - a)
     lengths = np.linalg.norm(normals, axis=1)
     keep = (normals[:, 2] > 0) & (lengths > 0)
+    vertex_normals = np.zeros_like(p)
+    for k in range(3):
+        np.add.at(vertex_normals, tri[:, k], normals)
+    vertex_normals /= np.maximum(np.linalg.norm(vertex_normals, axis=1, keepdims=True), 1e-12)
     tri = tri[keep]
-    normals = normals[keep] / lengths[keep, None]
     key = np.array([-0.4, 0.5, 0.77])
     key /= np.linalg.norm(key)
     fill = np.array([0.6, 0.1, 0.8])
     fill /= np.linalg.norm(fill)
-    shade = 0.18 + 0.62 * np.clip(normals @ key, 0, 1) + 0.25 * np.clip(normals @ fill, 0, 1)
+    lit = 0.18 + 0.62 * np.clip(vertex_normals @ key, 0, 1) + 0.25 * np.clip(vertex_normals @ fill, 0, 1)
+    shade = lit[tri]
 
     zbuf = np.full((size, size), -np.inf)
     image = np.full((size, size), 0.93)
@@ -66,7 +71,7 @@ def reference_render_view(positions, triangles, yaw_degrees=0.0, size=256, centr
         region = zbuf[rows, cols]
         win = inside & (z > region)
         zbuf[rows[win], cols[win]] = z[win]
-        image[rows[win], cols[win]] = shade[i]
+        image[rows[win], cols[win]] = w0[win] * shade[i, 0] + w1[win] * shade[i, 1] + w2[win] * shade[i, 2]
     rgb = np.stack([image * 0.95, image * 0.86, image * 0.80], axis=-1)
     img = Image.fromarray((np.clip(rgb, 0, 1) * 255).astype(np.uint8), "RGB")
     if markers is not None and len(markers):
@@ -151,10 +156,11 @@ def test_exact_depth_tie_goes_to_the_earlier_triangle(chunk, monkeypatch):
     depth = np.array([0.25, 0.25, 0.25])
     tris = np.array([[0, 1, 2], [0, 1, 2]])
     for shades in ([0.3, 0.7], [0.7, 0.3]):
-        zbuf, image = render._rasterise(sx, sy, depth, tris, np.array(shades), 32)
+        per_corner = np.repeat(np.array(shades)[:, None], 3, axis=1)  # flat: every corner lit alike
+        zbuf, image = render._rasterise(sx, sy, depth, tris, per_corner, 32)
         drawn = np.isfinite(zbuf)
         assert drawn.sum() > 100
-        assert np.all(image[drawn] == shades[0])
+        assert np.allclose(image[drawn], shades[0], atol=1e-12)
 
 
 def test_back_faces_are_culled():

@@ -518,16 +518,24 @@ class Crowd:
             return meshes
         return self.engine.head_frame_of(meshes, self.landmarks[start:start + len(meshes)])
 
+    def rest_meshes(self, start: int, stop: int) -> np.ndarray | None:
+        """Members start..stop-1's bodies with the base mesh's face (what a body alone made:
+        the reference a face's folds are judged against); None without bodies."""
+        if not self.has_bodies:
+            return None
+        return self.meshes(start, stop, np.repeat(self.engine.base_landmarks[None], stop - start, axis=0))
+
     def mesh_batches(self):
         """(first member index, meshes (B, V, 3) mm) of every member, B at a time, so a large
         crowd never holds all its meshes at once."""
         for start in range(0, len(self), BATCH):
             yield start, self.meshes(start, min(start + BATCH, len(self)))
 
-    def solve_bodies(self, rows, requested: np.ndarray, landmarks: np.ndarray | None = None) -> np.ndarray:
+    def solve_bodies(self, rows, requested: np.ndarray, landmarks: np.ndarray | None = None,
+                     progress=None) -> np.ndarray:
         """(N, C) target weights that shape members `rows` to body values `requested` (N, B),
         with their faces (`landmarks` (N, L, 3) mm, default theirs) on top: stature includes
-        the head the face pipeline made."""
+        the head the face pipeline made. `progress(done)` hears of every batch solved."""
         rows = np.asarray(rows, dtype=int)
         requested = np.atleast_2d(requested)
         landmarks = self.landmarks[rows] if landmarks is None else np.asarray(landmarks)
@@ -541,6 +549,8 @@ class Crowd:
                     return self.engine.deform_with(landmarks[chunk[rows]], offsets)
 
                 controls[chunk], _reached = self.body.solve(sex, requested[chunk], face)
+                if progress:
+                    progress(len(chunk))
         return controls
 
     def measure_bodies(self, meshes: np.ndarray) -> np.ndarray:

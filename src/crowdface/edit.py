@@ -18,6 +18,7 @@ from crowdface.anthropometry.streams import MEASURE_STREAM, MemberStreams
 from crowdface.anthropometry.body import BODY_IDS, BODY_MEASURES, draw_bodies
 from crowdface.crowd import STORED_DECIMALS, Crowd, NormTable, group_key, stored, stored_array
 from crowdface.errors import CrowdfaceError
+from crowdface.geometry.body import CONTROLS
 
 # No face is meant beyond these. The largest norm shipped, v-gn of NIOSH African-American
 # men, reaches 306 mm at mean + 6 SD; 500 mm leaves room for caricature and none for a typo.
@@ -404,6 +405,18 @@ def member_view(crowd: Crowd, member_id: str) -> dict:
                      "derived": bool(member.norms.derived[k]),
                      "norm": {"mean": float(member.norms.mean[k]), "sd": float(member.norms.sd[k]),
                               "source": member.norms.source[k]}})
+    body = None
+    if crowd.has_bodies:
+        norms = member.body_norms
+        body = {"units": "mm, weight kg",
+                "measures": [{"id": m.id, "name": m.name, "unit": m.unit, "how": m.how,
+                              "requested": float(member.body_requested[k]),
+                              "achieved": None if not np.isfinite(member.body_achieved[k]) else
+                              float(member.body_achieved[k]),
+                              "derived": bool(norms.derived[k]),
+                              "norm": {"mean": float(norms.mean[k]), "sd": float(norms.sd[k]), "source": norms.source[k]}}
+                             for k, m in enumerate(BODY_MEASURES)],
+                "makehuman_weights": {name: float(w) for name, w in zip(CONTROLS, member.body_controls)}}
     return {"id": member.id, "sex": member.sex, "population": member.population, "rerolls": member.rerolls,
-            "units": "mm", "measurements": rows,
+            "units": "mm", "measurements": rows, "body": body,
             "landmarks": {lid: [round(float(v), 3) for v in on_mesh[k]] for k, lid in enumerate(crowd.mset.landmark_ids)}}

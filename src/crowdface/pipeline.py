@@ -61,7 +61,7 @@ DEFAULT_MORPHS = ("arkit",)
 
 
 def sample_crowd(spec: CrowdSpec, faces: FaceSettings = FaceSettings(),
-                 base_mesh: BaseMeshRef = BaseMeshRef()) -> Crowd:
+                 base_mesh: BaseMeshRef = BaseMeshRef(), progress: Progress = quiet) -> Crowd:
     """Every member's sex, population and face (mm): a landmark configuration and its
     measurements. The gaussian sampler draws configurations, so what a member requests is what
     its face measures; the thesis sampler draws numbers, which the solver turns into a face."""
@@ -92,10 +92,10 @@ def sample_crowd(spec: CrowdSpec, faces: FaceSettings = FaceSettings(),
                   member_populations=tuple(d.population for d in draws), rerolls=np.zeros(len(draws), int),
                   landmarks=stored_array(landmarks), sampled=sampled, requested=sampled,
                   achieved=np.full(sampled.shape, np.nan))
-    return with_bodies(crowd, pops) if base_mesh.default else crowd
+    return with_bodies(crowd, pops, progress) if base_mesh.default else crowd
 
 
-def with_bodies(crowd: Crowd, pops) -> Crowd:
+def with_bodies(crowd: Crowd, pops, progress: Progress = quiet) -> Crowd:
     """Every member's body: its measures drawn given its head (anthropometry.body), then the
     MakeHuman target weights that shape the mesh to them (geometry.body), faces on top."""
     norms = {group_key(p, s): body_norms(pops[p], s, crowd.measurement_ids, pops) for p, s in sorted(set(crowd.groups))}
@@ -106,7 +106,16 @@ def with_bodies(crowd: Crowd, pops) -> Crowd:
         requested[rows] = draw_bodies(table, crowd.sampled[rows], head.mean, head.sd, crowd.measurement_ids,
                                       crowd.spec.seed, rows, crowd.rerolls[rows], crowd.spec.truncate_sd)
     crowd = replace(crowd, body_norms=norms, body_requested=stored_array(requested))
-    return replace(crowd, body_controls=stored_array(crowd.solve_bodies(np.arange(len(crowd)), crowd.body_requested)))
+    done, started = 0, time.perf_counter()
+
+    def solved(count: int) -> None:
+        nonlocal done
+        done += count
+        progress(Step("bodies", done, len(crowd), f"bodies {done}/{len(crowd)} shaped "
+                                                  f"({(time.perf_counter() - started) / done * 1000:.0f} ms per member)"))
+
+    controls = crowd.solve_bodies(np.arange(len(crowd)), crowd.body_requested, progress=solved)
+    return replace(crowd, body_controls=stored_array(controls))
 
 
 def resolve_rig(base_mesh: BaseMeshRef, rig: str | None) -> str:
@@ -478,7 +487,7 @@ def generate_crowd(spec: CrowdSpec, out_dir: Path, *, force: bool = False, meshe
     check_export_options(gallery_encoding, lods, gallery_lod)
     check_parallel_options(workers, scheduler)
     started = time.perf_counter()
-    crowd = sample_crowd(spec, FaceSettings(solver, head_only), base_mesh)
+    crowd = sample_crowd(spec, FaceSettings(solver, head_only), base_mesh, progress)
     progress(Step("sampling", len(crowd), len(crowd), f"sampled {len(crowd)} members in "
                                                       f"{time.perf_counter() - started:.2f} s"))
     made_folder = not out_dir.exists()

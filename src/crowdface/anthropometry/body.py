@@ -50,6 +50,10 @@ class BodyMeasure:
     kind: str  # "length", "girth" or "mass": how its tolerance is counted
     how: str  # how it is taken on the mesh
 
+    @property
+    def name(self) -> str:
+        return self.id.replace("_", " ").capitalize()
+
 
 BODY_MEASURES = (
     BodyMeasure("stature", "mm", "length", "highest skin point above the soles"),
@@ -146,29 +150,42 @@ def body_norms(pop: Population, sex: str, mset_ids, pops: dict[str, Population] 
             mean.append(s["mean"]), sd.append(s["sd"]), derived.append(True)
             source.append(f"derived: {ref_id} ({sex}) {s['source']}, by "
                           f"{'the population file' if pop.doc.get('body_reference') else 'DEFAULT_BODY_REFERENCE'}'s rule")
-    head_known = set(mset_ids)
-
-    if own is not None and not need_ref:  # the records hold everything
-        names, R = _correlation(own)
-        corr_source = own["correlation"]["source"]
-    elif own is None:  # all from the reference: the head ids it shares with the measurement set
-        names, R = _correlation(ref)
-        corr_source = f"derived: {ref['correlation']['source']} (borrowed)"
-    else:  # the source's own part with its head; the rest through that part, from the reference
-        names, R = _joined(own, ref)
-        corr_source = (f"{own['correlation']['source']} for its own body measures and head; "
-                       f"{ref['correlation']['source']} for the others given those (derived)")
-    index = {n: k for k, n in enumerate(names)}
-    head_ids = tuple(n for n in names if n not in BODY_IDS and n in head_known)
-    b = [index[bid] for bid in BODY_IDS]
-    h = [index[hid] for hid in head_ids]
-    R = nearest_correlation(R[np.ix_(b + h, b + h)])
-    nb = len(b)
+    head_ids, R, corr_source = body_correlation(pop, sex, mset_ids, pops)
+    nb = len(BODY_IDS)
     R_bb, R_bh, R_hh = R[:nb, :nb], R[:nb, nb:], R[nb:, nb:]
     gain = np.linalg.solve(R_hh, R_bh.T).T if head_ids else np.zeros((nb, 0))
     residual = np.linalg.cholesky(nearest_correlation_like(R_bb - gain @ R_bh.T))
     return BodyNorms(np.array(mean, float), np.array(sd, float), np.array(derived), tuple(source), head_ids,
                      gain, residual, corr_source)
+
+
+def body_correlation(pop: Population, sex: str, mset_ids, pops: dict[str, Population] | None = None
+                     ) -> tuple[tuple[str, ...], np.ndarray, str]:
+    """The head measures the body is drawn given, the correlation matrix over BODY_IDS then
+    those (positive definite), and where it came from: the source's records, its reference's
+    (borrowed), or the two joined (`_joined`)."""
+    own = _block(pop, sex)
+    ref_id = (pop.doc.get("body_reference") or {}).get("population", DEFAULT_BODY_REFERENCE)
+    complete = own is not None and all(bid in own["stats"] for bid in BODY_IDS)
+    ref = None if complete else _block(get_population(ref_id, pops), sex)
+    if complete:  # the records hold everything
+        names, R = _correlation(own)
+        source = own["correlation"]["source"]
+    elif own is None:  # all from the reference: the head ids it shares with the measurement set
+        names, R = _correlation(ref)
+        source = f"derived: {ref['correlation']['source']} (borrowed)"
+    else:  # the source's own part with its head; the rest through that part, from the reference
+        names, R = _joined(own, ref)
+        source = (f"{own['correlation']['source']} for its own body measures and head; "
+                  f"{ref['correlation']['source']} for the others given those (derived)")
+    index = {n: k for k, n in enumerate(names)}
+    # Given only the head measures the population itself measured: a derived norm is a soft
+    # target of the face model (3DFN's se-gn, a transfer), whose mean it may miss, and the
+    # body would inherit the miss.
+    measured = set(pop.sex_block(sex)["stats"]) if sex in pop.sexes else set()
+    head_ids = tuple(n for n in names if n not in BODY_IDS and n in set(mset_ids) and n in measured)
+    order = [index[bid] for bid in BODY_IDS] + [index[hid] for hid in head_ids]
+    return head_ids, nearest_correlation(R[np.ix_(order, order)]), source
 
 
 def nearest_correlation_like(cov: np.ndarray, floor: float = 1e-6) -> np.ndarray:

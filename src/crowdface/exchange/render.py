@@ -233,6 +233,11 @@ def head_ride(engine, positions: np.ndarray) -> np.ndarray:
 def render_lineup(engine, members: list[tuple[str, np.ndarray]], path: Path, size: int = LINEUP_SIZE) -> None:
     """Members (label, positions mm) standing side by side, front and side views at one
     scale, feet on one floor: what differs in build and height shows as it would in a crowd."""
+    save_png(lineup_image(engine, members, size), path)
+
+
+def lineup_image(engine, members: list[tuple[str, np.ndarray]], size: int = LINEUP_SIZE) -> Image.Image:
+    """The lineup (render_lineup) as an image, rows of LINEUP_COLUMNS members."""
     tris = engine.base.skin_triangles
     floors = [positions[:engine.base.skin_vertex_count, 1].min() for _label, positions in members]
     tallest = max(p[:engine.base.skin_vertex_count, 1].max() - f for (_l, p), f in zip(members, floors))
@@ -258,4 +263,4 @@ def render_lineup(engine, members: list[tuple[str, np.ndarray]], path: Path, siz
         for view in views:
             sheet.paste(view, (x, y))
             x += view.width
-    save_png(sheet, path)
+    return sheet

@@ -50,6 +50,7 @@ from crowdface.anthropometry.body import BODY_MEASURES, tolerance
 from crowdface.cache import cached_arrays, file_digest, key_of
 from crowdface.errors import CrowdfaceError
 from crowdface.geometry.basemesh import BaseMesh, anny_data_dir, default_mesh_path
+from crowdface.geometry.mesh import unique_edges
 from crowdface.geometry.objfile import read_obj
 
 BODY_VERSION = "body-1"  # part of the cache key: bump when the targets or measures are read otherwise
@@ -84,7 +85,10 @@ CONTROLS = {
     # its neck-circ target alone cannot thin it enough.
     "neck_width": ("neck/neck-scale-horiz-decr", "neck/neck-scale-horiz-incr"),
     "neck_depth": ("neck/neck-scale-depth-decr", "neck/neck-scale-depth-incr"),
-    "neck_height": ("neck/measure-neck-height-decr", "neck/measure-neck-height-incr"),
+    # The trunk's length between the nape and the waist, for stature against crotch height.
+    # (MakeHuman's neck-height target shortens the neck under the jaw, where the face rig
+    # fades into the body, and folds the skin there: it is not used.)
+    "trunk_length": ("torso/measure-napetowaist-dist-decr", "torso/measure-napetowaist-dist-incr"),
     "upper_leg": ("legs/measure-upperleg-height-decr", "legs/measure-upperleg-height-incr"),
     "lower_leg": ("legs/measure-lowerleg-height-decr", "legs/measure-lowerleg-height-incr"),
     "upper_arm": ("arms/measure-upperarm-length-decr", "arms/measure-upperarm-length-incr"),
@@ -114,6 +118,8 @@ CONTROL_PRIOR = 0.05
 # on 120 ANSUR II records (60 per sex) every one met every tolerance within 20.
 SOLVE_ITERATIONS = 20
 SOLVE_GOAL = 0.1
+# Umbrella-smoothing steps of the sex shapes on the head (smoothed_on_head).
+SEX_SHAPE_SMOOTHING = 3
 CONTROL_LIMITS = np.array([MACRO_LIMIT if name in ("height", "weight", "muscle") else MEASURE_LIMIT
                            for name in CONTROLS])
 # A section is cut this far above its reference vertex, so that no vertex lies in its plane
@@ -303,7 +309,8 @@ class BodyShaper:
     # ------------------------------------------------------------ the shape
 
     def sex_shape(self, sex: str) -> np.ndarray:
-        """(V, 3) mm: MakeHuman's race-balanced young adult of that sex."""
+        """(V, 3) mm: MakeHuman's race-balanced young adult of that sex (its finest creases
+        smoothed on the head: smoothed_on_head)."""
         return self.targets[f"sex/{sex}"]
 
     def control_matrix(self, sex: str) -> np.ndarray:
@@ -383,6 +390,34 @@ class BodyShaper:
         return c, reached
 
 
+def smoothed_on_head(offsets: np.ndarray, engine, iterations: int = SEX_SHAPE_SMOOTHING) -> np.ndarray:
+    """A sex shape's offsets (V, 3) mm with their finest detail taken out on the head: a few
+    steps of umbrella smoothing of the offsets (not the mesh) over the skin's edges, faded in
+    with the face rig's own neck fade. MakeHuman's sex shapes pinch the columella and the
+    inner eye corners to creases a few millimetres wide; the face rig, pinning the landmarks
+    there where the face's own measures put them, then folded 6 triangles in 16 of 150 men
+    and 11 of 150 women. Three steps spread each offset over about one ring of neighbours
+    (~4 mm): no member of 1,200 drawn from every population folds, and the brow, jaw and
+    cheeks keep their shape."""
+    base = engine.base
+    n = base.skin_vertex_count
+    edges = unique_edges(base.skin_triangles)
+    adjacency = sp.coo_matrix((np.ones(2 * len(edges)), (np.r_[edges[:, 0], edges[:, 1]], np.r_[edges[:, 1], edges[:, 0]])),
+                              shape=(n, n)).tocsr()
+    degree = np.maximum(np.asarray(adjacency.sum(axis=1)).ravel(), 1)
+    mean_of_neighbours = sp.diags(1.0 / degree) @ adjacency
+    skin = offsets[:n].copy()
+    for _ in range(iterations):
+        skin = 0.5 * skin + 0.5 * (mean_of_neighbours @ skin)
+    fade = np.zeros(n)
+    rig = engine.rig
+    on_skin = rig.moving < n
+    fade[rig.moving[on_skin]] = rig.fade[on_skin]
+    out = offsets.copy()
+    out[:n] = offsets[:n] + fade[:, None] * (skin - offsets[:n])
+    return out
+
+
 def _joint_positions(base: BaseMesh) -> dict[str, np.ndarray]:
     """MakeHuman's joint centres (mm): the mean of each joint's helper cube in the OBJ."""
     groups = json.loads((anny_data_dir() / JOINTS_IN_ANNY).read_text())
@@ -415,6 +450,12 @@ def _read_targets(base: BaseMesh) -> dict[str, np.ndarray]:
             for side, names in (("decr", decr), ("incr", incr)):
                 names = (names,) if isinstance(names, str) else names
                 arrays[f"{name}/{sex}/{side}"] = sum(read(n.format(sex=sex)) for n in names)
+    # An eyeball keeps its size (an adult globe is about 24 mm across with no difference by
+    # sex: Bekerman, Gottlieb & Vaiman 2014, as geometry.eyes has it): MakeHuman's targets
+    # scale it with the body, so each target moves it by its mean offset only.
+    for offsets in arrays.values():
+        for vertices in base.rigid_parts.values():
+            offsets[vertices] = offsets[vertices].mean(axis=0)
     return arrays
 
 
@@ -430,7 +471,10 @@ def body_shaper(engine) -> BodyShaper:
                                           for d in ("decr", "incr")]
 
     def build():
-        return _read_targets(base)
+        arrays = _read_targets(base)
+        for sex in ("female", "male"):
+            arrays[f"sex/{sex}"] = smoothed_on_head(arrays[f"sex/{sex}"], engine)
+        return arrays
 
     arrays = cached_arrays("bodies", key, build, valid=lambda a: all(n in a for n in names))
     return BodyShaper(base, {n: arrays[n] for n in names}, _joint_positions(base))

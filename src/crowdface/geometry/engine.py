@@ -193,9 +193,15 @@ class FaceEngine:
                     tuple(tuple(idx[f"{n}_{s}"] for n in ("en", "ex", "ps", "pi")) for s in "lr"))
         return LandmarkStructure(self.mset, self.base_landmarks, eyes)
 
-    def flipped(self, positions: np.ndarray) -> np.ndarray:
-        """Skin triangles (..., T) whose normal turned more than 90 degrees from the base mesh's."""
-        return flipped_triangles(positions, self.skin_tris, self.skin_normals)
+    def flipped(self, positions: np.ndarray, rest: np.ndarray | None = None) -> np.ndarray:
+        """Skin triangles (..., T) of the head whose normal turned more than 90 degrees from the
+        base mesh's, or from each mesh's own `rest` (N, V, 3): its body with the base face, so
+        that only what the face rig did is judged (MakeHuman's own sex shapes crease 26-34
+        triangles at the inner eye corners against the neutral base: a lid fold, not a tear)."""
+        if rest is None:
+            return flipped_triangles(positions, self.skin_tris, self.skin_normals)
+        return np.array([flipped_triangles(p, self.skin_tris, triangle_normals(r, self.skin_tris))
+                         for p, r in zip(positions, rest)])
 
     @cached_property
     def globe_radius_mm(self) -> float:

@@ -17,6 +17,7 @@ import numpy as np
 from scipy import stats
 from scipy.spatial import cKDTree
 
+from crowdface.anthropometry.body import BODY_IDS, BODY_MEASURES, body_correlation, tolerance
 from crowdface.anthropometry.measurements import MeasurementSet
 from crowdface.anthropometry.populations import correlation_pairs, load_populations
 from crowdface.anthropometry.sampling import CrowdSampler
@@ -24,6 +25,7 @@ from crowdface.anthropometry.streams import MemberStreams
 from crowdface.geometry.eyes import penetration_mm
 from crowdface.crowd import Crowd, NormTable, group_key
 from crowdface.errors import CrowdfaceError
+from crowdface.geometry.engine import BATCH
 from crowdface.geometry.mesh import unique_edges
 
 INDICES = {
@@ -125,17 +127,19 @@ def index_ranges(data: CrowdData) -> dict:
     return out
 
 
-def mesh_checks(positions: np.ndarray, engine) -> list[dict]:
-    """Per member: flipped triangles, eyeball-lid penetration (mm) and a smoothness statistic."""
+def mesh_checks(positions: np.ndarray, engine, rest: np.ndarray | None = None) -> list[dict]:
+    """Per member: flipped triangles, eyeball-lid penetration (mm) and a smoothness statistic
+    of the face rig's work: against the base mesh, or against each member's `rest` (its body
+    with the base face) where members have bodies."""
     base = engine.base
     P0 = base.positions
     checks = [{} for _ in range(len(positions))]
-    flips = engine.flipped(positions).sum(axis=1)
+    flips = engine.flipped(positions, rest).sum(axis=1)
     depth = penetration_mm(positions, engine.eyeballs)
     head = engine.head_vertices[engine.head_vertices < base.skin_vertex_count]
     edges = unique_edges(engine.skin_tris)
     for k, P in enumerate(positions):
-        disp = P - P0
+        disp = P - (P0 if rest is None else rest[k])
         # Smoothness: mean length of the displacement difference across an edge, per mm of edge.
         edge_len = np.linalg.norm(P0[edges[:, 0]] - P0[edges[:, 1]], axis=1)
         rough = np.linalg.norm(disp[edges[:, 0]] - disp[edges[:, 1]], axis=1) / np.maximum(edge_len, 1e-6)
@@ -143,6 +147,54 @@ def mesh_checks(positions: np.ndarray, engine) -> list[dict]:
                      "displacement_gradient_p95": float(np.percentile(rough, 95)),
                      "max_displacement_mm": float(np.linalg.norm(disp[head], axis=1).max())}
     return checks
+
+
+def body_fidelity(crowd: Crowd, meshes: np.ndarray) -> dict:
+    """Bodies against their norms (requested values: means and SDs in SD units), on the mesh
+    (achieved against requested, in each measure's tolerance), and their correlations with
+    the head and with each other against the records' (anthropometry.body.body_correlation)."""
+    if not crowd.has_bodies:
+        return {}
+    pops = load_populations()
+    achieved = np.array(crowd.body_achieved)
+    unmeasured = ~np.isfinite(achieved).all(axis=1)
+    if unmeasured.any():
+        achieved[unmeasured] = crowd.measure_bodies(meshes[unmeasured])
+    requested = np.asarray(crowd.body_requested)
+    miss = np.abs(achieved - requested)
+    tol = tolerance(requested)
+    accuracy_rows = [{"measure": m.id, "unit": m.unit, "mean_abs": float(miss[:, k].mean()),
+                      "max_abs": float(miss[:, k].max()), "share_within_tolerance": float((miss[:, k] <= tol[:, k]).mean())}
+                     for k, m in enumerate(BODY_MEASURES)]
+    rows, corr_rows = [], []
+    column = {mid: k for k, mid in enumerate(crowd.measurement_ids)}
+    for key, norms in crowd.body_norms.items():
+        population, sex = key.split("/")
+        idx = [i for i, g in enumerate(crowd.groups) if group_key(*g) == key]
+        if len(idx) < 2:
+            continue
+        X = requested[idx]
+        for k, m in enumerate(BODY_MEASURES):
+            x = X[:, k]
+            rows.append({"population": population, "sex": sex, "measure": m.id, "unit": m.unit, "n": len(idx),
+                         "derived": bool(norms.derived[k]), "norm_mean": float(norms.mean[k]),
+                         "norm_sd": float(norms.sd[k]), "crowd_mean": float(x.mean()), "crowd_sd": float(x.std(ddof=1)),
+                         "mean_diff_sd": float((x.mean() - norms.mean[k]) / norms.sd[k]),
+                         "sd_ratio": float(x.std(ddof=1) / norms.sd[k])})
+        if len(idx) < CORRELATION_MIN_MEMBERS or population not in pops:
+            continue
+        head_ids, R, source = body_correlation(pops[population], sex, crowd.measurement_ids, pops)
+        values = np.c_[X, crowd.requested[idx][:, [column[h] for h in head_ids]]]
+        crowd_R = np.corrcoef(values, rowvar=False)
+        nb = len(BODY_IDS)
+        head_body = np.abs(crowd_R[:nb, nb:] - R[:nb, nb:])
+        body_body = np.abs(crowd_R[:nb, :nb] - R[:nb, :nb])[np.triu_indices(nb, 1)]
+        corr_rows.append({"population": population, "sex": sex, "n": len(idx), "source": source,
+                          "head_body_mean_abs_diff": float(head_body.mean()) if head_body.size else 0.0,
+                          "body_body_mean_abs_diff": float(body_body.mean()),
+                          "stature_weight_r": float(crowd_R[0, 1]), "records_stature_weight_r": float(R[0, 1])})
+    return {"accuracy": accuracy_rows, "fidelity": rows, "correlations": corr_rows,
+            "members_within_all_tolerances": float((miss <= tol).all(axis=1).mean())}
 
 
 def z_scores(data: CrowdData, requested: np.ndarray | None = None, groups=None) -> np.ndarray:
@@ -217,6 +269,8 @@ def build_report(crowd: Crowd, progress=None) -> dict:
     solver = crowd.faces.solver
     progress("rebuilding meshes for the checks")
     positions = np.concatenate([batch for _start, batch in crowd.mesh_batches()])
+    rest = (np.concatenate([crowd.rest_meshes(start, min(start + BATCH, len(crowd)))
+                            for start in range(0, len(crowd), BATCH)]) if crowd.has_bodies else None)
     unmeasured = ~np.isfinite(data.achieved).all(axis=1)
     if unmeasured.any():
         rows = np.where(unmeasured)[0]
@@ -229,7 +283,7 @@ def build_report(crowd: Crowd, progress=None) -> dict:
     z_measured = np.where(measured, z, 0.0)
     within = np.all(np.abs(z_measured) <= FLAG_SD, axis=1)
     ranges = index_ranges(data)
-    checks = mesh_checks(positions, engine)
+    checks = mesh_checks(positions, engine, rest)
     members = []
     for i, m in enumerate(crowd.members()):
         reasons = []
@@ -250,7 +304,9 @@ def build_report(crowd: Crowd, progress=None) -> dict:
     progress("diversity")
     nn_z, _ = nearest_neighbours(z)
     head = engine.head_vertices[engine.head_vertices < engine.base.skin_vertex_count][::HEAD_VERTEX_STRIDE]
-    nn_mm, nn_mm_idx = mesh_nearest_neighbours(positions, head)
+    heads = np.concatenate([crowd.head_frame(positions[start:start + BATCH], start)
+                            for start in range(0, len(crowd), BATCH)])  # faces compared where they are, not how tall
+    nn_mm, nn_mm_idx = mesh_nearest_neighbours(heads, head)
     closest = int(np.argmin(nn_mm)) if len(nn_mm) else 0
     current = crowd.spec.sampler
     other = "thesis" if current == "gaussian" else "gaussian"
@@ -279,7 +335,9 @@ def build_report(crowd: Crowd, progress=None) -> dict:
                          "members_with_flips": sum(m["flipped_triangles"] > 0 for m in members),
                          "max_eyeball_penetration_mm": max((m["eyeball_penetration_mm"] for m in members), default=0.0)},
         "members": members, "diversity": diversity, "unconstrained_axes": unconstrained_axes(crowd),
-        "_arrays": {"z": z, "nn_z": nn_z, "nn_mm": nn_mm, "positions": positions, "engine": engine, "data": data,
+        "bodies": body_fidelity(crowd, positions),
+        "_arrays": {"z": z, "nn_z": nn_z, "nn_mm": nn_mm, "positions": positions, "heads": heads, "engine": engine,
+                    "data": data,
                     "other_nn_z": nearest_neighbours(other_z)[0] if other_z is not None else None, "other": other},
     }
 

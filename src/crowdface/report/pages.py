@@ -10,8 +10,9 @@ from pathlib import Path
 import numpy as np
 from scipy import stats
 
+from crowdface.anthropometry.body import BODY_MEASURES
 from crowdface.anthropometry.populations import correlation_pairs, load_populations
-from crowdface.crowd import Crowd
+from crowdface.crowd import Crowd, group_key
 from crowdface.errors import CrowdfaceError
 from crowdface.atomic import atomic_write_bytes, atomic_write_text
 from crowdface.crowd import CONTACT_SHEET_FILE, REPORT_DIR
@@ -116,7 +117,28 @@ def write_report(crowd_dir: Path, progress=None) -> Path:
     ax.set_xlabel("nearest-neighbour RMS distance over the head (mm)")
     savefig(fig, "diversity_mm.png")
 
-    engine, positions = arrays["engine"], arrays["positions"]
+    if crowd.has_bodies:
+        body_groups = sorted(crowd.body_norms)
+        fig, axes = plt.subplots(len(body_groups), len(BODY_MEASURES), squeeze=False,
+                                 figsize=(2.0 * len(BODY_MEASURES), 2.1 * len(body_groups)))
+        for r, key in enumerate(body_groups):
+            idx = [i for i, g in enumerate(crowd.groups) if group_key(*g) == key]
+            norms = crowd.body_norms[key]
+            for c, m in enumerate(BODY_MEASURES):
+                ax = axes[r][c]
+                mean, sd = norms.mean[c], norms.sd[c]
+                ax.hist(crowd.body_requested[idx, c], bins=15, density=True, alpha=0.6)
+                xs = np.linspace(mean - 4 * sd, mean + 4 * sd, 200)
+                ax.plot(xs, stats.norm.pdf(xs, mean, sd), "k-", lw=1)
+                ax.set_title(f"{m.id} ({m.unit}){' derived' if norms.derived[c] else ''}", fontsize=6)
+                ax.tick_params(labelsize=5)
+                if c == 0:
+                    ax.set_ylabel(key.replace("/", "\n"), fontsize=7)
+        fig.suptitle("Body measures of the crowd with the records' density")
+        fig.tight_layout(rect=(0, 0, 1, 0.96))
+        savefig(fig, "bodies.png")
+
+    engine, positions = arrays["engine"], arrays["heads"]
     pair = report["diversity"]["closest_pair"]
     if pair:
         ids = list(crowd.ids)
@@ -167,6 +189,7 @@ def render_markdown(report: dict, images: list[str], sheet: str) -> str:
     else:
         lines += ["", f"Correlations are compared for groups of at least {CORRELATION_MIN_MEMBERS} members with "
                       "known correlations; this crowd has none."]
+    lines += _body_lines(report.get("bodies") or {})
     lines += ["", "## Plausibility", "",
               f"- members with every measure within +/- 3 SD: {100 * p['share_within_3sd']:.1f} %",
               f"- members flagged: {p['members_flagged']}; with flipped triangles: {p['members_with_flips']}; "
@@ -185,7 +208,33 @@ def render_markdown(report: dict, images: list[str], sheet: str) -> str:
         lines.append(f"- sampler {name}: z-space nearest neighbour median {s['z_space_nn'].get('median', 0):.2f}, "
                      f"within +/- 3 SD {100 * s['share_within_3sd']:.1f} %")
     lines += [""] + [f"![{img}]({img})" for img in images] + [f"![contact sheet]({sheet})", ""]
+    if report.get("bodies"):
+        lines += [f"![lineup]({sheet.replace('contact_sheet.png', 'lineup.png')})", ""]
     return "\n".join(lines)
+
+
+def _body_lines(bodies: dict) -> list[str]:
+    """The body section: accuracy on the mesh, fidelity to the norms, correlations to the records."""
+    if not bodies:
+        return []
+    lines = ["", "## Bodies", "",
+             f"Members whose every body measure is within its tolerance on the mesh (stature, breadths and "
+             f"lengths 2 mm, girths 1 %, weight 3 %): {100 * bodies['members_within_all_tolerances']:.1f} %.", "",
+             "| body measure | unit | mean abs error | max abs error | within tolerance |", "|---|---|---|---|---|"]
+    lines += [f"| {a['measure']} | {a['unit']} | {a['mean_abs']:.2f} | {a['max_abs']:.2f} | "
+              f"{100 * a['share_within_tolerance']:.1f} % |" for a in bodies["accuracy"]]
+    lines += ["", "| population | sex | body measure | derived | n | norm | crowd | mean diff (SD) | SD ratio |",
+              "|---|---|---|---|---|---|---|---|---|"]
+    lines += [f"| {r['population']} | {r['sex']} | {r['measure']} | {r['derived']} | {r['n']} | "
+              f"{r['norm_mean']:.1f} ± {r['norm_sd']:.1f} {r['unit']} | {r['crowd_mean']:.1f} ± {r['crowd_sd']:.1f} | "
+              f"{r['mean_diff_sd']:+.2f} | {r['sd_ratio']:.2f} |" for r in _worst(bodies["fidelity"], "mean_diff_sd")]
+    if bodies["correlations"]:
+        lines += ["", "| population | sex | n | records | head-body mean abs diff | body-body mean abs diff | "
+                      "stature-weight r (crowd / records) |", "|---|---|---|---|---|---|---|"]
+        lines += [f"| {r['population']} | {r['sex']} | {r['n']} | {r['source']} | {r['head_body_mean_abs_diff']:.3f} | "
+                  f"{r['body_body_mean_abs_diff']:.3f} | {r['stature_weight_r']:.2f} / {r['records_stature_weight_r']:.2f} |"
+                  for r in bodies["correlations"]]
+    return lines
 
 
 def render_html(report: dict, images: list[str], sheet: str) -> str:

@@ -10,6 +10,7 @@ crowd.json atomically. Reads never change a crowd. Geometry crosses the wire in 
 
 from __future__ import annotations
 
+import io
 import re
 import threading
 import time
@@ -23,6 +24,7 @@ from crowdface.atomic import folder_lock
 from crowdface.crowd import (CROWD_FILE, GALLERY_FILE, Crowd, CrowdSpec, FaceSettings, check_output_dir,
                              recover_interrupted_runs, valid_asymmetry, valid_truncation)
 from crowdface.errors import CrowdfaceError, NotFound
+from crowdface.exchange.render import lineup_image
 # At module level: FastAPI reads the (postponed) annotations of the routes from these globals.
 from crowdface.studio.guard import LOOPBACK_NAMES, StudioGuard
 from crowdface.studio.models import (CrowdRequest, DirectionRequest, ExportRequest, ImportRequest, LandmarkRequest,
@@ -36,6 +38,8 @@ STUDIO_JOB_TIMEOUT_S = 600
 # the solver's linear range (faces stay within 0.05 mm of the exact solve per 1 mm step) and
 # far above its 1e-4 mm convergence, so the difference is not noise.
 DIRECTION_STEP_MM = 0.5
+# The member panel's body picture: 360 px high, enough to judge build beside the sliders.
+BODY_PICTURE_SIZE = 360
 CROWD_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]{0,63}")
 
 
@@ -308,6 +312,31 @@ def create_app(root: Path, host: str = "127.0.0.1", token: str | None = None):
 
         view = saved(name, member_id, change)
         return {**view, "limited": notes}
+
+    @app.get("/api/crowds/{name}/members/{member_id}/body.png")
+    def body_picture(name: str, member_id: str):
+        """The member's whole body, front and side (a PNG rendered here, about 0.3 s)."""
+        crowd = studio.load(name)
+        if not crowd.has_bodies:
+            raise NotFound(f"crowd '{name}' has no bodies (an older crowd file or a custom base mesh)")
+        i = crowd.index_of(member_id)
+        buffer = io.BytesIO()
+        lineup_image(crowd.engine, [(f"{member_id}", crowd.meshes(i, i + 1)[0])], BODY_PICTURE_SIZE).save(buffer, "PNG")
+        return Response(buffer.getvalue(), media_type="image/png", headers={"Cache-Control": "no-store"})
+
+    @app.put("/api/crowds/{name}/members/{member_id}/body")
+    def save_body(name: str, member_id: str, body: ValuesRequest):
+        """Body values (mm; weight in kg): the member's body is solved again to meet them."""
+        notes: dict[str, str] = {}
+
+        def change(crowd: Crowd) -> Crowd:
+            values = body.values
+            if not body.allow_extreme:
+                values, found = edit.body_within_norms(crowd, member_id, body.values)
+                notes.update(found)
+            return edit.set_body(crowd, member_id, values)
+
+        return {**saved(name, member_id, change), "limited": notes}
 
     @app.post("/api/crowds/{name}/members/{member_id}/reset")
     def reset(name: str, member_id: str, body: ResetRequest = ResetRequest()):

@@ -7,7 +7,8 @@ import { GLTFLoader } from "three/examples/jsm/loaders/GLTFLoader.js";
 interface Population { id: string; label: string; age_range: string; citation: string; sexes: string[]; sample_sizes: Record<string, number | null>; }
 interface Norm { mean: number; sd: number; source: string; }
 interface Row { id: string; name: string; region: string; pair: string | null; landmarks: [string, string]; sampled: number; requested: number; achieved: number | null; derived: boolean; norm: Norm; }
-interface MemberView { id: string; sex: string; population: string; measurements: Row[]; landmarks: Record<string, [number, number, number]>; }
+interface BodyRow { id: string; name: string; unit: string; how: string; requested: number; achieved: number | null; derived: boolean; norm: Norm; }
+interface MemberView { id: string; sex: string; population: string; measurements: Row[]; landmarks: Record<string, [number, number, number]>; body: { measures: BodyRow[] } | null; }
 interface CrowdSummary { name: string; members: { id: string; sex: string; population: string }[]; }
 
 const $ = <T extends HTMLElement>(sel: string): T => document.querySelector(sel) as T;
@@ -244,6 +245,7 @@ async function openMember(id: string) {
   if (hooks.meshVersion === 1) viewFrom(0);
   renderLandmarks();
   renderMeasurements();
+  renderBody();
   renderMemberList();
   status(`${member.id}: ${member.sex}, ${member.population}`);
   hooks.ready = true;
@@ -324,6 +326,48 @@ function renderMeasurements() {
       member = await api<MemberView>(`/api/crowds/${currentCrowd}/members/${member!.id}/reset`, { method: "POST", body: JSON.stringify({ ids: [id] }) });
       await refreshMesh();
     });
+  });
+}
+
+// The body: one row per body measure (mm, weight kg), saved when a slider is let go (the
+// server solves MakeHuman's body targets to meet it, ~0.2 s), with the body's picture.
+function renderBody() {
+  const panel = $("#body-panel");
+  if (!member || !member.body) { panel.innerHTML = ""; return; }
+  const rows = member.body.measures;
+  const text = (r: BodyRow, v: number) => {
+    const z = (v - r.norm.mean) / r.norm.sd;
+    const on = r.achieved === null ? "" : ` · on the mesh ${r.achieved.toFixed(1)} ${r.unit}`;
+    return `${v.toFixed(1)} ${r.unit} · norm ${r.norm.mean.toFixed(1)} ± ${r.norm.sd.toFixed(1)} ${r.unit} · z ${z >= 0 ? "+" : ""}${z.toFixed(1)}${on}`;
+  };
+  panel.innerHTML = `<h3>Body</h3><img id="body-picture" alt="${member.id}'s body, front and side" src="/api/crowds/${currentCrowd}/members/${member.id}/body.png?v=${encodeURIComponent(rows.map((r) => r.requested).join(","))}" />` +
+    rows.map((r) => {
+      const lo = Math.max(r.norm.mean - 4 * r.norm.sd, 0.1), hi = r.norm.mean + 4 * r.norm.sd;
+      const z = (r.requested - r.norm.mean) / r.norm.sd;
+      return `<div class="mrow ${zClass(z)}" data-body="${r.id}" title="${(r.how + " — " + r.norm.source).replace(/"/g, "'")}">
+        <span class="name">${r.name} <span class="badge ${r.derived ? "derived" : "measured"}">${r.derived ? "derived" : "measured"}</span></span>
+        <span class="slider"><input type="range" min="${lo.toFixed(1)}" max="${hi.toFixed(1)}" step="0.1" value="${r.requested}" aria-label="${r.id}" /></span>
+        <input type="number" step="0.1" value="${r.requested.toFixed(1)}" aria-label="${r.id} ${r.unit}" />
+        <span class="stats">${text(r, r.requested)}</span></div>`;
+    }).join("");
+  panel.querySelectorAll<HTMLDivElement>(".mrow").forEach((row) => {
+    const id = row.dataset.body!;
+    const r = rows.find((b) => b.id === id)!;
+    const slider = row.querySelector<HTMLInputElement>('input[type="range"]')!;
+    const number = row.querySelector<HTMLInputElement>('input[type="number"]')!;
+    const stats = row.querySelector<HTMLSpanElement>(".stats")!;
+    const commit = async (value: number) => {
+      if (!Number.isFinite(value) || value <= 0) { status(`${r.name} must be a positive number of ${r.unit}`, "error"); return; }
+      status(`shaping ${member!.id}'s body…`, "busy");
+      const answer = await api<MemberView & { limited?: Record<string, string> }>(`/api/crowds/${currentCrowd}/members/${member!.id}/body`, { method: "PUT", body: JSON.stringify({ values: { [id]: value } }) });
+      member = answer;
+      renderBody();
+      const limited = Object.values(answer.limited ?? {});
+      status(limited.length ? `saved ${member.id}; ${limited.join("; ")}` : `saved ${member.id}'s body to crowd.json`);
+    };
+    slider.addEventListener("input", () => { number.value = Number(slider.value).toFixed(1); stats.textContent = text(r, Number(slider.value)); });
+    slider.addEventListener("change", () => { void commit(Number(slider.value)); });
+    number.addEventListener("change", () => { void commit(Number(number.value)); });
   });
 }
 
@@ -446,7 +490,7 @@ async function refreshMesh(rebuildPanel = true) {
   setPositions(await res.arrayBuffer(), true);
   directions.clear();
   renderLandmarks();
-  if (rebuildPanel) renderMeasurements();
+  if (rebuildPanel) { renderMeasurements(); renderBody(); }
 }
 // Undo and Redo are enabled only when there is something to undo or redo.
 function refreshUndo() {
