@@ -121,17 +121,23 @@ def test_bodies_fold_nothing_and_join_the_head_without_a_seam(crowd):
     meshes = crowd.meshes(0, len(crowd))
     rest = crowd.rest_meshes(0, len(crowd))
     assert not engine.flipped(meshes, rest).any()
-    # Every skin edge of the neck band, where the face rig fades into the body, keeps a length
-    # within the base mesh's own edge lengths there (no gap, no spike).
+    # Every skin edge across the seam, where the face rig's domain ends on the neck and the
+    # body alone goes on, keeps a length within the base mesh's own edge lengths there (no
+    # gap, no spike).
+    from crowdface.geometry.rig import neck_levels
+
     P0 = engine.base.positions
-    lm = engine.base.landmark_positions()
+    fixed_y, _full_y = neck_levels(engine.base, engine.base.landmark_positions())
     edges = unique_edges(engine.base.skin_triangles)
-    y = P0[edges].mean(axis=1)[:, 1]
-    band = edges[(y > lm["gn"][1] - 60) & (y < lm["gn"][1])]
+    y = P0[edges][:, :, 1]
+    band = edges[(y.min(axis=1) < fixed_y + 10) & (y.max(axis=1) > fixed_y - 10)]
     base_len = np.linalg.norm(P0[band[:, 0]] - P0[band[:, 1]], axis=1)
     lengths = np.linalg.norm(meshes[:, band[:, 0]] - meshes[:, band[:, 1]], axis=2)
     assert lengths.max() <= 1.5 * base_len.max() and lengths.min() >= 0.3 * base_len.min()
-    assert (lengths / base_len).max() < 2.0 and (lengths / base_len).min() > 0.5
+    # Edge by edge too: a heavy neck grows its edges (2x), MakeHuman's women draw the skin under
+    # the jaw together (to a third); a spike or a gap would be many times longer.
+    ratio = lengths / base_len
+    assert ratio.max() < 2.5 and ratio.min() > 0.3, (ratio.min(), ratio.max())
 
 
 def test_men_and_women_start_from_their_own_shape(crowd):
@@ -241,3 +247,29 @@ def test_body_solver_meets_real_records():
                   col("footlength")]
         _c, reached = shaper.solve(sex, X)
         assert (np.abs(reached - X) <= tolerance(X)).all(axis=1).mean() >= 0.98, sex
+
+
+def test_nuance_changes_the_surface_between_landmarks_and_no_measurement(crowd):
+    from dataclasses import replace
+
+    from crowdface.geometry.nuance import NUANCE_IDS
+
+    assert crowd.nuance.shape == (len(crowd), len(NUANCE_IDS)) and np.abs(crowd.nuance).max() <= 0.6
+    plain = replace(crowd, nuance=np.zeros_like(crowd.nuance))
+    engine = crowd.engine
+    rows = np.arange(12)
+    with_nuance, without = crowd.meshes(0, 12), plain.meshes(0, 12)
+    measured = [crowd.measure(engine.landmarks_on(m), rows) for m in (with_nuance, without)]
+    assert np.abs(measured[0] - measured[1]).max() < 0.01  # every landmark measurement, mm
+    heads = [crowd.head_frame(m, 0) for m in (with_nuance, without)]
+    face = engine.head_vertices[engine.head_vertices < engine.base.skin_vertex_count]
+    rms = np.sqrt((np.linalg.norm(heads[0] - heads[1], axis=2)[:, face] ** 2).mean(axis=1))
+    assert rms.min() > 0.2 and np.median(rms) > 0.5, rms.round(2)
+    # ... and folds nothing the face without it did not.
+    assert not engine.flipped(with_nuance, without).any()
+    # Strength 0 is no nuance at all.
+    from crowdface.pipeline import sample_crowd
+    none = sample_crowd(replace(crowd.spec, size=2, nuance=0.0))
+    assert not none.nuance.any()
+    with pytest.raises(CrowdfaceError, match="nuance"):
+        replace(crowd.spec, nuance=1.5)

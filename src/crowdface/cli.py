@@ -127,6 +127,8 @@ def generate(
         truncate: float = typer.Option(3.0, help="Gaussian sampler: truncate each measure at +/- this many SD."),
         asymmetry: float = typer.Option(1.0, help="Left/right asymmetry strength, 0 (none) to 1 (the thesis's "
                                                   "+/- 5 % per facial region)."),
+        nuance: float = typer.Option(1.0, help="Shape between the landmarks, from MakeHuman's face detail targets "
+                                               "(no measurement changes): 0 (none) to 1 (the default)."),
         solver: str = typer.Option("joint", help="Landmark solver: joint (default) or thesis."),
         no_meshes: bool = typer.Option(False, "--no-meshes", help="Only crowd.json and measurements.csv."),
         formats: str = typer.Option("obj,glb", help="Mesh formats to write, comma-separated: obj, glb, usd "
@@ -182,7 +184,7 @@ def generate(
     if (base_mesh is None) != (landmarks is None):
         raise CrowdfaceError("--base-mesh and --landmarks go together (a mesh OBJ and its landmark file)")
     spec = CrowdSpec(name=name or out.resolve().name, size=size, female_percent=female, mix=parse_mix(mix),
-                     seed=seed, sampler=sampler, truncate_sd=truncate, asymmetry=asymmetry,
+                     seed=seed, sampler=sampler, truncate_sd=truncate, asymmetry=asymmetry, nuance=nuance,
                      palette=read_palette(palette))
     morph_groups = None if morphs is None else [m.strip().lower() for m in morphs.split(",") if m.strip()]
     with reporter("none" if quiet else progress) as show:

@@ -54,6 +54,7 @@ from crowdface.atomic import atomic_write_bytes, atomic_write_text, folder_lock
 from crowdface.geometry.basemesh import DEFAULT_MESH_IN_ANNY, base_values, read_landmark_file
 from crowdface.geometry.engine import BATCH, FaceEngine, MemberGeometry, SolverWeights, face_engine
 from crowdface.geometry.body import CONTROLS, body_shaper
+from crowdface.geometry.nuance import NUANCE_IDS, nuance_basis, valid_strength
 from crowdface.geometry.solver import SOLVERS
 
 CROWD_FORMAT = "crowdface-crowd/4"
@@ -128,6 +129,7 @@ class CrowdSpec:
     truncate_sd: float = 3.0
     asymmetry: float = 1.0  # left/right asymmetry strength: 1 is the thesis's +/- 5 % per region, 0 none
     palette: Palette = Palette()  # the skin and iris colours members draw from (crowdface.appearance)
+    nuance: float = 1.0  # the shape between landmarks (geometry.nuance): 0 none, 1 its documented default
 
     def __post_init__(self):
         """What a request is on its own; what it asks of the populations is `request_errors`'s."""
@@ -141,6 +143,8 @@ class CrowdSpec:
         if not valid_asymmetry(self.asymmetry):
             raise CrowdfaceError(f"--asymmetry must be a strength from 0 (none) to 1 (the thesis's +/- 5 %), "
                                  f"got {self.asymmetry}")
+        if not valid_strength(self.nuance):
+            raise CrowdfaceError(f"--nuance must be a strength from 0 (none) to 1 (the default), got {self.nuance}")
         if not isinstance(self.palette, Palette):
             raise CrowdfaceError("the palette must be a crowdface.appearance.Palette")
         if not (isinstance(self.female_percent, (int, float)) and np.isfinite(self.female_percent)):
@@ -154,7 +158,8 @@ class CrowdSpec:
         return cls(name=str(doc["name"]), size=int(doc["size"]), female_percent=float(doc["female_percent"]),
                    mix={str(k): float(v) for k, v in doc["mix"].items()}, seed=int(doc["seed"]),
                    sampler=str(doc.get("sampler", "gaussian")), truncate_sd=float(doc.get("truncate_sd", 3.0)),
-                   asymmetry=float(doc.get("asymmetry", 1.0)), palette=Palette.from_json(doc.get("palette")))
+                   asymmetry=float(doc.get("asymmetry", 1.0)), palette=Palette.from_json(doc.get("palette")),
+                   nuance=float(doc.get("nuance", 1.0)))
 
 
 @dataclass(frozen=True)
@@ -374,12 +379,13 @@ class Crowd:
     body_requested: np.ndarray | None = None
     body_achieved: np.ndarray | None = None
     body_controls: np.ndarray | None = None
+    nuance: np.ndarray | None = None  # (N, A) weights of geometry.nuance's axes, with bodies
 
     def __post_init__(self):
         n, m = len(self.ids), len(self.measurement_ids)
-        b, c = (len(BODY_IDS), len(CONTROLS)) if self.body_norms else (0, 0)
+        b, c, a = (len(BODY_IDS), len(CONTROLS), len(NUANCE_IDS)) if self.body_norms else (0, 0, 0)
         for name, width, fill in (("body_requested", b, 0.0), ("body_achieved", b, np.nan),
-                                  ("body_controls", c, 0.0)):
+                                  ("body_controls", c, 0.0), ("nuance", a, 0.0)):
             array = getattr(self, name)
             array = None if array is None else np.asarray(array, dtype=float)
             if array is None or (array.size == 0 and width):  # none yet: not measured, not shaped
@@ -494,15 +500,15 @@ class Crowd:
 
     def body_offsets(self, rows, controls: np.ndarray | None = None) -> np.ndarray | None:
         """(N, V, 3) mm: the bodies of members `rows` (their sex shape and target weights, or
-        `controls` (N, C) in their place); None for a crowd without bodies."""
+        `controls` (N, C) in their place) and their nuance; None for a crowd without bodies."""
         if not self.has_bodies:
             return None
         rows = np.asarray(rows, dtype=int)
         controls = self.body_controls[rows] if controls is None else np.atleast_2d(controls)
-        out = np.zeros((len(rows), len(self.engine.base.positions), 3))
+        out = nuance_basis(self.engine).offsets(self.nuance[rows])
         for sex in set(self.sexes[i] for i in rows):
             mine = np.array([k for k, i in enumerate(rows) if self.sexes[i] == sex])
-            out[mine] = self.body.offsets(sex, controls[mine])
+            out[mine] += self.body.offsets(sex, controls[mine])
         return out
 
     def meshes(self, start: int, stop: int, landmarks: np.ndarray | None = None) -> np.ndarray:
@@ -580,11 +586,12 @@ class Crowd:
     # ------------------------------------------------------------ editing (a new crowd each time)
 
     def with_member(self, i: int, *, landmarks=None, sampled=None, requested=None, achieved=None,
-                    rerolls=None, body_requested=None, body_achieved=None, body_controls=None) -> "Crowd":
+                    rerolls=None, body_requested=None, body_achieved=None, body_controls=None,
+                    nuance=None) -> "Crowd":
         changes = {}
         for name, row in (("landmarks", landmarks), ("sampled", sampled), ("requested", requested),
                           ("achieved", achieved), ("body_requested", body_requested),
-                          ("body_achieved", body_achieved), ("body_controls", body_controls)):
+                          ("body_achieved", body_achieved), ("body_controls", body_controls), ("nuance", nuance)):
             if row is not None:
                 array = np.array(getattr(self, name))
                 array[i] = row
@@ -656,7 +663,7 @@ class Crowd:
                          **(self._body_json(i) if self.has_bodies else {})}
                         for i in range(len(self))],
             **({"bodies": {"ids": list(BODY_IDS), "units": [m.unit for m in BODY_MEASURES],
-                           "controls": list(CONTROLS),
+                           "controls": list(CONTROLS), "nuance_axes": list(NUANCE_IDS),
                            "norms": {key: norms.as_json() for key, norms in self.body_norms.items()}}}
                if self.has_bodies else {}),
         }
@@ -665,7 +672,7 @@ class Crowd:
         achieved = self.body_achieved[i]
         return {"body_requested": self.body_requested[i].tolist(),
                 "body_achieved": achieved.tolist() if np.isfinite(achieved).all() else None,
-                "body_controls": self.body_controls[i].tolist()}
+                "body_controls": self.body_controls[i].tolist(), "nuance": self.nuance[i].tolist()}
 
     def faces_json(self) -> dict:
         out = {"solver": self.faces.solver, "head_only": self.faces.head_only, "region": self.faces.region}
@@ -803,7 +810,8 @@ def _bodies_from_json(doc: dict | None, members: list, groups) -> dict:
     """The Crowd fields of a crowd.json `bodies` block and its members' body rows (none: {})."""
     if doc is None:
         return {}
-    if list(doc.get("ids", [])) != list(BODY_IDS) or list(doc.get("controls", [])) != list(CONTROLS):
+    if (list(doc.get("ids", [])) != list(BODY_IDS) or list(doc.get("controls", [])) != list(CONTROLS)
+            or list(doc.get("nuance_axes", [])) != list(NUANCE_IDS)):
         raise CrowdfaceError("this crowd's bodies were made with other body measures or MakeHuman targets than this "
                              "crowdface has; regenerate it")
     norms = {key: BodyNorms.from_json(table) for key, table in doc["norms"].items()}
@@ -829,7 +837,7 @@ def _bodies_from_json(doc: dict | None, members: list, groups) -> dict:
     if (requested <= 0).any():
         raise CrowdfaceError("bodies: every requested body measure must be positive (mm, weight kg)")
     return {"body_norms": norms, "body_requested": requested, "body_achieved": rows("body_achieved", b, True),
-            "body_controls": rows("body_controls", c)}
+            "body_controls": rows("body_controls", c), "nuance": rows("nuance", len(NUANCE_IDS))}
 
 
 def _legacy_norms(groups, base: dict[str, float], mset: MeasurementSet) -> dict[str, NormTable]:

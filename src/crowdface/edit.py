@@ -19,6 +19,7 @@ from crowdface.anthropometry.body import BODY_IDS, BODY_MEASURES, draw_bodies
 from crowdface.crowd import STORED_DECIMALS, Crowd, NormTable, group_key, stored, stored_array
 from crowdface.errors import CrowdfaceError
 from crowdface.geometry.body import CONTROLS
+from crowdface.geometry.nuance import NUANCE_IDS, draw_nuance
 
 # No face is meant beyond these. The largest norm shipped, v-gn of NIOSH African-American
 # men, reaches 306 mm at mean + 6 SD; 500 mm leaves room for caricature and none for a typo.
@@ -120,7 +121,8 @@ def _with_body_drawn(crowd: Crowd, i: int, head_values: np.ndarray, rerolls: int
     that follows)."""
     if not crowd.has_bodies:
         return crowd
-    return crowd.with_member(i, body_requested=_body_drawn(crowd, i, head_values, rerolls))
+    nuance = stored_array(draw_nuance(crowd.spec.seed, [i], rerolls, crowd.spec.nuance)[0])
+    return crowd.with_member(i, body_requested=_body_drawn(crowd, i, head_values, rerolls), nuance=nuance)
 
 
 def checked_length(measurement_id: str, value) -> float:
@@ -416,7 +418,8 @@ def member_view(crowd: Crowd, member_id: str) -> dict:
                               "derived": bool(norms.derived[k]),
                               "norm": {"mean": float(norms.mean[k]), "sd": float(norms.sd[k]), "source": norms.source[k]}}
                              for k, m in enumerate(BODY_MEASURES)],
-                "makehuman_weights": {name: float(w) for name, w in zip(CONTROLS, member.body_controls)}}
+                "makehuman_weights": {name: float(w) for name, w in zip(CONTROLS, member.body_controls)},
+                "nuance": {name: float(w) for name, w in zip(NUANCE_IDS, crowd.nuance[i])}}
     return {"id": member.id, "sex": member.sex, "population": member.population, "rerolls": member.rerolls,
             "units": "mm", "measurements": rows, "body": body,
             "landmarks": {lid: [round(float(v), 3) for v in on_mesh[k]] for k, lid in enumerate(crowd.mset.landmark_ids)}}

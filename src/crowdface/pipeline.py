@@ -34,6 +34,7 @@ from crowdface.exchange.render import render_contact_sheet, render_lineup
 from crowdface.exchange.usd import write_crowd_usd, write_member_usd
 from crowdface.exchange.topology import LOD_RATIOS, bust_topology, full_topology, landmark_file_for, lod_topology
 from crowdface.geometry.faceshapes import member_shapes
+from crowdface.geometry.nuance import draw_nuance
 from crowdface.geometry.morphs import measure_morphs
 from crowdface.geometry.skeleton import RIG_NAMES, load_skeleton
 from crowdface.progress import Progress, Step, quiet
@@ -96,8 +97,9 @@ def sample_crowd(spec: CrowdSpec, faces: FaceSettings = FaceSettings(),
 
 
 def with_bodies(crowd: Crowd, pops, progress: Progress = quiet) -> Crowd:
-    """Every member's body: its measures drawn given its head (anthropometry.body), then the
-    MakeHuman target weights that shape the mesh to them (geometry.body), faces on top."""
+    """Every member's body: its measures drawn given its head (anthropometry.body), its nuance
+    (geometry.nuance), then the MakeHuman target weights that shape the mesh to them
+    (geometry.body), faces on top."""
     norms = {group_key(p, s): body_norms(pops[p], s, crowd.measurement_ids, pops) for p, s in sorted(set(crowd.groups))}
     requested = np.zeros((len(crowd), len(BODY_IDS)))
     for key, table in norms.items():
@@ -105,7 +107,8 @@ def with_bodies(crowd: Crowd, pops, progress: Progress = quiet) -> Crowd:
         head = crowd.norms[key]
         requested[rows] = draw_bodies(table, crowd.sampled[rows], head.mean, head.sd, crowd.measurement_ids,
                                       crowd.spec.seed, rows, crowd.rerolls[rows], crowd.spec.truncate_sd)
-    crowd = replace(crowd, body_norms=norms, body_requested=stored_array(requested))
+    nuance = draw_nuance(crowd.spec.seed, range(len(crowd)), crowd.rerolls, crowd.spec.nuance)
+    crowd = replace(crowd, body_norms=norms, body_requested=stored_array(requested), nuance=stored_array(nuance))
     done, started = 0, time.perf_counter()
 
     def solved(count: int) -> None:

@@ -98,7 +98,10 @@ class BodyNorms:
 
     def draw(self, head_z: np.ndarray, uniforms: np.ndarray, truncate_sd: float) -> np.ndarray:
         """Body values (N, B) for head z-scores (N, H) and uniforms (N, B) in [0, 1)."""
-        z = head_z @ self.gain.T + truncated_normal(uniforms, truncate_sd) @ self.residual.T
+        # einsum, not @: BLAS sums a batch's rows in an order that depends on the batch's size,
+        # and a member must be the same bit for bit drawn alone or with others.
+        z = (np.einsum("nh,bh->nb", head_z, self.gain)
+             + np.einsum("nk,bk->nb", truncated_normal(uniforms, truncate_sd), self.residual))
         return self.mean + self.sd * z
 
     def as_json(self) -> dict:

@@ -25,6 +25,7 @@ from crowdface.crowd import (CROWD_FILE, GALLERY_FILE, Crowd, CrowdSpec, FaceSet
                              recover_interrupted_runs, valid_asymmetry, valid_truncation)
 from crowdface.errors import CrowdfaceError, NotFound
 from crowdface.exchange.render import lineup_image
+from crowdface.geometry.nuance import valid_strength
 # At module level: FastAPI reads the (postponed) annotations of the routes from these globals.
 from crowdface.studio.guard import LOOPBACK_NAMES, StudioGuard
 from crowdface.studio.models import (CrowdRequest, DirectionRequest, ExportRequest, ImportRequest, LandmarkRequest,
@@ -214,11 +215,14 @@ def create_app(root: Path, host: str = "127.0.0.1", token: str | None = None):
             errors["truncate"] = f"the truncation must be a positive number of SDs (3 keeps 99.7 %), got {body.truncate:g}"
         if not valid_asymmetry(body.asymmetry):
             errors["asymmetry"] = f"the asymmetry must be from 0 (none) to 1 (the thesis's +/- 5 %), got {body.asymmetry:g}"
+        if not valid_strength(body.nuance):
+            errors["nuance"] = f"the nuance must be from 0 (none) to 1 (the default), got {body.nuance:g}"
         if errors:
             return JSONResponse(status_code=422, content={"error": "; ".join(f"{k}: {v}" for k, v in errors.items()),
                                                           "errors": errors})
         spec = CrowdSpec(name=name, size=size, female_percent=float(body.female), mix=mix, seed=body.seed,
-                         sampler=body.sampler, truncate_sd=float(body.truncate), asymmetry=float(body.asymmetry))
+                         sampler=body.sampler, truncate_sd=float(body.truncate), asymmetry=float(body.asymmetry),
+                         nuance=float(body.nuance))
         try:
             job = studio.start_generation(spec, FaceSettings(solver=body.solver))
         except CrowdfaceError as exc:

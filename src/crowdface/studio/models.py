@@ -27,6 +27,7 @@ class CrowdRequest(Body):
     sampler: Literal["gaussian", "thesis"] = "gaussian"
     truncate: Length = 3.0  # SD: the gaussian sampler's truncation
     asymmetry: Length = 1.0  # 0 (none) to 1 (the thesis's +/- 5 % per region)
+    nuance: Length = 1.0  # the shape between landmarks: 0 (none) to 1 (the default)
     solver: Literal["joint", "thesis"] = "joint"
     seed: Annotated[StrictInt, Field(ge=0, lt=2**63)] = 0  # numpy's SeedSequence takes non-negative seeds
 
@@ -86,6 +87,7 @@ FIELD_MESSAGES = {
     "sampler": "the sampler is gaussian or thesis",
     "truncate": "the truncation must be a number of SDs",
     "asymmetry": "the asymmetry must be a number from 0 to 1",
+    "nuance": "the nuance must be a number from 0 to 1",
     "solver": "the solver is joint or thesis",
     "seed": "the seed must be a whole number, 0 or more",
     "formats": "choose at least one format: obj, glb, usd",

@@ -98,7 +98,7 @@ form.addEventListener("submit", async (e) => {
   form.querySelectorAll<HTMLInputElement>("#mix-table input").forEach((i) => { if (Number(i.value)) mix[i.dataset.pop!] = Number(i.value); });
   // Every field is checked by the server, by the same rules as the command line, all at once.
   const request = { name: value("name").trim(), size: Number(value("size")), female: Number(value("female")), mix, sampler: value("sampler"),
-    truncate: Number(value("truncate")), asymmetry: Number(value("asymmetry")), solver: value("solver"), seed: Number(value("seed")) };
+    truncate: Number(value("truncate")), asymmetry: Number(value("asymmetry")), nuance: Number(value("nuance")), solver: value("solver"), seed: Number(value("seed")) };
   const generate = $<HTMLButtonElement>("#generate");
   generate.disabled = true;
   try {
