@@ -9,8 +9,9 @@ each taken as its norm's source defines it). Its arrays are read-only: a read ne
 (`with_member`) returns a new one. JSON exists only at the file boundary: `Crowd.load` and
 `Crowd.save` (atomic; measurements.csv first, crowd.json, the source of truth, last).
 
-crowd.json, format `crowdface-crowd/3` (formats 1 and 2 load through a migration: their
-faces are solved from their requested values, under today's definitions and norms):
+crowd.json, format `crowdface-crowd/4` (format 3 loads as a crowd without bodies; formats 1
+and 2 through a migration: their faces are solved from their requested values, under today's
+definitions and norms):
 - `spec`: name, size, female_percent, mix (percent), seed, sampler, truncate_sd;
 - `faces`: solver, head_only and region, and once meshes are exported: mesh_dir, formats,
   per format its unit, landmark file and vertical offset (mm), and the accuracy (mm);
@@ -25,7 +26,13 @@ faces are solved from their requested values, under today's definitions and norm
   measurement, in `measurement_set.ids` order;
 - `members`: id, index, sex, population, rerolls, `landmarks_mm` (L x 3, in
   `measurement_set.landmark_ids` order) and `sampled_mm`, `requested_mm`, `achieved_mm`
-  (null until a mesh was measured), each in `measurement_set.ids` order.
+  (null until a mesh was measured), each in `measurement_set.ids` order; with bodies also
+  `body_requested` and `body_achieved` (mm, weight kg, in `bodies.ids` order; achieved null
+  until a mesh was measured), `body_controls` (MakeHuman target weights, `bodies.controls`)
+  and `nuance` (weights of `bodies.nuance_axes`);
+- `bodies` (MakeHuman's mesh only): ids, units, controls, nuance_axes, and per
+  "population/sex" the body norms (mean, SD, derived, source) and how the body follows the
+  head (head_ids, gain, residual: anthropometry.body.BodyNorms).
 """
 
 from __future__ import annotations

@@ -114,7 +114,7 @@ def with_bodies(crowd: Crowd, pops, progress: Progress = quiet) -> Crowd:
     def solved(count: int) -> None:
         nonlocal done
         done += count
-        progress(Step("bodies", done, len(crowd), f"bodies {done}/{len(crowd)} shaped "
+        progress(Step("sampling", done, len(crowd), f"bodies {done}/{len(crowd)} shaped "
                                                   f"({(time.perf_counter() - started) / done * 1000:.0f} ms per member)"))
 
     controls = crowd.solve_bodies(np.arange(len(crowd)), crowd.body_requested, progress=solved)

@@ -226,8 +226,8 @@ def render_contact_sheet(engine, members: list[tuple[str, np.ndarray]], path: Pa
 
 
 def head_ride(engine, positions: np.ndarray) -> np.ndarray:
-    """(3,) mm: how far a member's head sits from the base head (the mean of its landmarks')."""
-    return (engine.landmarks_on(positions[None])[0] - engine.base_landmarks).mean(axis=0)
+    """(3,) mm: how far a member's head sits from the base head (the mean of its pinned landmarks')."""
+    return (engine.landmarks_on(positions[None])[0] - engine.base_landmarks)[engine.pinned].mean(axis=0)
 
 
 def render_lineup(engine, members: list[tuple[str, np.ndarray]], path: Path, size: int = LINEUP_SIZE) -> None:

@@ -80,11 +80,12 @@ CONTROLS = {
     "waist": ("torso/measure-waist-circ-decr", "torso/measure-waist-circ-incr"),
     "hips": ("torso/measure-hips-circ-decr", "torso/measure-hips-circ-incr"),
     "shoulders": ("torso/measure-shoulder-dist-decr", "torso/measure-shoulder-dist-incr"),
-    "neck": ("neck/measure-neck-circ-decr", "neck/measure-neck-circ-incr"),
-    # MakeHuman's men have a thick neck (437 mm on the sex shape, ANSUR's men 398 +/- 26):
-    # its neck-circ target alone cannot thin it enough.
-    "neck_width": ("neck/neck-scale-horiz-decr", "neck/neck-scale-horiz-incr"),
-    "neck_depth": ("neck/neck-scale-depth-decr", "neck/neck-scale-depth-incr"),
+    # The neck's girth by MakeHuman's neck scale targets, across and front to back at once:
+    # its neck-circ target cannot thin a man's neck (437 mm on the sex shape, ANSUR's men
+    # 398 +/- 26), and the two together, or the scales apart, let the solve trade one against
+    # the other into folds under the jaw.
+    "neck": (("neck/neck-scale-horiz-decr", "neck/neck-scale-depth-decr"),
+             ("neck/neck-scale-horiz-incr", "neck/neck-scale-depth-incr")),
     # The trunk's length between the nape and the waist, for stature against crotch height.
     # (MakeHuman's neck-height target shortens the neck under the jaw, where the face rig
     # fades into the body, and folds the skin there: it is not used.)

@@ -120,7 +120,7 @@ class FaceEngine:
         if offsets is None:
             return self.deform(landmarks)
         moved = self.landmarks_on(offsets)
-        ride = moved.mean(axis=1, keepdims=True)
+        ride = moved[:, self.pinned].mean(axis=1, keepdims=True)
         meshes = slide_lids(self.rig.deform_batch(landmarks + ride - moved) + offsets, self.eyeballs)
         # The soles back on the base mesh's floor (a body's targets move its feet too).
         meshes[..., 1] += self.ground_mm - meshes[:, :self.base.skin_vertex_count, 1].min(axis=1)[:, None]
@@ -130,8 +130,15 @@ class FaceEngine:
         """Meshes (N, V, 3) moved so that their landmarks' mean is that of `landmarks` (N, L, 3):
         a body-borne head back where its face's landmarks are (busts, contact sheets, the
         studio), a translation only."""
-        ride = (self.landmarks_on(meshes) - landmarks).mean(axis=1, keepdims=True)
+        ride = (self.landmarks_on(meshes) - landmarks)[:, self.pinned].mean(axis=1, keepdims=True)
         return meshes - ride
+
+    @cached_property
+    def pinned(self) -> np.ndarray:
+        """Indices of the landmarks the rig puts exactly where asked (those some measurement
+        uses): the others (cdl, pg) ride with the skin, and would bias a mean of them all."""
+        used = self.mset.used_landmarks
+        return np.array([k for k, lid in enumerate(self.mset.landmark_ids) if lid in used], dtype=int)
 
     def deform_head(self, landmarks: np.ndarray) -> np.ndarray:
         """Only the vertices the rig moves (`rig.moving`: head, neck, eyes, teeth), (N, K, 3) mm
