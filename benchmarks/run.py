@@ -173,8 +173,38 @@ def case_peer(n: int) -> dict:
             "vertices": peer["vertices"], "threads": peer["threads"], "dtype": peer["dtype"]}
 
 
+def case_bodies(n: int) -> dict:
+    """Bodies beside their baseline, the faces alone: the face sampling per member, the body
+    draw and solve per member (anthropometry.body, geometry.body), and the meshes per member
+    with and without bodies (the deformation every export starts from)."""
+    from dataclasses import replace
+
+    from crowdface.anthropometry.populations import load_populations
+    from crowdface.crowd import CrowdSpec
+    from crowdface.pipeline import sample_crowd, with_bodies
+
+    spec = CrowdSpec(name="bench", size=n, female_percent=50, mix=MIX, seed=3)
+    sample_crowd(replace(spec, size=2))  # models, rig, targets and nuance basis built and cached
+    t0 = time.perf_counter()
+    crowd = sample_crowd(spec)
+    total = time.perf_counter() - t0
+    faces_only = replace(crowd, body_norms={}, body_requested=None, body_achieved=None, body_controls=None,
+                         nuance=None)
+    t0 = time.perf_counter()
+    with_bodies(faces_only, load_populations())
+    bodies = time.perf_counter() - t0
+    timings = {}
+    for label, which in (("meshes_without_bodies", faces_only), ("meshes_with_bodies", crowd)):
+        t0 = time.perf_counter()
+        for _start, _batch in which.mesh_batches():
+            pass
+        timings[f"{label}_ms_per_member"] = round((time.perf_counter() - t0) / n * 1000, 2)
+    return {"faces_ms_per_member": round((total - bodies) / n * 1000, 2),
+            "bodies_ms_per_member": round(bodies / n * 1000, 2), **timings}
+
+
 CASES = {"sampling": case_sampling, "heads": case_heads, "faces": case_faces, "crowd": case_crowd, "peer": case_peer,
-         "characters": case_characters, "workers": case_workers}
+         "characters": case_characters, "workers": case_workers, "bodies": case_bodies}
 
 
 def run_case(name: str, **kwargs) -> dict:
@@ -204,6 +234,7 @@ def main() -> None:
     for sampler in ("gaussian", "thesis"):
         rows.append(run_case("sampling", n=100_000, sampler=sampler))
     rows.append(run_case("characters", n=10))
+    rows.append(run_case("bodies", n=512))
     rows.append(run_case("workers", n=512))
     for n in sizes:
         for sampler, solver in (("gaussian", "joint"), ("thesis", "thesis")):

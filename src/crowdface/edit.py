@@ -70,10 +70,15 @@ def _body_drawn(crowd: Crowd, i: int, head_values: np.ndarray, rerolls: int) -> 
                                     crowd.measurement_ids, crowd.spec.seed, [i], rerolls, crowd.spec.truncate_sd)[0])
 
 
-def checked_body_value(body_id: str, value) -> float:
-    """A requested body value: a finite positive number (mm; weight in kg)."""
+def checked_body_id(body_id: str) -> str:
     if body_id not in BODY_IDS:
         raise CrowdfaceError(f"unknown body measure '{body_id}' (use one of {', '.join(BODY_IDS)})")
+    return body_id
+
+
+def checked_body_value(body_id: str, value) -> float:
+    """A requested body value: a finite positive number (mm; weight in kg)."""
+    checked_body_id(body_id)
     unit = BODY_MEASURES[BODY_IDS.index(body_id)].unit
     if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
         raise CrowdfaceError(f"{body_id}: {value!r} is not a number of {unit}")
@@ -92,16 +97,23 @@ def body_within_norms(crowd: Crowd, member_id: str, values: dict[str, float],
     norms = crowd.member(i).body_norms
     kept, notes = {}, {}
     for bid, value in values.items():
-        value = checked_body_value(bid, value)
-        k = BODY_IDS.index(bid)
-        unit = BODY_MEASURES[k].unit
-        low = max(float(norms.mean[k] - limit_sd * norms.sd[k]), 10.0 ** -STORED_DECIMALS)
-        high = float(norms.mean[k] + limit_sd * norms.sd[k])
-        kept[bid] = min(max(value, low), high)
-        if kept[bid] != value:
-            notes[bid] = (f"{bid}: {value:g} {unit} is beyond {limit_sd:g} SD of the norm "
-                          f"({norms.mean[k]:.1f} +/- {norms.sd[k]:.1f} {unit}); limited to {kept[bid]:.1f} {unit}")
+        k = BODY_IDS.index(checked_body_id(bid))
+        kept[bid], note = _limited(bid, checked_body_value(bid, value), norms.mean[k], norms.sd[k],
+                                   BODY_MEASURES[k].unit, limit_sd)
+        if note:
+            notes[bid] = note
     return kept, notes
+
+
+def _limited(name: str, value: float, mean: float, sd: float, unit: str, limit_sd: float) -> tuple[float, str]:
+    """`value` limited to mean +/- limit_sd SD (and above zero), and a note where it was."""
+    low = max(float(mean - limit_sd * sd), 10.0 ** -STORED_DECIMALS)
+    high = float(mean + limit_sd * sd)
+    kept = min(max(value, low), high)
+    if kept == value:
+        return kept, ""
+    return kept, (f"{name}: {value:g} {unit} is beyond {limit_sd:g} SD of the norm "
+                  f"({mean:.1f} +/- {sd:.1f} {unit}); limited to {kept:.1f} {unit}")
 
 
 def set_body(crowd: Crowd, member_id: str, values: dict[str, float]) -> Crowd:
@@ -158,13 +170,9 @@ def within_norms(crowd: Crowd, member_id: str, values: dict[str, float],
     kept, notes = {}, {}
     for mid, value in values.items():
         k = crowd.column(mid)
-        value = checked_length(mid, value)
-        low = max(float(norms.mean[k] - limit_sd * norms.sd[k]), 10.0 ** -STORED_DECIMALS)
-        high = float(norms.mean[k] + limit_sd * norms.sd[k])
-        kept[mid] = min(max(value, low), high)
-        if kept[mid] != value:
-            notes[mid] = (f"{mid}: {value:g} mm is beyond {limit_sd:g} SD of the norm "
-                          f"({norms.mean[k]:.1f} +/- {norms.sd[k]:.1f} mm); limited to {kept[mid]:.1f} mm")
+        kept[mid], note = _limited(mid, checked_length(mid, value), norms.mean[k], norms.sd[k], "mm", limit_sd)
+        if note:
+            notes[mid] = note
     return kept, notes
 
 

@@ -303,19 +303,23 @@ def create_app(root: Path, host: str = "127.0.0.1", token: str | None = None):
             studio.save(name, crowd)
         return edit.member_view(crowd, member_id)
 
-    @app.put("/api/crowds/{name}/members/{member_id}")
-    def save_member(name: str, member_id: str, body: ValuesRequest):
+    def saved_within_norms(name: str, member_id: str, body: ValuesRequest, within, setter) -> dict:
+        """Values saved with `setter`, limited by `within` to the plausible range unless the
+        request allows the extreme; the answer says which were limited."""
         notes: dict[str, str] = {}
 
         def change(crowd: Crowd) -> Crowd:
             values = body.values
             if not body.allow_extreme:
-                values, found = edit.within_norms(crowd, member_id, body.values)
+                values, found = within(crowd, member_id, body.values)
                 notes.update(found)
-            return edit.set_requested(crowd, member_id, values)
+            return setter(crowd, member_id, values)
 
-        view = saved(name, member_id, change)
-        return {**view, "limited": notes}
+        return {**saved(name, member_id, change), "limited": notes}
+
+    @app.put("/api/crowds/{name}/members/{member_id}")
+    def save_member(name: str, member_id: str, body: ValuesRequest):
+        return saved_within_norms(name, member_id, body, edit.within_norms, edit.set_requested)
 
     @app.get("/api/crowds/{name}/members/{member_id}/body.png")
     def body_picture(name: str, member_id: str):
@@ -331,16 +335,7 @@ def create_app(root: Path, host: str = "127.0.0.1", token: str | None = None):
     @app.put("/api/crowds/{name}/members/{member_id}/body")
     def save_body(name: str, member_id: str, body: ValuesRequest):
         """Body values (mm; weight in kg): the member's body is solved again to meet them."""
-        notes: dict[str, str] = {}
-
-        def change(crowd: Crowd) -> Crowd:
-            values = body.values
-            if not body.allow_extreme:
-                values, found = edit.body_within_norms(crowd, member_id, body.values)
-                notes.update(found)
-            return edit.set_body(crowd, member_id, values)
-
-        return {**saved(name, member_id, change), "limited": notes}
+        return saved_within_norms(name, member_id, body, edit.body_within_norms, edit.set_body)
 
     @app.post("/api/crowds/{name}/members/{member_id}/reset")
     def reset(name: str, member_id: str, body: ResetRequest = ResetRequest()):

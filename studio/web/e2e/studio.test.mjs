@@ -192,6 +192,21 @@ test("create a crowd, edit a member, export, restart and find the edit", { timeo
       && document.querySelector("#status").textContent.includes("positive number"));
     assert.equal(await width.inputValue(), keptWidth);
 
+    // The member's body: a typed stature is met on the mesh (the server solves MakeHuman's
+    // body targets), and the body's picture shows it.
+    const statureInput = page.locator('.mrow[data-body="stature"] input[type="number"]');
+    const wanted = (Number(await statureInput.inputValue()) + 50).toFixed(1);
+    await statureInput.fill(wanted);
+    await statureInput.press("Enter");
+    await page.waitForFunction((v) => document.querySelector('.mrow[data-body="stature"] input[type="number"]')?.value === v
+      && document.querySelector("#status").textContent.includes("body to crowd.json"), wanted, { timeout: 30_000 });
+    const statureText = await page.locator('.mrow[data-body="stature"] .stats').textContent();
+    const onMesh = Number(statureText.match(/on the mesh ([\d.]+) mm/)[1]);
+    assert.ok(Math.abs(onMesh - Number(wanted)) <= 2, statureText);
+    await page.waitForFunction(() => document.querySelector("#body-picture")?.complete
+      && document.querySelector("#body-picture").naturalWidth > 100, null, { timeout: 30_000 });
+    await page.locator("#body-panel").screenshot({ path: join(artifacts, "studio-body.png") });
+
     // The server goes away mid-edit: the page says so plainly instead of looking saved.
     await stop(studio);
     const typed = page.locator('.mrow[data-id="al-al"] input[type="number"]');
