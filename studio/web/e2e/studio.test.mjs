@@ -156,7 +156,11 @@ test("create a crowd, edit a member, export, restart and find the edit", { timeo
     assert.match(await faceHeight.locator(".stats").textContent(), /mm · norm \d+\.\d ± \d+\.\d mm · z [+-]\d/);
     await faceHeight.locator('input[type="number"]').fill("300");
     await faceHeight.locator('input[type="number"]').press("Enter");
-    await page.waitForFunction(() => document.querySelector("#status").textContent.includes("limited to"));
+    // The first save after the restart builds the body solver's Jacobian in the fresh server
+    // and solves a 4 SD face and its body: allow it a minute on a loaded 2-core machine.
+    await page.waitForFunction(() => document.querySelector("#status").textContent.includes("limited to")
+      || document.querySelector("#status").className === "error", null, { timeout: 60_000 });
+    assert.notEqual(await page.locator("#status").getAttribute("class"), "error", await page.locator("#status").textContent());
     const limitedTo = Number(await page.locator('.mrow[data-id="n-gn"] input[type="number"]').inputValue());
     assert.ok(limitedTo < 200, `300 mm was limited, to ${limitedTo} mm`);
     assert.match(await page.locator('.mrow[data-id="n-gn"] .stats').textContent(), /z \+4\.0/);
