@@ -158,8 +158,14 @@ test("create a crowd, edit a member, export, restart and find the edit", { timeo
     await faceHeight.locator('input[type="number"]').press("Enter");
     // The first save after the restart builds the body solver's Jacobian in the fresh server
     // and solves a 4 SD face and its body: allow it a minute on a loaded 2-core machine.
-    await page.waitForFunction(() => document.querySelector("#status").textContent.includes("limited to")
-      || document.querySelector("#status").className === "error", null, { timeout: 60_000 });
+    try {
+      await page.waitForFunction(() => document.querySelector("#status").textContent.includes("limited to")
+        || document.querySelector("#status").className === "error", null, { timeout: 60_000 });
+    } catch (e) {
+      console.log("status when the limit did not come:", await page.locator("#status").textContent(), "n-gn:",
+        await page.locator('.mrow[data-id="n-gn"] input[type="number"]').inputValue());
+      throw e;
+    }
     assert.notEqual(await page.locator("#status").getAttribute("class"), "error", await page.locator("#status").textContent());
     const limitedTo = Number(await page.locator('.mrow[data-id="n-gn"] input[type="number"]').inputValue());
     assert.ok(limitedTo < 200, `300 mm was limited, to ${limitedTo} mm`);

@@ -227,18 +227,38 @@ function renderMemberList() {
     .filter(matches)
     .map((m) => `<li data-id="${m.id}" class="${member?.id === m.id ? "selected" : ""}">${m.id} · ${m.sex[0].toUpperCase()} · ${m.population}</li>`)
     .join("");
-  list.querySelectorAll<HTMLLIElement>("li").forEach((li) => li.addEventListener("click", () => openMember(li.dataset.id!)));
+  // A click on the member already open keeps it as it is (and what was typed into it).
+  list.querySelectorAll<HTMLLIElement>("li").forEach((li) => li.addEventListener("click", () => {
+    if (li.dataset.id !== member?.id || opening) void openMember(li.dataset.id!);
+  }));
 }
 $("#member-filter").addEventListener("input", renderMemberList);
 
-async function openMember(id: string) {
-  member = await api<MemberView>(`/api/crowds/${currentCrowd}/members/${id}`);
+// Opening a member waits on two requests; a member opened meanwhile (a click while the page
+// was still opening the first one) wins, and the older answer is dropped: it would otherwise
+// replace the member shown and throw away the edits typed since.
+let openRequest = 0;
+let opening: { id: string; done: Promise<void> } | null = null;
+function openMember(id: string): Promise<void> {
+  // The same member asked for again while it opens (the page's own first open, then a click):
+  // one open, not two whose second would reset what was typed after the first.
+  if (opening && opening.id === id) return opening.done;
+  const done = openMemberNow(id).finally(() => { if (opening?.done === done) opening = null; });
+  opening = { id, done };
+  return done;
+}
+async function openMemberNow(id: string) {
+  const mine = ++openRequest;
+  const view = await api<MemberView>(`/api/crowds/${currentCrowd}/members/${id}`);
+  const res = await fetch(`/api/crowds/${currentCrowd}/members/${id}/mesh`);
+  const positions = await res.arrayBuffer();
+  if (mine !== openRequest) return;
+  member = view;
   edited = {};
   undoStack.length = 0;
   redoStack.length = 0;
   refreshUndo();
-  const res = await fetch(`/api/crowds/${currentCrowd}/members/${id}/mesh`);
-  setPositions(await res.arrayBuffer(), true);
+  setPositions(positions, true);
   directions.clear();
   const lm = member.landmarks;
   target = new THREE.Vector3(0, (lm.v[1] + lm.gn[1]) / 2, lm.t_l[2]);
