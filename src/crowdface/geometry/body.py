@@ -230,7 +230,8 @@ class BodyShaper:
         band = np.flatnonzero((P[:, 0] > 0) & (P[:, 0] < j["joint-l-shoulder"][0])
                               & (P[:, 1] > j["joint-l-elbow"][1]) & (P[:, 1] < j["joint-l-shoulder"][1]))
         out["nipple"] = int(band[np.argmax(P[band, 2])])
-        # The buttocks' most backward point between the upper leg joint and the crotch... below the pelvis.
+        # The buttocks' most backward point, between the crotch's height and the pelvis joint's,
+        # within the hip joints' width.
         seat = np.flatnonzero((np.abs(P[:, 0]) < j["joint-l-upper-leg"][0])
                               & (P[:, 1] < j["joint-pelvis"][1]) & (P[:, 1] > P[out["crotch"], 1]))
         out["buttock"] = int(seat[np.argmin(P[seat, 2])])
@@ -314,12 +315,9 @@ class BodyShaper:
         smoothed on the head: smoothed_on_head)."""
         return self.targets[f"sex/{sex}"]
 
-    def control_matrix(self, sex: str) -> np.ndarray:
-        """(2C, V, 3): each control's decr target, then its incr target, for that sex."""
-        return self._controls(sex)
-
     @lru_cache(maxsize=2)
     def _controls(self, sex: str) -> np.ndarray:
+        """(2C, V, 3): each control's decr target, then its incr target, for that sex."""
         out = []
         for name in CONTROLS:
             out.append(self.targets[f"{name}/{sex}/decr"])
