@@ -12,6 +12,13 @@ Nothing here is estimated beyond plain arithmetic on the source data:
   mean = sum(n_i m_i) / N;  var = [sum((n_i - 1) s_i^2) + sum(n_i (m_i - M)^2)] / (N - 1).
 - ANSUR II and NIOSH 2003: sample mean, SD (ddof 1) and Pearson correlations over the
   individual records of one self-identified group and sex (no weights; see the READMEs).
+- Ages (`age` per sex, see age_block): the whole years the records cover, how many records
+  each year holds, and per measure its change per year of age: the least-squares line
+  through the records (ANSUR II: each record's age; NIOSH 2003: its age group's middle, as
+  the file gives groups only; 3DFN: the adult one-year bins' means, weighted by their n).
+  Its reference age is the mean age of the records the norms pool, so the line passes
+  through the published mean there. 3DFN's bins under 18 are left out: there are no body
+  records for children, and growth is not a line.
 Measurements a source lacks are not written here; crowdface fills them at load time by
 the documented rule in crowdface.anthropometry.populations and marks them derived.
 """
@@ -137,6 +144,17 @@ BODY_REFERENCE_RULE = ("body measures this source lacks come from the ANSUR II g
                        "ancestry and sex (NIOSH Other: ANSUR Asian; 3DFN European ancestry: ANSUR White), "
                        "conditioned on the measures both share")
 MIN_GROUP_N = 50  # smallest sample per sex that gets its own population
+# The youngest age crowdface models: 3DFN's bins go down to 3 years, but there are no body
+# records under 17 (ANSUR II's youngest) and the bodies need them; see age_block.
+ADULT_AGE = 18
+NIOSH_AGE_GROUPS = {"1": (18, 29), "2": (30, 44), "3": (45, 66)}  # years, inclusive (NIOSH README)
+AGE_METHOD = {
+    "records": "least-squares line of the records' values on their whole-year ages",
+    "groups": "least-squares line of the records' values on the middle of their age group "
+              "(NIOSH 2003 gives 18-29, 30-44 and 45-66, not ages)",
+    "bins": "least-squares line through the one-year (and two-year) bins' means at each bin's middle, "
+            "weighted by the bin's n",
+}
 
 
 def sha256(path: Path) -> str:
@@ -162,6 +180,31 @@ def body_stat(mean: float, sd: float, n: int, unit: str, technique: str, source:
     return {"mean": round(float(mean), 3), "sd": round(float(sd), 3), "n": int(n), "unit": unit,
             "technique": technique, "source": source,
             "method": "computed from the individual records by scripts/derive_populations.py"}
+
+
+def slope_of(age: np.ndarray, values: np.ndarray, weights: np.ndarray | None = None) -> float:
+    """The change per year of the (weighted) least-squares line of values on age."""
+    w = np.ones_like(age, dtype=float) if weights is None else np.asarray(weights, float)
+    a_mean = (w * age).sum() / w.sum()
+    v_mean = (w * values).sum() / w.sum()
+    return float((w * (age - a_mean) * (values - v_mean)).sum() / (w * (age - a_mean) ** 2).sum())
+
+
+def age_block(counts: np.ndarray, spans: list[tuple[int, int]], reference: float,
+              slopes: dict[str, float], method: str, source: str) -> dict:
+    """One population and sex's ages: the whole years covered (inclusive), the records per
+    span of years, the mean age of the records the norms pool (`reference`), and per
+    measure its change per year (mm/year; weight kg/year) by `method`."""
+    return {"coverage": [int(min(a for a, _b in spans)), int(max(b for _a, b in spans))],
+            "distribution": [[int(a), int(b), int(n)] for (a, b), n in zip(spans, counts)],
+            "reference_age": round(float(reference), 3),
+            "slope_per_year": {k: round(v, 5) for k, v in slopes.items()},
+            "method": AGE_METHOD[method], "source": source}
+
+
+def record_ages(ages: np.ndarray) -> tuple[list[tuple[int, int]], np.ndarray]:
+    years = np.arange(int(ages.min()), int(ages.max()) + 1)
+    return [(int(y), int(y)) for y in years], np.array([(ages == y).sum() for y in years])
 
 
 def correlation_block(columns: dict[str, np.ndarray], ids_of: dict[str, list[str]], source: str) -> dict:
@@ -199,7 +242,8 @@ def derive_3dfn(data: Path, fields: dict[str, tuple[str, str]] = TDFN_FIELDS) ->
             var = (((n - 1) * s**2).sum() + (n * (m - mean) ** 2).sum()) / (big_n - 1)
             stats[mid] = stat(mean, np.sqrt(var), big_n, technique, f"3DFN field {field}, ages 18-25",
                               "pooled from the eight one-year bins (within-bin variance plus spread of bin means)")
-        sexes[sex] = {"n": int(max(v["n"] for v in stats.values())), "stats": stats}
+        sexes[sex] = {"n": int(max(v["n"] for v in stats.values())), "stats": stats,
+                      "age": tdfn_ages(rows, sex_code, fields, f"3DFN summary table, {sex}")}
     add_gonion_convention(data, sexes)
     return {
         "id": "3dfn-eur",
@@ -214,6 +258,29 @@ def derive_3dfn(data: Path, fields: dict[str, tuple[str, str]] = TDFN_FIELDS) ->
                             "measures NIOSH covers, by landmark pair, and the general-size rule elsewhere).",
         "borrow_correlation_from": "niosh2003-white",
     }
+
+
+def tdfn_ages(rows: list[dict], sex_code: str, fields: dict[str, tuple[str, str]], source: str) -> dict:
+    """3DFN's adult bins (ADULT_AGE and up; a bin [floor, ceiling) holds the whole years
+    floor..ceiling-1): per measure the n-weighted line through the bins' means; the records
+    per bin are the most any field has there; the reference age is the mean age of the
+    18..25 bins the norms pool, over every field's subjects."""
+    slopes, spans, counts = {}, {}, {}
+    pooled_age, pooled_n = 0.0, 0.0
+    for field, (mid, _technique) in fields.items():
+        bins = [r for r in rows if r["field"] == field and r["sex"] == sex_code and float(r["age_floor"]) >= ADULT_AGE]
+        lo = np.array([int(float(b["age_floor"])) for b in bins])
+        hi = np.array([int(float(b["age_ceiling"])) - 1 for b in bins])
+        n = np.array([float(b["n"]) for b in bins])
+        middle = (lo + hi) / 2
+        slopes[mid] = slope_of(middle, np.array([float(b["mean"]) for b in bins]), n)
+        for a, b_, k in zip(lo, hi, n):
+            spans[(a, b_)] = max(spans.get((a, b_), 0), int(k))
+        pooled = hi <= 25
+        pooled_age += (n[pooled] * middle[pooled]).sum()
+        pooled_n += n[pooled].sum()
+    order = sorted(spans)
+    return age_block(np.array([spans[k] for k in order]), order, pooled_age / pooled_n, slopes, "bins", source)
 
 
 def add_gonion_convention(data: Path, sexes: dict) -> None:
@@ -262,11 +329,18 @@ def derive_ansur(data: Path, min_group_n: int = MIN_GROUP_N) -> list[dict]:
                 for mid in ids:
                     stats[mid] = stat(x.mean(), x.std(ddof=1), len(x), technique, f"ANSUR II column {c}",
                                       "computed from the individual records by scripts/derive_populations.py")
-            ages = [int(r["Age"]) for r in rows]
-            sexes[sex] = {"n": len(rows), "age_min": min(ages), "age_max": max(ages), "stats": stats,
+            ages = np.array([int(r["Age"]) for r in rows])
+            source = f"ANSUR II, DODRace {code} ({group}), {sex}"
+            body = ansur_body(rows, columns, source)
+            head_slopes = {mid: slope_of(ages, columns[c]) for c, (ids, _s, _t) in ANSUR_COLUMNS.items() for mid in ids}
+            body_slopes = {bid: slope_of(ages, x) for bid, x in ansur_body_values(rows).items()}
+            spans, counts = record_ages(ages)
+            sexes[sex] = {"n": len(rows), "age_min": int(ages.min()), "age_max": int(ages.max()), "stats": stats,
                           "correlation": correlation_block(columns, {c: v[0] for c, v in ANSUR_COLUMNS.items()},
-                                                           f"ANSUR II, DODRace {code} ({group}), {sex}"),
-                          "body": ansur_body(rows, columns, f"ANSUR II, DODRace {code} ({group}), {sex}")}
+                                                           source),
+                          "body": {**body, "age_slope_per_year": {k: round(v, 5) for k, v in body_slopes.items()},
+                                   "reference_age": round(float(ages.mean()), 3)},
+                          "age": age_block(counts, spans, ages.mean(), head_slopes, "records", source)}
         ages = [s[k] for s in sexes.values() for k in ("age_min", "age_max")]
         pops.append({
             "id": f"ansur2-{group.lower()}",
@@ -281,11 +355,15 @@ def derive_ansur(data: Path, min_group_n: int = MIN_GROUP_N) -> list[dict]:
     return pops
 
 
+def ansur_body_values(rows: list[dict]) -> dict[str, np.ndarray]:
+    return {bid: np.sum([np.array([float(r[c]) for r in rows]) for c in cols], axis=0) * scale
+            for bid, (cols, scale, _unit, _t) in ANSUR_BODY.items()}
+
+
 def ansur_body(rows: list[dict], head: dict[str, np.ndarray], source: str) -> dict:
     """The body measures of one group and sex, with their correlations to each other and to
     the head measures of the same records (one column per head measure: the right side)."""
-    body = {bid: np.sum([np.array([float(r[c]) for r in rows]) for c in cols], axis=0) * scale
-            for bid, (cols, scale, _unit, _t) in ANSUR_BODY.items()}
+    body = ansur_body_values(rows)
     stats = {bid: body_stat(x.mean(), x.std(ddof=1), len(x), ANSUR_BODY[bid][2], ANSUR_BODY[bid][3],
                             f"ANSUR II column(s) {' + '.join(ANSUR_BODY[bid][0])}") for bid, x in body.items()}
     columns = {**body, **head}
@@ -303,7 +381,15 @@ def niosh_body(sel: list[dict], num, source: str) -> dict:
     stats = {bid: body_stat(columns[c].mean(), columns[c].std(ddof=1), len(columns[c]), unit, technique,
                             f"NIOSH 2003 column {c}") for c, (bid, unit, technique) in NIOSH_BODY.items()}
     ids_of = {**{c: [bid] for c, (bid, _u, _t) in NIOSH_BODY.items()}, **{c: [v[0][0]] for c, v in NIOSH_COLUMNS.items()}}
-    return {"n": int(complete.sum()), "stats": stats, "correlation": correlation_block(columns, ids_of, source)}
+    ages = niosh_group_middles(sel)[complete]
+    return {"n": int(complete.sum()), "stats": stats, "correlation": correlation_block(columns, ids_of, source),
+            "age_slope_per_year": {bid: round(slope_of(ages, columns[c]), 5) for c, (bid, _u, _t) in NIOSH_BODY.items()},
+            "reference_age": round(float(ages.mean()), 3)}
+
+
+def niosh_group_middles(sel: list[dict]) -> np.ndarray:
+    """Each record's age group's middle (years), the best a group tells of an age."""
+    return np.array([sum(NIOSH_AGE_GROUPS[r["AGEGRP"]]) / 2 for r in sel])
 
 
 def derive_niosh(data: Path, min_group_n: int = MIN_GROUP_N) -> list[dict]:
@@ -316,7 +402,7 @@ def derive_niosh(data: Path, min_group_n: int = MIN_GROUP_N) -> list[dict]:
         return np.nan if x <= -9999 else x
 
     pops = []
-    age_of = {"1": "18-29", "2": "30-44", "3": "45-66"}
+    age_of = {code: f"{a}-{b}" for code, (a, b) in NIOSH_AGE_GROUPS.items()}
     for code, group in NIOSH_GROUPS.items():
         sexes = {}
         for sex_code, sex in (("1", "male"), ("2", "female")):
@@ -335,7 +421,14 @@ def derive_niosh(data: Path, min_group_n: int = MIN_GROUP_N) -> list[dict]:
                                       "computed from the individual records (complete cases) by scripts/derive_populations.py")
             groups = sorted({age_of[r["AGEGRP"]] for r in sel})
             source = f"NIOSH 2003, RACEGRP {code} ({group}), {sex}"
-            sexes[sex] = {"n": n, "age_groups": groups, "stats": stats,
+            ages = niosh_group_middles(sel)[complete]
+            codes = np.array([r["AGEGRP"] for r in sel])[complete]
+            present = [g for g in sorted(NIOSH_AGE_GROUPS) if (codes == g).any()]
+            age = age_block(np.array([(codes == g).sum() for g in present]),
+                            [NIOSH_AGE_GROUPS[g] for g in present], ages.mean(),
+                            {mid: slope_of(ages, columns[c]) for c, (ids, _t) in NIOSH_COLUMNS.items() for mid in ids},
+                            "groups", source)
+            sexes[sex] = {"n": n, "age_groups": groups, "age": age, "stats": stats,
                           "correlation": correlation_block(columns, {c: v[0] for c, v in NIOSH_COLUMNS.items()},
                                                            source),
                           "body": niosh_body(sel, num, source)}

@@ -28,10 +28,14 @@ def sampler_for(n, female, mix, seed, sampler, base, pops, **kwargs):
     return CrowdSampler(n, female, mix, seed, sampler, base, pops, structure=STRUCTURE, **kwargs)
 
 
-def draw(pops, base, pop_id, sex, n, sampler="gaussian", seed=1):
-    cs = sampler_for(n, 100.0 if sex == "female" else 0.0, {pop_id: 100}, seed, sampler, base, pops)
+def draw(pops, base, pop_id, sex, n, sampler="gaussian", seed=1, ages=None):
+    """A sampler and its members' values, each as if at the records' own age (its values less
+    its age's linear change: what the norms describe)."""
+    cs = sampler_for(n, 100.0 if sex == "female" else 0.0, {pop_id: 100}, seed, sampler, base, pops, ages=ages)
     members = cs.members()
-    return cs, np.array([m.values for m in members])
+    model = cs.model(pop_id, sex)
+    years = np.array([m.age for m in members]) - model.reference_age
+    return cs, np.array([m.values for m in members]) - years[:, None] * model.age_response[None]
 
 
 def test_largest_remainder_is_exact():

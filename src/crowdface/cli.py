@@ -79,7 +79,8 @@ def populations(ctx: typer.Context,
         sizes = ", ".join(f"{sex} n={n}" for sex, n in s["sample_sizes"].items())
         measured = {sex: len(b.get("stats", {})) for sex, b in pop.sexes.items()}
         typer.echo(f"{pop.id:28s} {pop.label}")
-        typer.echo(f"{'':28s} ages {pop.age_range}; {sizes}; measured: "
+        covers = "; ".join(f"{sex} {lo}-{hi}" for sex, (lo, hi) in s["ages"].items()) or "not recorded"
+        typer.echo(f"{'':28s} norms pool ages {pop.age_range}; --ages may ask for {covers}; {sizes}; measured: "
                    + ", ".join(f"{k} {v}" for k, v in measured.items()))
         typer.echo(f"{'':28s} source: {pop.citation[:110]}")
 
@@ -129,6 +130,10 @@ def generate(
                                                   "+/- 5 % per facial region)."),
         nuance: float = typer.Option(1.0, help="Shape between the landmarks, from MakeHuman's face detail targets "
                                                "(no measurement changes): 0 (none) to 1 (the default)."),
+        ages: Optional[str] = typer.Option(None, help="Members' ages in whole years, FROM-TO (e.g. 30-50), drawn as "
+                                                      "the records have them; each population must cover them "
+                                                      "(`crowdface populations` lists its ages). Default: each "
+                                                      "population's own adults."),
         solver: str = typer.Option("joint", help="Landmark solver: joint (default) or thesis."),
         no_meshes: bool = typer.Option(False, "--no-meshes", help="Only crowd.json and measurements.csv."),
         formats: str = typer.Option("obj,glb", help="Mesh formats to write, comma-separated: obj, glb, usd "
@@ -171,6 +176,7 @@ def generate(
         quiet: bool = typer.Option(False, "--quiet", help="No progress at all (the same as --progress none)."),
 ) -> None:
     """Generate a crowd: sample faces (landmarks and their measurements), deform the base mesh, export."""
+    from crowdface.anthropometry.ages import parse_ages
     from crowdface.crowd import CrowdSpec, parse_mix
     from crowdface.pipeline import generate_crowd
     from crowdface.progress import reporter
@@ -185,7 +191,7 @@ def generate(
         raise CrowdfaceError("--base-mesh and --landmarks go together (a mesh OBJ and its landmark file)")
     spec = CrowdSpec(name=name or out.resolve().name, size=size, female_percent=female, mix=parse_mix(mix),
                      seed=seed, sampler=sampler, truncate_sd=truncate, asymmetry=asymmetry, nuance=nuance,
-                     palette=read_palette(palette))
+                     palette=read_palette(palette), ages=None if ages is None else parse_ages(ages))
     morph_groups = None if morphs is None else [m.strip().lower() for m in morphs.split(",") if m.strip()]
     with reporter("none" if quiet else progress) as show:
         _crowd, summary = generate_crowd(spec, out, force=force, meshes=not no_meshes, formats=fmt, solver=solver,

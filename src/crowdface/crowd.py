@@ -43,12 +43,13 @@ import json
 import os
 import shutil
 from dataclasses import asdict, dataclass, field, replace
-from functools import cached_property
+from functools import cached_property, lru_cache
 from pathlib import Path
 
 import numpy as np
 
 from crowdface import __version__
+from crowdface.anthropometry.ages import valid_ages
 from crowdface.anthropometry.body import BODY_IDS, BODY_MEASURES, BodyNorms
 from crowdface.anthropometry.measurements import DEFINITIONS, MeasurementSet, load_measurement_set
 from crowdface.anthropometry.populations import (SEXES, Norm, Population, complete_norms, definitions_of,
@@ -60,14 +61,15 @@ from crowdface.errors import CrowdfaceError, NotFound
 from crowdface.atomic import atomic_write_bytes, atomic_write_text, folder_lock
 from crowdface.geometry.basemesh import DEFAULT_MESH_IN_ANNY, base_values, read_landmark_file
 from crowdface.geometry.engine import BATCH, FaceEngine, MemberGeometry, SolverWeights, face_engine
-from crowdface.geometry.body import CONTROLS, body_shaper
+from crowdface.geometry.body import AGE_STAGES, CONTROLS, age_weights, body_shaper
 from crowdface.geometry.nuance import NUANCE_IDS, nuance_basis, valid_strength
 from crowdface.geometry.solver import SOLVERS
 
-CROWD_FORMAT = "crowdface-crowd/4"
+CROWD_FORMAT = "crowdface-crowd/5"
 LEGACY_FORMAT_1 = "crowdface-crowd/1"
 LEGACY_FORMAT_2 = "crowdface-crowd/2"
 FORMAT_3 = "crowdface-crowd/3"  # format 4 without bodies: loads as a crowd whose members keep the base body
+FORMAT_4 = "crowdface-crowd/4"  # format 5 without ages: loads as a crowd of members at their norms' own age
 CROWD_FILE = "crowd.json"
 CSV_FILE = "measurements.csv"
 BASE_MESH_DIR = "base_mesh"
@@ -137,6 +139,9 @@ class CrowdSpec:
     asymmetry: float = 1.0  # left/right asymmetry strength: 1 is the thesis's +/- 5 % per region, 0 none
     palette: Palette = Palette()  # the skin and iris colours members draw from (crowdface.appearance)
     nuance: float = 1.0  # the shape between landmarks (geometry.nuance): 0 none, 1 its documented default
+    # Whole years, inclusive (anthropometry.ages); None: each population's own adults, at the
+    # ages its records have them.
+    ages: tuple[int, int] | None = None
 
     def __post_init__(self):
         """What a request is on its own; what it asks of the populations is `request_errors`'s."""
@@ -154,6 +159,8 @@ class CrowdSpec:
             raise CrowdfaceError(f"--nuance must be a strength from 0 (none) to 1 (the default), got {self.nuance}")
         if not isinstance(self.palette, Palette):
             raise CrowdfaceError("the palette must be a crowdface.appearance.Palette")
+        if self.ages is not None:
+            object.__setattr__(self, "ages", valid_ages(self.ages))
         if not (isinstance(self.female_percent, (int, float)) and np.isfinite(self.female_percent)):
             raise CrowdfaceError(f"the share of women must be a finite percentage, got {self.female_percent}")
 
@@ -166,7 +173,8 @@ class CrowdSpec:
                    mix={str(k): float(v) for k, v in doc["mix"].items()}, seed=int(doc["seed"]),
                    sampler=str(doc.get("sampler", "gaussian")), truncate_sd=float(doc.get("truncate_sd", 3.0)),
                    asymmetry=float(doc.get("asymmetry", 1.0)), palette=Palette.from_json(doc.get("palette")),
-                   nuance=float(doc.get("nuance", 1.0)))
+                   nuance=float(doc.get("nuance", 1.0)),
+                   ages=None if doc.get("ages") is None else tuple(int(v) for v in doc["ages"]))
 
 
 @dataclass(frozen=True)
@@ -222,6 +230,10 @@ class NormTable:
     method: tuple[str, ...]  # "" for data; transfer, rule or convention when derived
     source: tuple[str, ...]
     definitions: tuple[str, ...]  # how each is measured: x, y, z (projection) or 3d (straight line)
+    # The means' change per year of age (M,) mm/year (the population model's, see
+    # LandmarkModel.set_ages) and the age the means are at; None / NaN: no change with age.
+    age_slope: np.ndarray | None = None
+    reference_age: float = float("nan")
 
     @classmethod
     def from_norms(cls, norms: dict[str, Norm], mset: MeasurementSet) -> "NormTable":
@@ -230,10 +242,22 @@ class NormTable:
                    _frozen([bool(norms[i].derived) for i in ids]), tuple(norms[i].method for i in ids),
                    tuple(norms[i].source for i in ids), definitions_of(norms, mset))
 
-    @cached_property
+    def with_ages(self, slope: np.ndarray | None, reference_age: float) -> "NormTable":
+        if slope is None or not np.isfinite(reference_age):
+            return self
+        return replace(self, age_slope=_frozen(slope), reference_age=float(reference_age))
+
+    def at_age(self, age: float) -> "NormTable":
+        """These norms for a member aged `age` years: the means moved along their slopes (the
+        SDs stay: anthropometry.ages); unchanged for an unknown age or norms without ages."""
+        if self.age_slope is None or not (np.isfinite(age) and np.isfinite(self.reference_age)):
+            return self
+        return replace(self, mean=_frozen(self.mean + self.age_slope * (age - self.reference_age)))
+
+    @property
     def mset(self) -> MeasurementSet:
         """The measurement set as these norms' sources measured it."""
-        return load_measurement_set().with_definitions(self.definitions)
+        return _measurement_set_defined(self.definitions)
 
     @cached_property
     def weights(self) -> SolverWeights:
@@ -241,18 +265,29 @@ class NormTable:
         return SolverWeights(self.sd, self.derived, guessed)
 
     def as_json(self) -> dict:
+        ages = ({} if self.age_slope is None else
+                {"age_slope_mm_per_year": [float(v) for v in self.age_slope], "reference_age_years": self.reference_age})
         return {"mean_mm": [float(v) for v in self.mean], "sd_mm": [float(v) for v in self.sd],
                 "derived": [bool(v) for v in self.derived], "method": list(self.method), "source": list(self.source),
-                "definition": list(self.definitions)}
+                "definition": list(self.definitions), **ages}
 
     @classmethod
     def from_json(cls, doc: dict, order: np.ndarray) -> "NormTable":
         definitions = tuple(str(doc["definition"][k]) for k in order)
         if any(d not in DEFINITIONS for d in definitions):
             raise CrowdfaceError(f"norms: a definition is not one of {', '.join(DEFINITIONS)}")
-        return cls(_frozen(np.asarray(doc["mean_mm"], float)[order]), _frozen(np.asarray(doc["sd_mm"], float)[order]),
-                   _frozen(np.asarray(doc["derived"], bool)[order]), tuple(doc["method"][k] for k in order),
-                   tuple(doc["source"][k] for k in order), definitions)
+        table = cls(_frozen(np.asarray(doc["mean_mm"], float)[order]), _frozen(np.asarray(doc["sd_mm"], float)[order]),
+                    _frozen(np.asarray(doc["derived"], bool)[order]), tuple(doc["method"][k] for k in order),
+                    tuple(doc["source"][k] for k in order), definitions)
+        if "age_slope_mm_per_year" in doc:
+            slope = np.asarray(doc["age_slope_mm_per_year"], float)[order]
+            table = table.with_ages(slope, float(doc["reference_age_years"]))
+        return table
+
+
+@lru_cache(maxsize=64)
+def _measurement_set_defined(definitions: tuple[str, ...]) -> MeasurementSet:
+    return load_measurement_set().with_definitions(definitions)
 
 
 @dataclass(frozen=True)
@@ -358,6 +393,7 @@ class Member:
     body_achieved: np.ndarray = field(default_factory=lambda: np.zeros(0))  # NaN until a mesh was measured
     body_controls: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (C,) MakeHuman target weights
     body_norms: BodyNorms | None = None
+    age: float = float("nan")  # whole years; NaN: unknown (an older crowd, a population without ages)
 
 
 @dataclass(frozen=True, eq=False)
@@ -387,9 +423,14 @@ class Crowd:
     body_achieved: np.ndarray | None = None
     body_controls: np.ndarray | None = None
     nuance: np.ndarray | None = None  # (N, A) weights of geometry.nuance's axes, with bodies
+    ages: np.ndarray | None = None  # (N,) whole years (anthropometry.ages); NaN: unknown
 
     def __post_init__(self):
         n, m = len(self.ids), len(self.measurement_ids)
+        ages = np.full(n, np.nan) if self.ages is None else np.asarray(self.ages, dtype=float)
+        if ages.shape != (n,):
+            raise CrowdfaceError(f"crowd '{self.spec.name}': ages has shape {ages.shape}, expected ({n},)")
+        object.__setattr__(self, "ages", _frozen(ages))
         b, c, a = (len(BODY_IDS), len(CONTROLS), len(NUANCE_IDS)) if self.body_norms else (0, 0, 0)
         for name, width, fill in (("body_requested", b, 0.0), ("body_achieved", b, np.nan),
                                   ("body_controls", c, 0.0), ("nuance", a, 0.0)):
@@ -440,7 +481,7 @@ class Crowd:
         return Member(i, self.ids[i], self.sexes[i], self.member_populations[i], int(self.rerolls[i]),
                       self.landmarks[i], self.sampled[i], self.requested[i], self.achieved[i], self.norms_of(i),
                       self.body_requested[i], self.body_achieved[i], self.body_controls[i],
-                      self.body_norms.get(group_key(self.member_populations[i], self.sexes[i])))
+                      self.body_norms_of(i), float(self.ages[i]))
 
     def members(self) -> list[Member]:
         return [self.member(i) for i in range(len(self))]
@@ -450,7 +491,13 @@ class Crowd:
         return member_look(self.spec.palette, self.spec.seed, i, self.member_populations[i])
 
     def norms_of(self, i: int) -> NormTable:
-        return self.norms[group_key(self.member_populations[i], self.sexes[i])]
+        """Member i's norms at its age (the group's, in `norms`, are at the records' own)."""
+        return self.norms[group_key(self.member_populations[i], self.sexes[i])].at_age(float(self.ages[i]))
+
+    def body_norms_of(self, i: int) -> BodyNorms | None:
+        """Member i's body norms at its age; None for a crowd without bodies."""
+        norms = self.body_norms.get(group_key(self.member_populations[i], self.sexes[i]))
+        return None if norms is None else norms.at_age(float(self.ages[i]))
 
     @property
     def groups(self) -> list[tuple[str, str]]:
@@ -515,7 +562,7 @@ class Crowd:
         out = nuance_basis(self.engine).offsets(self.nuance[rows])
         for sex in set(self.sexes[i] for i in rows):
             mine = np.array([k for k, i in enumerate(rows) if self.sexes[i] == sex])
-            out[mine] += self.body.offsets(sex, controls[mine])
+            out[mine] += self.body.offsets(sex, controls[mine], self.ages[rows[mine]])
         return out
 
     def meshes(self, start: int, stop: int, landmarks: np.ndarray | None = None) -> np.ndarray:
@@ -561,7 +608,7 @@ class Crowd:
                 def face(offsets, rows, chunk=chunk):
                     return self.engine.deform_with(landmarks[chunk[rows]], offsets)
 
-                controls[chunk], _reached = self.body.solve(sex, requested[chunk], face)
+                controls[chunk], _reached = self.body.solve(sex, requested[chunk], face, self.ages[rows[chunk]])
                 if progress:
                     progress(len(chunk))
         return controls
@@ -625,14 +672,15 @@ class Crowd:
         writer = csv.writer(buffer, lineterminator="\n")
         body_units = [m.unit for m in BODY_MEASURES] if self.has_bodies else []
         body_ids = BODY_IDS if self.has_bodies else ()
-        header = ["id", "sex", "population"] + [f"{mid}_mm" for mid in self.measurement_ids]
+        header = ["id", "sex", "population", "age_years"] + [f"{mid}_mm" for mid in self.measurement_ids]
         header += [f"{bid}_{unit}" for bid, unit in zip(body_ids, body_units)]
         if with_achieved:
             header += [f"{mid}_achieved_mm" for mid in self.measurement_ids]
             header += [f"{bid}_achieved_{unit}" for bid, unit in zip(body_ids, body_units)]
         writer.writerow(header)
         for i in range(len(self)):
-            row = [self.ids[i], self.sexes[i], self.member_populations[i]] + [f"{v:.3f}" for v in self.requested[i]]
+            age = f"{self.ages[i]:.0f}" if np.isfinite(self.ages[i]) else ""
+            row = [self.ids[i], self.sexes[i], self.member_populations[i], age] + [f"{v:.3f}" for v in self.requested[i]]
             row += [f"{v:.3f}" for v in self.body_requested[i]]
             if with_achieved:
                 row += [f"{v:.3f}" if np.isfinite(v) else "" for v in self.achieved[i]]
@@ -663,6 +711,7 @@ class Crowd:
                           "base_values_mm": {k: float(v) for k, v in self.base_values.items()}},
             "norms": {key: table.as_json() for key, table in self.norms.items()},
             "members": [{"id": self.ids[i], "index": i, "sex": self.sexes[i], "population": self.member_populations[i],
+                         "age_years": float(self.ages[i]) if np.isfinite(self.ages[i]) else None,
                          "rerolls": int(self.rerolls[i]), "landmarks_mm": self.landmarks[i].tolist(),
                          "sampled_mm": self.sampled[i].tolist(),
                          "requested_mm": self.requested[i].tolist(),
@@ -679,7 +728,10 @@ class Crowd:
         achieved = self.body_achieved[i]
         return {"body_requested": self.body_requested[i].tolist(),
                 "body_achieved": achieved.tolist() if np.isfinite(achieved).all() else None,
-                "body_controls": self.body_controls[i].tolist(), "nuance": self.nuance[i].tolist()}
+                "body_controls": self.body_controls[i].tolist(), "nuance": self.nuance[i].tolist(),
+                # What MakeHuman's macro targets were blended by (recorded, not read back: the
+                # age decides them).
+                "makehuman_age_weights": dict(zip(AGE_STAGES, age_weights(self.ages[i])[0].tolist()))}
 
     def faces_json(self) -> dict:
         out = {"solver": self.faces.solver, "head_only": self.faces.head_only, "region": self.faces.region}
@@ -702,7 +754,7 @@ class Crowd:
             raise CrowdfaceError(f"cannot read {path}: {exc.strerror}") from exc
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise CrowdfaceError(f"{path} is not a valid crowd file: {exc}") from exc
-        if not isinstance(doc, dict) or doc.get("format") not in (CROWD_FORMAT, FORMAT_3, LEGACY_FORMAT_1, LEGACY_FORMAT_2):
+        if not isinstance(doc, dict) or doc.get("format") not in (CROWD_FORMAT, FORMAT_4, FORMAT_3, LEGACY_FORMAT_1, LEGACY_FORMAT_2):
             raise CrowdfaceError(f"{path} is not a crowd file (expected \"format\": \"{CROWD_FORMAT}\")")
         if not isinstance(doc.get("members"), list):
             raise CrowdfaceError(f"{path}: 'members' is missing or not a list")
@@ -717,7 +769,7 @@ class Crowd:
     @classmethod
     def from_json(cls, doc: dict, directory: Path) -> "Crowd":
         mset = load_measurement_set()
-        legacy = doc.get("format") not in (CROWD_FORMAT, FORMAT_3)
+        legacy = doc.get("format") not in (CROWD_FORMAT, FORMAT_4, FORMAT_3)
         file_ids = list(doc["measurement_set"]["ids"])
         if not legacy and sorted(file_ids) != sorted(mset.ids):
             missing = sorted(set(mset.ids) - set(file_ids)) or sorted(set(file_ids) - set(mset.ids))
@@ -784,7 +836,8 @@ class Crowd:
                     landmarks=np.zeros((len(members), n_lm, 3)) if legacy else landmark_array(),
                     sampled=matrix("sampled_mm"), requested=matrix("requested_mm"),
                     achieved=matrix("achieved_mm", measured=True), exports=ExportRecord.from_json(faces),
-                    measurement_set_version=doc["measurement_set"].get("version"), **bodies)
+                    measurement_set_version=doc["measurement_set"].get("version"),
+                    ages=np.array([_age_of(member) for member in members]), **bodies)
         return crowd._solved_from_requests() if legacy else crowd
 
     def _solved_from_requests(self) -> "Crowd":
@@ -811,6 +864,15 @@ class Crowd:
         sampled[:, unknown] = measured[:, unknown]
         return replace(self, landmarks=stored_array(landmarks), requested=stored_array(requested),
                        sampled=stored_array(sampled), achieved=np.full(requested.shape, np.nan), exports=None)
+
+
+def _age_of(member: dict) -> float:
+    age = member.get("age_years")
+    if age is None:
+        return float("nan")
+    if not isinstance(age, (int, float)) or isinstance(age, bool) or not 0 <= age <= 150:
+        raise CrowdfaceError(f"member {member.get('id')}: age_years must be a number of years, got {age!r}")
+    return float(age)
 
 
 def _bodies_from_json(doc: dict | None, members: list, groups) -> dict:

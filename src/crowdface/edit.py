@@ -18,7 +18,7 @@ from crowdface.anthropometry.streams import MEASURE_STREAM, MemberStreams
 from crowdface.anthropometry.body import BODY_IDS, BODY_MEASURES, draw_bodies
 from crowdface.crowd import STORED_DECIMALS, Crowd, NormTable, group_key, stored, stored_array
 from crowdface.errors import CrowdfaceError
-from crowdface.geometry.body import CONTROLS
+from crowdface.geometry.body import AGE_STAGES, CONTROLS, age_weights
 from crowdface.geometry.nuance import NUANCE_IDS, draw_nuance
 
 # No face is meant beyond these. The largest norm shipped, v-gn of NIOSH African-American
@@ -65,9 +65,10 @@ def _reshaped(crowd: Crowd, i: int, body_requested: np.ndarray | None = None) ->
 def _body_drawn(crowd: Crowd, i: int, head_values: np.ndarray, rerolls: int) -> np.ndarray:
     """Member i's body values (B,) as draw number `rerolls` makes them, given its head."""
     key = group_key(crowd.member_populations[i], crowd.sexes[i])
-    head = crowd.norms[key]
+    head = crowd.norms_of(i)
     return stored_array(draw_bodies(crowd.body_norms[key], np.asarray(head_values)[None], head.mean, head.sd,
-                                    crowd.measurement_ids, crowd.spec.seed, [i], rerolls, crowd.spec.truncate_sd)[0])
+                                    crowd.measurement_ids, crowd.spec.seed, [i], rerolls, crowd.spec.truncate_sd,
+                                    crowd.ages[i:i + 1])[0])
 
 
 def checked_body_id(body_id: str) -> str:
@@ -201,14 +202,15 @@ def _sampler(crowd: Crowd, sampler: str | None = None) -> CrowdSampler:
     for i in {crowd.groups.index(g) for g in set(crowd.groups)}:
         population, sex = crowd.groups[i]
         now = NormTable.from_norms(complete_norms(pops[population], sex, crowd.base_values, crowd.mset, pops), crowd.mset)
-        if not (np.allclose(now.mean, crowd.norms_of(i).mean) and np.allclose(now.sd, crowd.norms_of(i).sd)):
+        then = crowd.norms[group_key(population, sex)]
+        if not (np.allclose(now.mean, then.mean) and np.allclose(now.sd, then.sd)):
             raise CrowdfaceError(f"the norms of {population} ({sex}) changed since the crowd was made: "
                                  "a draw would come from other norms than its crowd")
     spec = crowd.spec
     sampler = sampler or spec.sampler
     return CrowdSampler(spec.size, spec.female_percent, spec.mix, spec.seed, sampler, crowd.base_values, pops,
                         spec.truncate_sd, structure=crowd.engine.landmark_structure if sampler == "gaussian" else None,
-                        asymmetry=spec.asymmetry)
+                        asymmetry=spec.asymmetry, ages=spec.ages)
 
 
 def _landmark_model(crowd: Crowd, i: int):
@@ -253,10 +255,12 @@ def reroll_member(crowd: Crowd, member_id: str, locked: list[str]) -> Crowd:
     keep = np.isin(crowd.measurement_ids, locked)
     if crowd.spec.sampler == "gaussian" and keep.any():
         model = _landmark_model(crowd, i)
-        z, a, _X, _values = model.bounded_draws(MemberStreams(crowd.spec.seed, [i], MEASURE_STREAM + rerolls))
+        age = crowd.ages[i:i + 1]
+        z, a, _X, _values = model.bounded_draws(MemberStreams(crowd.spec.seed, [i], MEASURE_STREAM + rerolls), age)
         rows = np.flatnonzero(keep)
-        z = model.condition(z, a, _observe_measurements(model.mset, rows), crowd.requested[i][rows][None])
-        landmarks, values = (v[0] for v in model.configurations(z, a))
+        shift = model.age_shift(age)
+        z = model.condition(z, a, _observe_measurements(model.mset, rows), crowd.requested[i][rows][None], shift)
+        landmarks, values = (v[0] for v in model.configurations(z, a, shift))
     else:
         landmarks, values = _drawn(crowd, i, rerolls)
     sampled = np.where(keep, crowd.sampled[i], stored_array(values))
@@ -427,7 +431,9 @@ def member_view(crowd: Crowd, member_id: str) -> dict:
                               "norm": {"mean": float(norms.mean[k]), "sd": float(norms.sd[k]), "source": norms.source[k]}}
                              for k, m in enumerate(BODY_MEASURES)],
                 "makehuman_weights": {name: float(w) for name, w in zip(CONTROLS, member.body_controls)},
+                "makehuman_age": dict(zip(AGE_STAGES, (float(w) for w in age_weights(member.age)[0]))),
                 "nuance": {name: float(w) for name, w in zip(NUANCE_IDS, crowd.nuance[i])}}
     return {"id": member.id, "sex": member.sex, "population": member.population, "rerolls": member.rerolls,
+            "age_years": float(member.age) if np.isfinite(member.age) else None,
             "units": "mm", "measurements": rows, "body": body,
             "landmarks": {lid: [round(float(v), 3) for v in on_mesh[k]] for k, lid in enumerate(crowd.mset.landmark_ids)}}

@@ -73,10 +73,13 @@ def sample_crowd(spec: CrowdSpec, faces: FaceSettings = FaceSettings(),
     engine = base_mesh.engine()
     sampler = CrowdSampler(spec.size, spec.female_percent, spec.mix, spec.seed, spec.sampler, base_values, pops,
                            spec.truncate_sd, structure=engine.landmark_structure if spec.sampler == "gaussian" else None,
-                           asymmetry=spec.asymmetry)
+                           asymmetry=spec.asymmetry, ages=spec.ages)
     draws = sampler.members()
     groups = [(d.population, d.sex) for d in draws]
     norms = norm_tables(groups, base_values, mset, pops)
+    for p, s in set(groups):  # each group's change with age, as its model makes it
+        model = sampler.model(p, s)
+        norms[group_key(p, s)] = norms[group_key(p, s)].with_ages(model.age_response, model.reference_age)
     sampled = np.array([d.values for d in draws]).reshape(len(draws), len(mset.ids))
     if spec.sampler == "gaussian":
         landmarks = np.array([d.landmarks for d in draws])
@@ -92,7 +95,7 @@ def sample_crowd(spec: CrowdSpec, faces: FaceSettings = FaceSettings(),
                   ids=tuple(member_id(d.index, spec.size) for d in draws), sexes=tuple(d.sex for d in draws),
                   member_populations=tuple(d.population for d in draws), rerolls=np.zeros(len(draws), int),
                   landmarks=stored_array(landmarks), sampled=sampled, requested=sampled,
-                  achieved=np.full(sampled.shape, np.nan))
+                  achieved=np.full(sampled.shape, np.nan), ages=np.array([d.age for d in draws]))
     return with_bodies(crowd, pops, progress) if base_mesh.default else crowd
 
 
@@ -104,9 +107,10 @@ def with_bodies(crowd: Crowd, pops, progress: Progress = quiet) -> Crowd:
     requested = np.zeros((len(crowd), len(BODY_IDS)))
     for key, table in norms.items():
         rows = np.array([i for i, g in enumerate(crowd.groups) if group_key(*g) == key])
-        head = crowd.norms[key]
-        requested[rows] = draw_bodies(table, crowd.sampled[rows], head.mean, head.sd, crowd.measurement_ids,
-                                      crowd.spec.seed, rows, crowd.rerolls[rows], crowd.spec.truncate_sd)
+        head_mean = np.array([crowd.norms_of(i).mean for i in rows])
+        requested[rows] = draw_bodies(table, crowd.sampled[rows], head_mean, crowd.norms[key].sd, crowd.measurement_ids,
+                                      crowd.spec.seed, rows, crowd.rerolls[rows], crowd.spec.truncate_sd,
+                                      crowd.ages[rows])
     nuance = draw_nuance(crowd.spec.seed, range(len(crowd)), crowd.rerolls, crowd.spec.nuance)
     crowd = replace(crowd, body_norms=norms, body_requested=stored_array(requested), nuance=stored_array(nuance))
     done, started = 0, time.perf_counter()

@@ -21,7 +21,7 @@ Values are mm except weight (kg); ids and units are geometry.body.BODY_MEASURES'
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -95,21 +95,43 @@ class BodyNorms:
     gain: np.ndarray  # (B, H): the body's expected z-scores per head z-score
     residual: np.ndarray  # (B, B): lower Cholesky factor of the body's correlation given the head
     correlation_source: str
+    # Each measure's change per year of age (B,) and the mean age of the records its mean
+    # comes from (B,) (anthropometry.ages); zeros and NaN where the records give no ages.
+    age_slope: np.ndarray | None = None
+    reference_age: np.ndarray | None = None
 
-    def draw(self, head_z: np.ndarray, uniforms: np.ndarray, truncate_sd: float) -> np.ndarray:
-        """Body values (N, B) for head z-scores (N, H) and uniforms (N, B) in [0, 1)."""
+    def means_at(self, ages: np.ndarray) -> np.ndarray:
+        """(N, B) the means for members aged `ages` (N,) years (NaN: the records' own age)."""
+        ages = np.asarray(ages, dtype=float)
+        if self.age_slope is None:
+            return np.repeat(self.mean[None], len(ages), axis=0)
+        years = np.nan_to_num(ages[:, None] - self.reference_age[None])
+        return self.mean[None] + self.age_slope[None] * years
+
+    def at_age(self, age: float) -> "BodyNorms":
+        """These norms for one member aged `age` years (the SDs and correlations stay)."""
+        if self.age_slope is None or not np.isfinite(age):
+            return self
+        return replace(self, mean=self.means_at(np.array([age]))[0])
+
+    def draw(self, head_z: np.ndarray, uniforms: np.ndarray, truncate_sd: float,
+             means: np.ndarray | None = None) -> np.ndarray:
+        """Body values (N, B) for head z-scores (N, H) and uniforms (N, B) in [0, 1), about
+        `means` (N, B) (the members' ages'; default: the records' own)."""
         # einsum, not @: BLAS sums a batch's rows in an order that depends on the batch's size,
         # and a member must be the same bit for bit drawn alone or with others.
         z = (np.einsum("nh,bh->nb", head_z, self.gain)
              + np.einsum("nk,bk->nb", truncated_normal(uniforms, truncate_sd), self.residual))
-        return self.mean + self.sd * z
+        return (self.mean if means is None else means) + self.sd * z
 
     def as_json(self) -> dict:
         return {"ids": list(BODY_IDS), "unit": [m.unit for m in BODY_MEASURES],
                 "mean": [float(v) for v in self.mean], "sd": [float(v) for v in self.sd],
                 "derived": [bool(v) for v in self.derived], "source": list(self.source),
                 "head_ids": list(self.head_ids), "gain": self.gain.tolist(), "residual": self.residual.tolist(),
-                "correlation_source": self.correlation_source}
+                "correlation_source": self.correlation_source,
+                **({} if self.age_slope is None else {"age_slope_per_year": self.age_slope.tolist(),
+                                                      "reference_age_years": self.reference_age.tolist()})}
 
     @classmethod
     def from_json(cls, doc: dict) -> "BodyNorms":
@@ -118,8 +140,12 @@ class BodyNorms:
         b, h = len(BODY_IDS), len(doc["head_ids"])
         gain = np.asarray(doc["gain"], float).reshape(b, h)
         residual = np.asarray(doc["residual"], float).reshape(b, b)
+        ages = {}
+        if "age_slope_per_year" in doc:
+            ages = {"age_slope": np.asarray(doc["age_slope_per_year"], float).reshape(b),
+                    "reference_age": np.asarray(doc["reference_age_years"], float).reshape(b)}
         return cls(np.asarray(doc["mean"], float), np.asarray(doc["sd"], float), np.asarray(doc["derived"], bool),
-                   tuple(doc["source"]), tuple(doc["head_ids"]), gain, residual, str(doc["correlation_source"]))
+                   tuple(doc["source"]), tuple(doc["head_ids"]), gain, residual, str(doc["correlation_source"]), **ages)
 
 
 def _block(pop: Population, sex: str) -> dict | None:
@@ -143,14 +169,22 @@ def body_norms(pop: Population, sex: str, mset_ids, pops: dict[str, Population] 
         if ref is None or any(bid not in ref["stats"] for bid in BODY_IDS):
             raise CrowdfaceError(f"population '{pop.id}' borrows its body measures from '{ref_id}', "
                                  f"which has no complete {sex} body block")
-    mean, sd, derived, source = [], [], [], []
+    mean, sd, derived, source, slope, age = [], [], [], [], [], []
+
+    def aged(block: dict, bid: str) -> None:
+        # A block without ages (an imported table's) changes nothing with age.
+        slope.append(float(block.get("age_slope_per_year", {}).get(bid, 0.0)))
+        age.append(float(block.get("reference_age", np.nan)))
+
     for bid in BODY_IDS:
         if own is not None and bid in own["stats"]:
             s = own["stats"][bid]
             mean.append(s["mean"]), sd.append(s["sd"]), derived.append(False), source.append(s["source"])
+            aged(own, bid)
         else:
             s = ref["stats"][bid]
             mean.append(s["mean"]), sd.append(s["sd"]), derived.append(True)
+            aged(ref, bid)
             source.append(f"derived: {ref_id} ({sex}) {s['source']}, by "
                           f"{'the population file' if pop.doc.get('body_reference') else 'DEFAULT_BODY_REFERENCE'}'s rule")
     head_ids, R, corr_source = body_correlation(pop, sex, mset_ids, pops)
@@ -159,7 +193,7 @@ def body_norms(pop: Population, sex: str, mset_ids, pops: dict[str, Population] 
     gain = np.linalg.solve(R_hh, R_bh.T).T if head_ids else np.zeros((nb, 0))
     residual = np.linalg.cholesky(nearest_correlation_like(R_bb - gain @ R_bh.T))
     return BodyNorms(np.array(mean, float), np.array(sd, float), np.array(derived), tuple(source), head_ids,
-                     gain, residual, corr_source)
+                     gain, residual, corr_source, np.array(slope), np.array(age))
 
 
 def body_correlation(pop: Population, sex: str, mset_ids, pops: dict[str, Population] | None = None
@@ -236,14 +270,17 @@ def _joined(own: dict, ref: dict) -> tuple[list[str], np.ndarray]:
 
 
 def head_z(values: np.ndarray, norm_mean: np.ndarray, norm_sd: np.ndarray, columns: np.ndarray) -> np.ndarray:
-    """(N, H) z-scores of members' head values (N, M) at `columns` under their own norms."""
-    return (values[:, columns] - norm_mean[columns]) / norm_sd[columns]
+    """(N, H) z-scores of members' head values (N, M) at `columns` under their own norms
+    (means (M,) or, each at its member's age, (N, M))."""
+    return (values[:, columns] - norm_mean[..., columns]) / norm_sd[columns]
 
 
 def draw_bodies(norms: BodyNorms, head_values: np.ndarray, head_mean: np.ndarray, head_sd: np.ndarray,
-                measurement_ids, seed: int, indices, rerolls, truncate_sd: float) -> np.ndarray:
+                measurement_ids, seed: int, indices, rerolls, truncate_sd: float,
+                ages: np.ndarray | None = None) -> np.ndarray:
     """Body values (N, B) of members `indices` of one population and sex, given their head
-    values (N, M, in `measurement_ids` order) and their head norms' means and SDs (M,)."""
+    values (N, M, in `measurement_ids` order), their head norms' means ((M,), or (N, M) at
+    their ages) and SDs (M,), and their ages (N,) years (None or NaN: the records' own)."""
     column = {mid: k for k, mid in enumerate(measurement_ids)}
     cols = np.array([column[h] for h in norms.head_ids], dtype=int)
     z = head_z(np.atleast_2d(head_values), head_mean, head_sd, cols) if len(cols) else np.zeros((len(indices), 0))
@@ -252,4 +289,5 @@ def draw_bodies(norms: BodyNorms, head_values: np.ndarray, head_mean: np.ndarray
     for r in np.unique(rerolls):  # one stream per member; re-rolled members on their own streams
         rows = np.flatnonzero(rerolls == r)
         uniforms[rows] = MemberStreams(seed, np.asarray(indices)[rows], BODY_STREAM + int(r)).uniforms(0, len(BODY_IDS))
-    return norms.draw(z, uniforms, truncate_sd)
+    means = None if ages is None else norms.means_at(ages)
+    return norms.draw(z, uniforms, truncate_sd, means)

@@ -98,6 +98,13 @@ RIGID_STIFFNESS = 1e4
 CONDITION_STEPS = 12
 CONDITION_TOLERANCE_MM = 1e-7
 CONDITION_RCOND = 1e-8
+# The age direction's ridge (LandmarkModel.set_ages), relative to the chords' mean variance
+# under the prior, each miss weighed in its SD: the slopes of 34 chords are not all
+# compatible (collinear lip chords), and met exactly they ask for a step of 1,300 mm per year
+# whose second-order effect swamps the first (3DFN women). At 1e-3 the step is 0.31 mm per
+# year, every slope is met within 0.09 SD over 20 years and the chords' departure from
+# linear over 20 years stays under 0.03 SD (3DFN women, ANSUR II White men, NIOSH White men).
+AGE_RIDGE = 1e-3
 # Gauss-Newton steps for the mean configuration (each with a backtracking line search).
 MEAN_STEPS = 30
 
@@ -283,14 +290,56 @@ class LandmarkModel:
     bound_sd: np.ndarray  # (M,)   (equal to the norms for measured norms; a derived one is soft)
     truncate_sd: float
     asymmetry: float = 1.0  # strength: 1 is the thesis's +/- 5 %
+    # Age (set_ages): the free coordinates' change per year of age (F,), what it does to each
+    # measurement (M,) mm/year, and the age the mean configuration has; none: no change.
+    age_step: np.ndarray | None = None
+    age_response: np.ndarray | None = None
+    reference_age: float = float("nan")
 
     ARRAYS = ("mean_q", "G", "target_mean", "target_sd", "bound_mean", "bound_sd")
 
+    # ------------------------------------------------------------ age
+
+    def set_ages(self, slopes: dict[str, float], reference_age: float) -> None:
+        """The population's change with age (anthropometry.ages), as one direction in landmark
+        space: the smallest change under the shape prior (symmetric, no rigid motion) whose
+        linear effect on the measurements with records meets their slopes per year. What the
+        records do not measure moves as the prior carries it along (a longer face lengthens
+        the nose's neighbourhood with it), as the mean's fit does."""
+        st = self.structure
+        rows = np.array([k for k, mid in enumerate(self.mset.ids) if mid in slopes], dtype=int)
+        F = len(st.free)
+        if not len(rows):
+            self.age_step, self.age_response, self.reference_age = np.zeros(F), np.zeros(len(self.mset.ids)), float("nan")
+            return
+        J = self.mset.jacobian_rows(st.configuration(self.mean_q)) @ st.A  # (M, F)
+        non_rigid = np.eye(F) - st.rigid_projector
+        Sp = np.linalg.pinv(st.S)
+        P_s = Sp @ non_rigid @ st.prior @ non_rigid @ Sp.T
+        Js = J[rows] @ st.S
+        target = np.array([slopes[self.mset.ids[k]] for k in rows])
+        C = Js @ P_s @ Js.T
+        sd2 = self.target_sd[rows] ** 2
+        ridge = AGE_RIDGE * np.trace(C) / len(rows) * np.diag(sd2 / sd2.mean())
+        step_s = P_s @ Js.T @ np.linalg.solve(C + ridge, target)
+        self.age_step = st.S @ step_s
+        self.age_response = J @ self.age_step
+        self.reference_age = float(reference_age)
+
+    def age_shift(self, ages: np.ndarray | None) -> np.ndarray | None:
+        """(N, F) the free coordinates' change for members aged `ages` (N,) years; None where
+        the model has no ages or none are given (an age of NaN: no change)."""
+        if ages is None or self.age_step is None or not np.isfinite(self.reference_age):
+            return None
+        years = np.nan_to_num(np.asarray(ages, dtype=float) - self.reference_age)
+        return years[:, None] * self.age_step[None]
+
     # ------------------------------------------------------------ sampling
 
-    def configurations(self, z: np.ndarray, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Landmarks (N, L, 3) mm for factor draws z (N, K) and region asymmetries a (N, R),
-        and their measurements (N, M) mm.
+    def configurations(self, z: np.ndarray, a: np.ndarray, shift: np.ndarray | None = None
+                       ) -> tuple[np.ndarray, np.ndarray]:
+        """Landmarks (N, L, 3) mm for factor draws z (N, K), region asymmetries a (N, R) and
+        age shifts (N, F) (age_shift; None: none), and their measurements (N, M) mm.
 
         The drawn asymmetry comes on top of the population's own left/right differences (its
         side means and side spreads, which the factors carry). Where it would change a pair's
@@ -300,6 +349,8 @@ class LandmarkModel:
         # One (1, K) x (K, F) product per member (a stacked matmul): a row's result does not
         # depend on the batch it is in, as one product over the batch's rows need not.
         q = self.mean_q + np.matmul(z[:, None, :], self.G.T)[:, 0]
+        if shift is not None:
+            q = q + shift
         unscaled = self.structure.configuration(q)
         own_difference = _pair_difference(self.mset.measure(unscaled), self.mset)
         X = self.place_pupils(self.apply_asymmetry(unscaled, a))
@@ -373,34 +424,50 @@ class LandmarkModel:
         z = truncated_normal(u[:, :K], self.truncate_sd)
         return z, region_asymmetry(u[:, K:].reshape(-1, 3, R), ASYMMETRY_LIMIT * self.asymmetry)
 
-    def sample_batch(self, streams: MemberStreams) -> tuple[np.ndarray, np.ndarray]:
+    def sample_batch(self, streams: MemberStreams, ages: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Members' landmarks (N, L, 3) mm and their measurements (N, M) mm (see `bounded_draws`)."""
-        return self.bounded_draws(streams)[2:]
+        return self.bounded_draws(streams, ages)[2:]
 
-    def bounded_draws(self, streams: MemberStreams) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def bounded_draws(self, streams: MemberStreams, ages: np.ndarray | None = None
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Members' draws z (N, K) and a (N, R), their landmarks (N, L, 3) mm and measurements
-        (N, M) mm, each member from its own stream, every measurement within +/- k SD of the
-        model's spread: a member outside is drawn again from its stream's next block, up to
+        (N, M) mm, each member from its own stream and at its age (N,) years (None: the
+        reference age), every measurement within +/- k SD of the model's spread about its
+        mean at that age: a member outside is drawn again from its stream's next block, up to
         REDRAWS draws in all, then its last draw is pulled toward the mean until it is inside.
         The batch only groups the arithmetic: each member's numbers are its stream's alone."""
+        shift = self.age_shift(ages)
+        moved = self._bound_shift(ages, len(streams))
+
+        def at(rows):
+            return None if shift is None else shift[rows]
+
         z, a = self.draw(streams)
-        X, values = self.configurations(z, a)
-        todo = np.where(~self.within_bounds(values))[0]
+        X, values = self.configurations(z, a, shift)
+        todo = np.where(~self.within_bounds(values, moved))[0]
         for attempt in range(1, REDRAWS):
             if not len(todo):
                 return z, a, X, values
             z[todo], a[todo] = self.draw(streams[todo], attempt)
-            X[todo], values[todo] = self.configurations(z[todo], a[todo])
-            todo = todo[~self.within_bounds(values[todo])]
+            X[todo], values[todo] = self.configurations(z[todo], a[todo], at(todo))
+            todo = todo[~self.within_bounds(values[todo], moved[todo])]
         for shrink in np.linspace(0.95, 0.0, 20):
             if not len(todo):
                 break
             z[todo], a[todo] = z[todo] * shrink, a[todo] * shrink
-            X[todo], values[todo] = self.configurations(z[todo], a[todo])
-            todo = todo[~self.within_bounds(values[todo])]
+            X[todo], values[todo] = self.configurations(z[todo], a[todo], at(todo))
+            todo = todo[~self.within_bounds(values[todo], moved[todo])]
         return z, a, X, values
 
-    def condition(self, z0: np.ndarray, a: np.ndarray, observe, targets: np.ndarray) -> np.ndarray:
+    def _bound_shift(self, ages: np.ndarray | None, n: int) -> np.ndarray:
+        """(N, M) mm: how far each member's bounds move with its age (the linear response)."""
+        if self.age_shift(ages) is None:
+            return np.zeros((n, len(self.bound_mean)))
+        years = np.nan_to_num(np.asarray(ages, dtype=float) - self.reference_age)
+        return years[:, None] * self.age_response[None]
+
+    def condition(self, z0: np.ndarray, a: np.ndarray, observe, targets: np.ndarray,
+                  shift: np.ndarray | None = None) -> np.ndarray:
         """The factor draws nearest z0 (N, K) whose configurations (with asymmetries a) show
         `targets` (N, R) in `observe(X) -> (values (N, R), d values / d coordinates (N, R, 3L))`.
 
@@ -413,7 +480,7 @@ class LandmarkModel:
         z = np.array(z0, dtype=float)
         AG = self.structure.A @ self.G  # (3L, K)
         for _step in range(CONDITION_STEPS):
-            X, _values = self.configurations(z, a)
+            X, _values = self.configurations(z, a, shift)
             seen, jac = observe(X)
             miss = targets - seen
             if np.abs(miss).max(initial=0.0) < CONDITION_TOLERANCE_MM:
@@ -423,9 +490,11 @@ class LandmarkModel:
             z = z0 + np.einsum("nkr,nr->nk", np.linalg.pinv(C, rcond=CONDITION_RCOND), rhs)
         return z
 
-    def within_bounds(self, values: np.ndarray) -> np.ndarray:
-        """Which members' measurements (N, M) lie within +/- k SD of the model's spread."""
-        z = np.abs(values - self.bound_mean) / self.bound_sd
+    def within_bounds(self, values: np.ndarray, moved: np.ndarray | None = None) -> np.ndarray:
+        """Which members' measurements (N, M) lie within +/- k SD of the model's spread (about
+        its mean moved by `moved` (N, M) mm, the members' ages)."""
+        centre = self.bound_mean if moved is None else self.bound_mean + moved
+        z = np.abs(values - centre) / self.bound_sd
         return (z <= self.truncate_sd).all(axis=-1)
 
     def measure(self, X: np.ndarray) -> np.ndarray:

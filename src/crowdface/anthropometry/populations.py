@@ -41,6 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
+from crowdface.anthropometry.ages import AgeModel
 from crowdface.atomic import atomic_write_bytes, atomic_write_text
 from crowdface.cache import VERSION_DIGITS, bytes_digest
 from crowdface.data import POPULATION_DIR
@@ -120,13 +121,20 @@ class Population:
             out[mid] = norm
         return out
 
+    def ages(self, sex: str) -> AgeModel | None:
+        """Which ages this population's records of that sex cover and how its norms change
+        with age (anthropometry.ages); None where its file records no ages (an imported table)."""
+        block = self.sex_block(sex).get("age")
+        return AgeModel.from_block(block) if block else None
+
     def sex_block(self, sex: str) -> dict:
         if sex not in self.sexes:
             raise CrowdfaceError(f"population '{self.id}' has no {sex} data (it has: {', '.join(self.sexes)})")
         return self.sexes[sex]
 
     def summary(self) -> dict:
-        return {"id": self.id, "label": self.label, "group": self.group, "age_range": self.age_range,
+        ages = {s: list(b["age"]["coverage"]) for s, b in self.sexes.items() if b.get("age")}
+        return {"id": self.id, "label": self.label, "group": self.group, "age_range": self.age_range, "ages": ages,
                 "sexes": list(self.sexes), "citation": self.citation, "version": self.version,
                 "sample_sizes": {s: b.get("n") for s, b in self.sexes.items()}}
 

@@ -47,8 +47,8 @@ def largest_remainder(total: int, weights: list[float]) -> list[int]:
 
 
 def request_errors(size: int, female_percent: float, mix: dict[str, float], pops: dict[str, Population],
-                   max_size: int = 1_000_000) -> dict[str, str]:
-    """What is wrong with a crowd request, per field (size, female, mix); empty when nothing is."""
+                   max_size: int = 1_000_000, ages: tuple[int, int] | None = None) -> dict[str, str]:
+    """What is wrong with a crowd request, per field (size, female, mix, ages); empty when nothing is."""
     errors: dict[str, str] = {}
     if not isinstance(size, int) or size <= 0:
         errors["size"] = f"crowd size must be a positive whole number, got {size}"
@@ -75,12 +75,35 @@ def request_errors(size: int, female_percent: float, mix: dict[str, float], pops
                                       "of women")
     if mix_errors:
         errors["mix"] = mix_errors[0]
+    elif ages is not None and "female" not in errors:
+        age_errors = [age_error(pops[pop_id], sex, ages) for pop_id, pct in mix.items()
+                      for sex, share in (("female", female_percent), ("male", 100 - female_percent))
+                      if pct > 0 and share > 0]
+        age_errors = [e for e in age_errors if e]
+        if age_errors:
+            errors["ages"] = age_errors[0]
     return errors
 
 
+def age_error(pop: Population, sex: str, ages: tuple[int, int]) -> str | None:
+    """Why population `pop`'s members of that sex cannot be aged `ages`, or None."""
+    model = pop.ages(sex)
+    plural = {"female": "women", "male": "men"}[sex]
+    if model is None:
+        return (f"ages {ages[0]}-{ages[1]}: population '{pop.id}' records no ages, so its {plural} cannot be given "
+                "an age range; leave the range out")
+    lo, hi = model.coverage
+    if ages[0] < lo or ages[1] > hi:
+        return (f"ages {ages[0]}-{ages[1]}: population '{pop.id}' covers {plural} aged {lo}-{hi} only "
+                f"({model.source}); ask for ages inside that, or leave the range out for its own ages")
+    if model.records_per_year[ages[0]:ages[1] + 1].sum() <= 0:
+        return f"ages {ages[0]}-{ages[1]}: population '{pop.id}' has no {plural} of those ages in its records"
+    return None
+
+
 def validate_request(size: int, female_percent: float, mix: dict[str, float], pops: dict[str, Population],
-                     max_size: int = 1_000_000) -> None:
-    errors = request_errors(size, female_percent, mix, pops, max_size)
+                     max_size: int = 1_000_000, ages: tuple[int, int] | None = None) -> None:
+    errors = request_errors(size, female_percent, mix, pops, max_size, ages)
     if errors:
         raise CrowdfaceError(next(iter(errors.values())))
 
@@ -133,6 +156,14 @@ class ThesisModel:
     low: np.ndarray
     high: np.ndarray
     asymmetry: float = 1.0  # strength: 1 is the thesis's +/- 5 %
+    # The records' change per year (M,) mm, zero where they measured nothing, and their age:
+    # the thesis has no ages; its ranges move with the member's age as the records' means do.
+    age_response: np.ndarray | None = None
+    reference_age: float = float("nan")
+
+    def set_ages(self, slopes: dict[str, float], reference_age: float) -> None:
+        self.age_response = np.array([slopes.get(i, 0.0) for i in self.mset.ids])
+        self.reference_age = float(reference_age)
 
     @classmethod
     def build(cls, pop: Population, sex: str, base_values: dict[str, float], mset: MeasurementSet) -> "ThesisModel":
@@ -152,10 +183,12 @@ class ThesisModel:
                 high.append(base_values[m.id] * float(np.mean([pim[i] for i in ids])))
         return cls(mset, np.array(low), np.array(high))
 
-    def sample(self, rng: np.random.Generator) -> np.ndarray:
+    def sample(self, rng: np.random.Generator, age: float = float("nan")) -> np.ndarray:
         # Thesis 3.1.4.3.1: split each range in three, pick one (2/9, 5/9, 2/9), uniform inside.
         band = rng.choice(3, size=len(self.low), p=THESIS_RANGE_P)
         values = self.low + (self.high - self.low) / 3 * (band + rng.random(len(self.low)))
+        if self.age_response is not None and np.isfinite(age) and np.isfinite(self.reference_age):
+            values = values + self.age_response * (age - self.reference_age)
         # Thesis 3.1.4.4: per region a percentage-of-asymmetry range [lo, hi], lo < 0 < hi,
         # inside +/- 5 %; per pair a draw from it; its sign picks the larger side, and the
         # other side is set to the larger one reduced by that percentage.
@@ -220,6 +253,7 @@ class MemberDraw:
     population: str
     values: np.ndarray  # (M,) mm, in measurement-set order
     landmarks: np.ndarray | None = None  # (L, 3) mm: the member itself (gaussian); None: numbers only (thesis)
+    age: float = float("nan")  # whole years; NaN: its population records no ages
 
 
 class CrowdSampler:
@@ -230,12 +264,14 @@ class CrowdSampler:
     def __init__(self, size: int, female_percent: float, mix: dict[str, float], seed: int,
                  sampler: str, base_values: dict[str, float], pops: dict[str, Population],
                  truncate_sd: float = 3.0, mset: MeasurementSet | None = None,
-                 structure: LandmarkStructure | None = None, asymmetry: float = 1.0):
+                 structure: LandmarkStructure | None = None, asymmetry: float = 1.0,
+                 ages: tuple[int, int] | None = None):
         if sampler not in SAMPLERS:
             raise CrowdfaceError(f"unknown sampler '{sampler}' (use {' or '.join(SAMPLERS)})")
         if not (np.isfinite(truncate_sd) and truncate_sd > 0):
             raise CrowdfaceError(f"--truncate must be a positive number of SDs, got {truncate_sd}")
-        validate_request(size, female_percent, mix, pops)
+        validate_request(size, female_percent, mix, pops, ages=ages)
+        self.ages = ages  # the crowd's age range, whole years inclusive; None: each population's own
         self.mset = mset or load_measurement_set()
         missing = [m for m in self.mset.ids if m not in base_values]
         if missing:
@@ -258,7 +294,18 @@ class CrowdSampler:
                 self._models[key] = cached_landmark_model(pop, sex, self.base_values, self.mset, self.pops,
                                                           self.structure, self.truncate_sd)[0]
             self._models[key].asymmetry = self.asymmetry
+            ages = pop.ages(sex)
+            if ages is not None:
+                self._models[key].set_ages(ages.head_slope, ages.reference_age)
         return self._models[key]
+
+    def member_ages(self, pop_id: str, sex: str, indices) -> np.ndarray:
+        """Whole-year ages (N,) of members `indices` of one population and sex (anthropometry.ages):
+        NaN where the population records no ages."""
+        ages = self.pops[pop_id].ages(sex)
+        if ages is None:
+            return np.full(len(indices), np.nan)
+        return ages.draw(self.seed, indices, self.ages).astype(float)
 
     def member(self, index: int, stream: int = MEASURE_STREAM) -> MemberDraw:
         """Member `index`; another `stream` re-rolls it reproducibly (the studio's re-roll)."""
@@ -275,11 +322,12 @@ class CrowdSampler:
             groups.setdefault((pop_id, sex), []).append(i)
         for (pop_id, sex), members in groups.items():
             model = self.model(pop_id, sex)
+            ages = self.member_ages(pop_id, sex, members)
             if isinstance(model, ThesisModel):
-                for i in members:
-                    out[i] = MemberDraw(i, sex, pop_id, model.sample(member_rng(self.seed, i, stream)))
+                for i, age in zip(members, ages):
+                    out[i] = MemberDraw(i, sex, pop_id, model.sample(member_rng(self.seed, i, stream), age), age=age)
                 continue
-            X, values = model.sample_batch(MemberStreams(self.seed, members, stream))
+            X, values = model.sample_batch(MemberStreams(self.seed, members, stream), ages)
             for k, i in enumerate(members):
-                out[i] = MemberDraw(i, sex, pop_id, values[k], X[k])
+                out[i] = MemberDraw(i, sex, pop_id, values[k], X[k], ages[k])
         return [out[i] for i in indices]

@@ -5,15 +5,16 @@ A member's mesh is the base mesh plus a body offset, then the face rig:
     offset = sex shape + sum_k c_k target_k          (MakeHuman targets, mm)
     mesh   = base + offset + rig(landmarks + t - base landmarks - landmarks(offset))
 
-- The **sex shape** is MakeHuman's young adult of that sex, race-balanced: the mean of its
-  three `{african,asian,caucasian}-{sex}-young` macro targets, which is what MakeHuman itself
-  applies by default (ethnicity sliders at 1/3 each). It gives men and women their own brow,
-  jaw, chest and hips where the landmarks do not reach. No ethnic target is weighted
-  unequally: those are artists' averages, not data.
-- The **controls** `c` are MakeHuman's macro height, weight and muscle targets and its
-  `measure-*` targets, each a signed weight (the decr target below 0, the incr target
-  above), solved per member so that the body measures below, taken on the mesh, meet the
-  member's values (`BodyShaper.solve`).
+- The **sex shape** is MakeHuman's adult of that sex and the member's age, race-balanced:
+  the mean of its three `{african,asian,caucasian}-{sex}-{young,old}` macro targets, which
+  is what MakeHuman itself applies by default (ethnicity sliders at 1/3 each), young and old
+  blended by MakeHuman's own age rule (`age_weights`). It gives men and women their own brow,
+  jaw, chest and hips where the landmarks do not reach, and the old their sagging and
+  posture. No ethnic target is weighted unequally: those are artists' averages, not data.
+- The **controls** `c` are MakeHuman's macro height, weight and muscle targets (of the
+  member's age, blended as the sex shape is) and its `measure-*` targets, each a signed
+  weight (the decr target below 0, the incr target above), solved per member so that the
+  body measures below, taken on the mesh, meet the member's values (`BodyShaper.solve`).
 - The **face rig** then places the landmarks exactly where the face pipeline put them, moved
   by `t`, the mean motion the body gave the head's landmarks (the head rides on the body):
   landmark measurements are invariant to that translation, so the face stays exact, and the
@@ -53,7 +54,7 @@ from crowdface.geometry.basemesh import BaseMesh, anny_data_dir, default_mesh_pa
 from crowdface.geometry.mesh import unique_edges
 from crowdface.geometry.objfile import read_obj
 
-BODY_VERSION = "body-1"  # part of the cache key: bump when the targets or measures are read otherwise
+BODY_VERSION = "body-2"  # part of the cache key: bump when the targets or measures are read otherwise
 TARGETS_IN_ANNY = "mpfb2/targets"
 JOINTS_IN_ANNY = "mpfb2/mesh_metadata/basemesh_vertex_groups.json"
 # anny 0.6.2's own convention (anny/anthropometry.py, Anthropometry.mass: "density of 980
@@ -68,14 +69,23 @@ WAIST_LOOP_OBJ = (4121, 10763, 10760, 10757, 10777, 10776, 10779, 10780, 10778, 
                   4113, 4118)
 # The sex shape: MakeHuman's three ethnic macro targets, equally weighted (its default).
 RACES = ("african", "asian", "caucasian")
-# Controls: name -> (decr target, incr target) under TARGETS_IN_ANNY; {sex} is the member's.
+# MakeHuman's adult age stages and its age rule (makehuman 1.1 apps/human.py, setAgeYears
+# and _setAgeVals: 1, 10, 25 and 90 years are its baby, child, young and old): from 25 to
+# 90 years the old target's weight rises linearly from 0 to 1 and young's falls. Below 25
+# MakeHuman blends in its ten-year-old child (47 % of it at 18), which on this mesh makes an
+# 18-year-old man 1.56 m and 45 kg; ANSUR II's 18-year-olds are adults, and crowdface
+# covers adults only, so below 25 it stays young.
+AGE_STAGES = ("young", "old")
+YOUNG_AGE, OLD_AGE = 25.0, 90.0
+# Controls: name -> (decr target, incr target) under TARGETS_IN_ANNY; {sex} is the member's,
+# {age} each of AGE_STAGES for the macro controls (MACRO_CONTROLS), blended by age_weights.
 CONTROLS = {
-    "height": ("macrodetails/height/{sex}-young-averagemuscle-averageweight-minheight",
-               "macrodetails/height/{sex}-young-averagemuscle-averageweight-maxheight"),
-    "weight": ("macrodetails/universal-{sex}-young-averagemuscle-minweight",
-               "macrodetails/universal-{sex}-young-averagemuscle-maxweight"),
-    "muscle": ("macrodetails/universal-{sex}-young-minmuscle-averageweight",
-               "macrodetails/universal-{sex}-young-maxmuscle-averageweight"),
+    "height": ("macrodetails/height/{sex}-{age}-averagemuscle-averageweight-minheight",
+               "macrodetails/height/{sex}-{age}-averagemuscle-averageweight-maxheight"),
+    "weight": ("macrodetails/universal-{sex}-{age}-averagemuscle-minweight",
+               "macrodetails/universal-{sex}-{age}-averagemuscle-maxweight"),
+    "muscle": ("macrodetails/universal-{sex}-{age}-minmuscle-averageweight",
+               "macrodetails/universal-{sex}-{age}-maxmuscle-averageweight"),
     "bust": ("torso/measure-bust-circ-decr", "torso/measure-bust-circ-incr"),
     "waist": ("torso/measure-waist-circ-decr", "torso/measure-waist-circ-incr"),
     "hips": ("torso/measure-hips-circ-decr", "torso/measure-hips-circ-incr"),
@@ -121,12 +131,20 @@ SOLVE_ITERATIONS = 20
 SOLVE_GOAL = 0.1
 # Umbrella-smoothing steps of the sex shapes on the head (smoothed_on_head).
 SEX_SHAPE_SMOOTHING = 3
-CONTROL_LIMITS = np.array([MACRO_LIMIT if name in ("height", "weight", "muscle") else MEASURE_LIMIT
-                           for name in CONTROLS])
+MACRO_CONTROLS = ("height", "weight", "muscle")
+CONTROL_LIMITS = np.array([MACRO_LIMIT if name in MACRO_CONTROLS else MEASURE_LIMIT for name in CONTROLS])
 # A section is cut this far above its reference vertex, so that no vertex lies in its plane
 # (a symmetric mesh has mirror vertices at exactly the reference height, which would split
 # the ring); far below any measurement's precision.
 SECTION_EPSILON_MM = 1e-3
+
+
+def age_weights(ages) -> np.ndarray:
+    """(N, 2) weights of AGE_STAGES (young, old) for members aged `ages` (N,) years, by
+    MakeHuman's rule (see AGE_STAGES); an unknown age (NaN) is young."""
+    ages = np.atleast_1d(np.asarray(ages, dtype=float))
+    old = np.clip((np.nan_to_num(ages, nan=YOUNG_AGE) - YOUNG_AGE) / (OLD_AGE - YOUNG_AGE), 0.0, 1.0)
+    return np.stack([1.0 - old, old], axis=1)
 
 
 def read_gz_target(path) -> tuple[np.ndarray, np.ndarray]:
@@ -310,58 +328,82 @@ class BodyShaper:
 
     # ------------------------------------------------------------ the shape
 
-    def sex_shape(self, sex: str) -> np.ndarray:
-        """(V, 3) mm: MakeHuman's race-balanced young adult of that sex (its finest creases
-        smoothed on the head: smoothed_on_head)."""
-        return self.targets[f"sex/{sex}"]
+    def sex_shape(self, sex: str, age: str = "young") -> np.ndarray:
+        """(V, 3) mm: MakeHuman's race-balanced adult of that sex at age stage `age` (its
+        finest creases smoothed on the head: smoothed_on_head)."""
+        return self.targets[f"sex/{sex}/{age}"]
 
     @lru_cache(maxsize=2)
-    def _controls(self, sex: str) -> np.ndarray:
-        """(2C, V, 3): each control's decr target, then its incr target, for that sex."""
+    def _stacked(self, sex: str) -> np.ndarray:
+        """(T, V*3) every offset a member's body is a weighted sum of (see `_coefficients`):
+        per age stage its sex shape and its macro controls' decr and incr targets, then the
+        other controls' decr and incr targets."""
         out = []
+        for age in AGE_STAGES:
+            out.append(self.sex_shape(sex, age))
+            for name in MACRO_CONTROLS:
+                out += [self.targets[f"{name}/{sex}/{age}/decr"], self.targets[f"{name}/{sex}/{age}/incr"]]
         for name in CONTROLS:
-            out.append(self.targets[f"{name}/{sex}/decr"])
-            out.append(self.targets[f"{name}/{sex}/incr"])
-        return np.array(out)
+            if name not in MACRO_CONTROLS:
+                out += [self.targets[f"{name}/{sex}/decr"], self.targets[f"{name}/{sex}/incr"]]
+        return np.array(out).reshape(len(out), -1)
 
-    def offsets(self, sex: str, controls: np.ndarray) -> np.ndarray:
-        """(N, V, 3) mm body offsets of signed control weights (N, C)."""
+    @staticmethod
+    def _coefficients(controls: np.ndarray, ages) -> np.ndarray:
+        """(N, T) the weights of `_stacked`'s rows for signed control weights (N, C) at ages (N,)."""
+        split = np.zeros((len(controls), len(CONTROLS), 2))
+        split[..., 0] = np.maximum(-controls, 0)
+        split[..., 1] = np.maximum(controls, 0)
+        macro = [list(CONTROLS).index(name) for name in MACRO_CONTROLS]
+        local = [k for k, name in enumerate(CONTROLS) if name not in MACRO_CONTROLS]
+        w = age_weights(np.broadcast_to(np.asarray(ages, dtype=float), (len(controls),)))
+        parts = []
+        for stage in range(len(AGE_STAGES)):
+            parts += [w[:, stage:stage + 1], w[:, stage:stage + 1] * split[:, macro].reshape(len(controls), -1)]
+        parts.append(split[:, local].reshape(len(controls), -1))
+        return np.concatenate(parts, axis=1)
+
+    def offsets(self, sex: str, controls: np.ndarray, ages=np.nan) -> np.ndarray:
+        """(N, V, 3) mm body offsets of signed control weights (N, C) for members aged `ages`
+        (N,) years (NaN: young)."""
         controls = np.atleast_2d(controls)
-        split = np.zeros((len(controls), 2 * len(CONTROLS)))
-        split[:, 0::2] = np.maximum(-controls, 0)
-        split[:, 1::2] = np.maximum(controls, 0)
-        targets = self._controls(sex)
         # One BLAS product over the flattened targets (an einsum over (k, v, c) ran 10x slower).
-        return self.sex_shape(sex)[None] + (split @ targets.reshape(len(targets), -1)).reshape(len(split), -1, 3)
+        return (self._coefficients(controls, ages) @ self._stacked(sex)).reshape(len(controls), -1, 3)
 
-    @lru_cache(maxsize=2)
-    def jacobian(self, sex: str) -> tuple[np.ndarray, np.ndarray]:
-        """(B,) the sex shape's measures and (B, C) their change per unit of each control
-        (central differences of one unit each way: MakeHuman's targets are linear per side)."""
-        base = self.base.positions[None] + self.sex_shape(sex)[None]
-        m0 = self.measure(base)[0]
+    @lru_cache(maxsize=4)
+    def jacobian(self, sex: str, age: str = "young") -> tuple[np.ndarray, np.ndarray]:
+        """(B,) the measures of the sex shape at age stage `age` and (B, C) their change per
+        unit of each control (central differences of one unit each way: MakeHuman's targets
+        are linear per side)."""
+        years = {"young": YOUNG_AGE, "old": OLD_AGE}[age]
+        m0 = self.measure(self.base.positions[None] + self.offsets(sex, np.zeros(len(CONTROLS)), years))[0]
         cols = []
         for k in range(len(CONTROLS)):
             e = np.zeros(len(CONTROLS))
             e[k] = 0.5
-            plus, minus = (self.measure(self.base.positions[None] + self.offsets(sex, s * e))[0] for s in (1, -1))
+            plus, minus = (self.measure(self.base.positions[None] + self.offsets(sex, s * e, years))[0] for s in (1, -1))
             cols.append((plus - minus) / 1.0)
         return m0, np.array(cols).T
 
-    def solve(self, sex: str, targets: np.ndarray, face=None) -> tuple[np.ndarray, np.ndarray]:
+    def solve(self, sex: str, targets: np.ndarray, face=None, ages=np.nan) -> tuple[np.ndarray, np.ndarray]:
         """Signed control weights (N, C) and the body measures (N, B) they reach, for body
-        values (N, B). `face(offsets, rows) -> meshes` finishes the meshes of members `rows`
-        (the face rig); without it the base head is used. Quasi-Newton iterations from the
-        sex's Jacobian, each step measured on the mesh itself, until every measure is within
+        values (N, B) of members aged `ages` (N,) years. `face(offsets, rows) -> meshes`
+        finishes the meshes of members `rows` (the face rig); without it the base head is
+        used. Quasi-Newton iterations from the Jacobian of the member's age (its stages'
+        blended), each step measured on the mesh itself, until every measure is within
         SOLVE_GOAL of its tolerance (or SOLVE_ITERATIONS)."""
         targets = np.atleast_2d(np.asarray(targets, dtype=float))
-        m0, J0 = self.jacobian(sex)
-        finish = face or (lambda offsets, rows: self.base.positions[None] + offsets)
         n = len(targets)
+        ages = np.broadcast_to(np.asarray(ages, dtype=float), (n,))
+        w = age_weights(ages)
+        starts = [self.jacobian(sex, age) for age in AGE_STAGES]
+        m0 = sum(w[:, k, None] * m for k, (m, _J) in enumerate(starts))
+        J0 = sum(w[:, k, None, None] * J[None] for k, (_m, J) in enumerate(starts))
+        finish = face or (lambda offsets, rows: self.base.positions[None] + offsets)
         c = np.zeros((n, len(CONTROLS)))
-        reached = np.repeat(m0[None], n, axis=0)
+        reached = np.array(m0)
         prior = CONTROL_PRIOR * np.eye(len(CONTROLS))
-        J = np.repeat(J0[None], n, axis=0)  # (N, B, C), each member's own from here
+        J = np.array(J0)  # (N, B, C), each member's own from here
         scale = 1.0 / tolerance(targets)  # (N, B)
         for _ in range(SOLVE_ITERATIONS):
             rows = np.flatnonzero((np.abs(targets - reached) * scale > SOLVE_GOAL).any(axis=1))
@@ -377,7 +419,7 @@ class BodyShaper:
                 c_new[k] = lsq_linear(np.vstack([A[k], prior]), np.r_[rhs[k], np.zeros(len(CONTROLS))],
                                       bounds=(-CONTROL_LIMITS, CONTROL_LIMITS)).x
             step = c_new - c[rows]
-            now = self.measure(finish(self.offsets(sex, c_new), rows))
+            now = self.measure(finish(self.offsets(sex, c_new, ages[rows]), rows))
             # Broyden's update (Broyden 1965, Math. Comp. 19: 577-593): each member's Jacobian
             # takes the change its step really made, so targets that act together (macro
             # height with the leg and neck lengths) stop pulling the iteration round in circles.
@@ -444,11 +486,16 @@ def _read_targets(base: BaseMesh) -> dict[str, np.ndarray]:
 
     arrays = {}
     for sex in ("female", "male"):
-        arrays[f"sex/{sex}"] = np.mean([read(f"macrodetails/{race}-{sex}-young") for race in RACES], axis=0)
+        for age in AGE_STAGES:
+            arrays[f"sex/{sex}/{age}"] = np.mean([read(f"macrodetails/{race}-{sex}-{age}") for race in RACES], axis=0)
         for name, (decr, incr) in CONTROLS.items():
             for side, names in (("decr", decr), ("incr", incr)):
                 names = (names,) if isinstance(names, str) else names
-                arrays[f"{name}/{sex}/{side}"] = sum(read(n.format(sex=sex)) for n in names)
+                if name in MACRO_CONTROLS:
+                    for age in AGE_STAGES:
+                        arrays[f"{name}/{sex}/{age}/{side}"] = sum(read(n.format(sex=sex, age=age)) for n in names)
+                else:
+                    arrays[f"{name}/{sex}/{side}"] = sum(read(n.format(sex=sex)) for n in names)
     # An eyeball keeps its size (an adult globe is about 24 mm across with no difference by
     # sex: Bekerman, Gottlieb & Vaiman 2014, as geometry.eyes has it): MakeHuman's targets
     # scale it with the body, so each target moves it by its mean offset only.
@@ -466,13 +513,16 @@ def body_shaper(engine) -> BodyShaper:
     if base.mesh_file.resolve() != default_mesh_path().resolve():
         raise CrowdfaceError("body shapes are modelled on MakeHuman's base mesh; a custom base mesh keeps its own body")
     key = key_of([BODY_VERSION, file_digest(__file__), base.fingerprint])
-    names = ["sex/female", "sex/male"] + [f"{n}/{s}/{d}" for s in ("female", "male") for n in CONTROLS
-                                          for d in ("decr", "incr")]
+    sexes = ("female", "male")
+    names = ([f"sex/{s}/{a}" for s in sexes for a in AGE_STAGES]
+             + [f"{n}/{s}/{a}/{d}" for s in sexes for n in MACRO_CONTROLS for a in AGE_STAGES for d in ("decr", "incr")]
+             + [f"{n}/{s}/{d}" for s in sexes for n in CONTROLS if n not in MACRO_CONTROLS for d in ("decr", "incr")])
 
     def build():
         arrays = _read_targets(base)
-        for sex in ("female", "male"):
-            arrays[f"sex/{sex}"] = smoothed_on_head(arrays[f"sex/{sex}"], engine)
+        for sex in sexes:
+            for age in AGE_STAGES:
+                arrays[f"sex/{sex}/{age}"] = smoothed_on_head(arrays[f"sex/{sex}/{age}"], engine)
         return arrays
 
     arrays = cached_arrays("bodies", key, build, valid=lambda a: all(n in a for n in names))

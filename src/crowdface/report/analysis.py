@@ -61,13 +61,18 @@ class CrowdData:
     requested: np.ndarray  # (N, M) mm
     achieved: np.ndarray  # (N, M) mm, re-measured where the crowd has no meshes
     groups: list[tuple[str, str]]  # (population, sex) per member
-    norms: dict[tuple[str, str], NormTable]
+    norms: dict[tuple[str, str], NormTable]  # at the records' own age
+    # (N, M) mm: how far each member's norms' means moved with its age (anthropometry.ages);
+    # requested - age_shift is the member as if at its records' reference age.
+    age_shift: np.ndarray
 
 
 def crowd_data(crowd: Crowd) -> CrowdData:
     groups = crowd.groups
     norms = {g: crowd.norms[group_key(*g)] for g in sorted(set(groups))}
-    return CrowdData(crowd, crowd.mset, np.asarray(crowd.requested), np.array(crowd.achieved), groups, norms)
+    shift = np.array([crowd.norms_of(i).mean - norms[g].mean for i, g in enumerate(groups)])
+    return CrowdData(crowd, crowd.mset, np.asarray(crowd.requested), np.array(crowd.achieved), groups, norms,
+                     shift.reshape(len(groups), len(crowd.mset.ids)))
 
 
 def accuracy(data: CrowdData) -> list[dict]:
@@ -82,7 +87,7 @@ def fidelity(data: CrowdData) -> list[dict]:
         idx = [i for i, g in enumerate(data.groups) if g == group]
         if len(idx) < 2:
             continue
-        X = data.requested[idx]
+        X = data.requested[idx] - data.age_shift[idx]  # each member as if at the records' own age
         for k, mid in enumerate(data.mset.ids):
             mean, sd = float(norms.mean[k]), float(norms.sd[k])
             x = X[:, k]
@@ -173,7 +178,8 @@ def body_fidelity(crowd: Crowd, meshes: np.ndarray) -> dict:
         idx = [i for i, g in enumerate(crowd.groups) if group_key(*g) == key]
         if len(idx) < 2:
             continue
-        X = requested[idx]
+        at_age = norms.means_at(crowd.ages[idx])
+        X = requested[idx] - (at_age - norms.mean)  # as if at the records' own age
         for k, m in enumerate(BODY_MEASURES):
             x = X[:, k]
             rows.append({"population": population, "sex": sex, "measure": m.id, "unit": m.unit, "n": len(idx),
@@ -198,11 +204,14 @@ def body_fidelity(crowd: Crowd, meshes: np.ndarray) -> dict:
 
 
 def z_scores(data: CrowdData, requested: np.ndarray | None = None, groups=None) -> np.ndarray:
+    """z-scores under each member's norms at its age (other draws `requested` of the same
+    request have the same members, so the same ages)."""
+    shift = data.age_shift
     requested = data.requested if requested is None else requested
     groups = data.groups if groups is None else groups
     mean = np.array([data.norms[g].mean for g in groups])
     sd = np.array([data.norms[g].sd for g in groups])
-    return (requested - mean) / sd
+    return (requested - shift - mean) / sd
 
 
 def nearest_neighbours(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -233,7 +242,7 @@ def other_sampler_requests(crowd: Crowd, sampler: str) -> tuple[np.ndarray, list
     spec = crowd.spec
     cs = CrowdSampler(spec.size, spec.female_percent, spec.mix, spec.seed, sampler, crowd.base_values,
                       load_populations(), spec.truncate_sd, structure=crowd.engine.landmark_structure,
-                      asymmetry=spec.asymmetry)
+                      asymmetry=spec.asymmetry, ages=spec.ages)
     draws = cs.members()
     return np.array([d.values for d in draws]), [(d.population, d.sex) for d in draws]
 

@@ -25,6 +25,7 @@ from crowdface.crowd import (CROWD_FILE, GALLERY_FILE, Crowd, CrowdSpec, FaceSet
                              recover_interrupted_runs, valid_asymmetry, valid_truncation)
 from crowdface.errors import CrowdfaceError, NotFound
 from crowdface.exchange.render import lineup_image
+from crowdface.anthropometry.ages import parse_ages
 from crowdface.geometry.nuance import valid_strength
 # At module level: FastAPI reads the (postponed) annotations of the routes from these globals.
 from crowdface.studio.guard import LOOPBACK_NAMES, StudioGuard
@@ -207,9 +208,15 @@ def create_app(root: Path, host: str = "127.0.0.1", token: str | None = None):
             if not size.is_integer():
                 errors["size"] = f"the size must be a whole number of members, got {size:g}"
             size = int(size) if np.isfinite(size) else 0
+        ages = None
+        if body.ages.strip():
+            try:
+                ages = parse_ages(body.ages)
+            except CrowdfaceError as exc:
+                errors["ages"] = str(exc).replace("--ages", "the ages")
         # The same rules as the command line, reported per field.
         for field, message in request_errors(size, float(body.female), mix, load_populations(),
-                                             STUDIO_MAX_SIZE).items():
+                                             STUDIO_MAX_SIZE, ages).items():
             errors.setdefault(field, message)
         if not valid_truncation(body.truncate):
             errors["truncate"] = f"the truncation must be a positive number of SDs (3 keeps 99.7 %), got {body.truncate:g}"
@@ -222,7 +229,7 @@ def create_app(root: Path, host: str = "127.0.0.1", token: str | None = None):
                                                           "errors": errors})
         spec = CrowdSpec(name=name, size=size, female_percent=float(body.female), mix=mix, seed=body.seed,
                          sampler=body.sampler, truncate_sd=float(body.truncate), asymmetry=float(body.asymmetry),
-                         nuance=float(body.nuance))
+                         nuance=float(body.nuance), ages=ages)
         try:
             job = studio.start_generation(spec, FaceSettings(solver=body.solver))
         except CrowdfaceError as exc:
@@ -253,8 +260,9 @@ def create_app(root: Path, host: str = "127.0.0.1", token: str | None = None):
                 "populations": {pid: asdict(record) for pid, record in crowd.populations.items()},
                 "faces": crowd.faces_json(),
                 "base_mesh": crowd.base_mesh.name,
-                "members": [{"id": mid, "sex": sex, "population": pop}
-                            for mid, sex, pop in zip(crowd.ids, crowd.sexes, crowd.member_populations)]}
+                "members": [{"id": mid, "sex": sex, "population": pop,
+                             "age_years": float(age) if np.isfinite(age) else None}
+                            for mid, sex, pop, age in zip(crowd.ids, crowd.sexes, crowd.member_populations, crowd.ages)]}
 
     @app.get("/api/crowds/{name}/topology")
     def topology(name: str):

@@ -28,6 +28,7 @@ class CrowdRequest(Body):
     truncate: Length = 3.0  # SD: the gaussian sampler's truncation
     asymmetry: Length = 1.0  # 0 (none) to 1 (the thesis's +/- 5 % per region)
     nuance: Length = 1.0  # the shape between landmarks: 0 (none) to 1 (the default)
+    ages: str = ""  # whole years FROM-TO (anthropometry.ages.parse_ages); empty: each population's own adults
     solver: Literal["joint", "thesis"] = "joint"
     seed: Annotated[StrictInt, Field(ge=0, lt=2**63)] = 0  # numpy's SeedSequence takes non-negative seeds
 
@@ -88,6 +89,7 @@ FIELD_MESSAGES = {
     "truncate": "the truncation must be a number of SDs",
     "asymmetry": "the asymmetry must be a number from 0 to 1",
     "nuance": "the nuance must be a number from 0 to 1",
+    "ages": "the ages must be whole years FROM-TO, such as 30-50",
     "solver": "the solver is joint or thesis",
     "seed": "the seed must be a whole number, 0 or more",
     "formats": "choose at least one format: obj, glb, usd",

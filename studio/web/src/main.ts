@@ -4,12 +4,12 @@ import * as THREE from "three";
 import { OrbitControls } from "three/examples/jsm/controls/OrbitControls.js";
 import { GLTFLoader } from "three/examples/jsm/loaders/GLTFLoader.js";
 
-interface Population { id: string; label: string; age_range: string; citation: string; sexes: string[]; sample_sizes: Record<string, number | null>; }
+interface Population { id: string; label: string; age_range: string; ages: Record<string, [number, number]>; citation: string; sexes: string[]; sample_sizes: Record<string, number | null>; }
 interface Norm { mean: number; sd: number; source: string; }
 interface Row { id: string; name: string; region: string; pair: string | null; landmarks: [string, string]; sampled: number; requested: number; achieved: number | null; derived: boolean; norm: Norm; }
 interface BodyRow { id: string; name: string; unit: string; how: string; requested: number; achieved: number | null; derived: boolean; norm: Norm; }
-interface MemberView { id: string; sex: string; population: string; measurements: Row[]; landmarks: Record<string, [number, number, number]>; body: { measures: BodyRow[] } | null; }
-interface CrowdSummary { name: string; members: { id: string; sex: string; population: string }[]; }
+interface MemberView { id: string; sex: string; population: string; age_years: number | null; measurements: Row[]; landmarks: Record<string, [number, number, number]>; body: { measures: BodyRow[] } | null; }
+interface CrowdSummary { name: string; members: { id: string; sex: string; population: string; age_years: number | null }[]; }
 
 const $ = <T extends HTMLElement>(sel: string): T => document.querySelector(sel) as T;
 // The status line says what the studio is doing, and says it plainly when something failed.
@@ -76,12 +76,16 @@ function mixTotal(): number {
   $("#mix-total").style.color = Math.abs(total - 100) < 1e-6 ? "green" : "#b3261e";
   return total;
 }
+function ageCoverage(p: Population): string {
+  const span = (sex: string) => (p.ages[sex] ? `${p.ages[sex][0]}-${p.ages[sex][1]}` : "-");
+  return Object.keys(p.ages).length ? `${span("female")} / ${span("male")}` : p.age_range;
+}
 async function buildForm() {
   populations = await api<Population[]>("/api/populations");
   const body = form.querySelector("#mix-table tbody")!;
   body.innerHTML = populations.map((p, k) => `<tr><td title="${p.id}">${p.label}</td>
       <td><input data-pop="${p.id}" type="number" min="0" max="100" step="1" value="${k === 0 ? 100 : 0}" /></td>
-      <td title="${p.citation}">${p.citation.split("(")[0].slice(0, 40)}</td><td>${p.age_range}</td>
+      <td title="${p.citation}">${p.citation.split("(")[0].slice(0, 40)}</td><td title="ages its records cover: women / men">${ageCoverage(p)}</td>
       <td>${p.sample_sizes.female ?? "-"} / ${p.sample_sizes.male ?? "-"}</td></tr>`).join("");
   body.querySelectorAll("input").forEach((i) => i.addEventListener("input", mixTotal));
   mixTotal();
@@ -98,7 +102,7 @@ form.addEventListener("submit", async (e) => {
   form.querySelectorAll<HTMLInputElement>("#mix-table input").forEach((i) => { if (Number(i.value)) mix[i.dataset.pop!] = Number(i.value); });
   // Every field is checked by the server, by the same rules as the command line, all at once.
   const request = { name: value("name").trim(), size: Number(value("size")), female: Number(value("female")), mix, sampler: value("sampler"),
-    truncate: Number(value("truncate")), asymmetry: Number(value("asymmetry")), nuance: Number(value("nuance")), solver: value("solver"), seed: Number(value("seed")) };
+    truncate: Number(value("truncate")), asymmetry: Number(value("asymmetry")), nuance: Number(value("nuance")), ages: value("ages"), solver: value("solver"), seed: Number(value("seed")) };
   const generate = $<HTMLButtonElement>("#generate");
   generate.disabled = true;
   try {
@@ -225,7 +229,7 @@ function renderMemberList() {
   const list = $("#member-list");
   list.innerHTML = crowd.members
     .filter(matches)
-    .map((m) => `<li data-id="${m.id}" class="${member?.id === m.id ? "selected" : ""}">${m.id} · ${m.sex[0].toUpperCase()} · ${m.population}</li>`)
+    .map((m) => `<li data-id="${m.id}" class="${member?.id === m.id ? "selected" : ""}">${m.id} · ${m.sex[0].toUpperCase()}${m.age_years === null ? "" : m.age_years} · ${m.population}</li>`)
     .join("");
   // A click on the member already open keeps it as it is (and what was typed into it).
   list.querySelectorAll<HTMLLIElement>("li").forEach((li) => li.addEventListener("click", () => {
@@ -267,7 +271,7 @@ async function openMemberNow(id: string) {
   renderMeasurements();
   renderBody();
   renderMemberList();
-  status(`${member.id}: ${member.sex}, ${member.population}`);
+  status(`${member.id}: ${member.sex}, ${member.population}${member.age_years === null ? "" : `, ${member.age_years} years`}`);
   hooks.ready = true;
 }
 
