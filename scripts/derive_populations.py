@@ -265,7 +265,7 @@ def tdfn_ages(rows: list[dict], sex_code: str, fields: dict[str, tuple[str, str]
     floor..ceiling-1): per measure the n-weighted line through the bins' means; the records
     per bin are the most any field has there; the reference age is the mean age of the
     18..25 bins the norms pool, over every field's subjects."""
-    slopes, spans, counts = {}, {}, {}
+    slopes, spans = {}, {}
     pooled_age, pooled_n = 0.0, 0.0
     for field, (mid, _technique) in fields.items():
         bins = [r for r in rows if r["field"] == field and r["sex"] == sex_code and float(r["age_floor"]) >= ADULT_AGE]

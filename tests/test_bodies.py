@@ -41,10 +41,17 @@ def draws():
         pop = pops[pid]
         sampler = CrowdSampler(4000, 100 if sex == "female" else 0, {pid: 100}, 5, "gaussian", base, pops,
                                structure=engine.landmark_structure)
-        heads = np.array([m.values for m in sampler.members()])
-        table = NormTable.from_norms(complete_norms(pop, sex, base, MSET, pops), MSET)
+        members = sampler.members()
+        heads, ages = np.array([m.values for m in members]), np.array([m.age for m in members])
+        model = sampler.model(pid, sex)
+        table = NormTable.from_norms(complete_norms(pop, sex, base, MSET, pops), MSET).with_ages(
+            model.age_response, model.reference_age)
         norms = body_norms(pop, sex, MSET.ids, pops)
-        bodies = draw_bodies(norms, heads, table.mean, table.sd, MSET.ids, 5, np.arange(len(heads)), 0, 3.0)
+        at_age = np.array([table.at_age(a).mean for a in ages])
+        bodies = draw_bodies(norms, heads, at_age, table.sd, MSET.ids, 5, np.arange(len(heads)), 0, 3.0, ages)
+        # Each member as if at the records' own age (what the norms and correlations describe).
+        heads = heads - (at_age - table.mean)
+        bodies = bodies - (norms.means_at(ages) - norms.mean)
         out[(pid, sex)] = (heads, bodies, norms)
     return out
 

@@ -59,6 +59,15 @@ def test_report_thresholds(report_crowd):
     d = report["diversity"]
     assert d["mm_nn_rms"]["min"] > 0.1  # no two members the same face
     assert set(d["samplers"]) == {"gaussian", "thesis"}
+    # Ages: NIOSH's own (18-66), and the crowd changes with age as the records do: 80 members
+    # per sex give a slope's SE of about a third of the records' own (head breadth: 0.06 mm a
+    # year), so each crowd slope lies within 4 of its SEs.
+    ages = {g["sex"]: g for g in report["ages"]}
+    assert set(ages) == {"female", "male"}
+    for g in ages.values():
+        assert 18 <= g["age_min"] < 25 and 50 < g["age_max"] <= 66 and abs(g["age_mean"] - g["reference_age"]) < 4
+        assert {t["measure"] for t in g["trends"]} >= {"eu-eu", "zy-zy", "stature", "weight"}
+        assert all(abs(t["difference_se"]) < 4 for t in g["trends"]), [t for t in g["trends"] if abs(t["difference_se"]) >= 4]
 
 
 def test_report_files(small_crowd):

@@ -28,14 +28,17 @@ def sampler_for(n, female, mix, seed, sampler, base, pops, **kwargs):
     return CrowdSampler(n, female, mix, seed, sampler, base, pops, structure=STRUCTURE, **kwargs)
 
 
-def draw(pops, base, pop_id, sex, n, sampler="gaussian", seed=1, ages=None):
-    """A sampler and its members' values, each as if at the records' own age (its values less
-    its age's linear change: what the norms describe)."""
+def draw(pops, base, pop_id, sex, n, sampler="gaussian", seed=1, ages=None, at_reference_age=True):
+    """A sampler and its members' values, by default each as if at the records' own age (its
+    values less its age's linear change: what the norms describe)."""
     cs = sampler_for(n, 100.0 if sex == "female" else 0.0, {pop_id: 100}, seed, sampler, base, pops, ages=ages)
     members = cs.members()
+    X = np.array([m.values for m in members])
+    if not at_reference_age:
+        return cs, X
     model = cs.model(pop_id, sex)
     years = np.array([m.age for m in members]) - model.reference_age
-    return cs, np.array([m.values for m in members]) - years[:, None] * model.age_response[None]
+    return cs, X - years[:, None] * model.age_response[None]
 
 
 def test_largest_remainder_is_exact():
@@ -96,7 +99,7 @@ def test_a_member_is_its_landmarks(pops, base):
 
 @pytest.mark.parametrize("sampler", ["gaussian", "thesis"])
 def test_asymmetry_is_bounded(pops, base, sampler):
-    _cs, X = draw(pops, base, "3dfn-eur", "male", 2000, sampler)
+    _cs, X = draw(pops, base, "3dfn-eur", "male", 2000, sampler, at_reference_age=False)
     for m in MSET.measurements:
         if m.side == "l":
             left, right = X[:, MSET.ids.index(m.id)], X[:, MSET.ids.index(m.pair)]
@@ -106,16 +109,17 @@ def test_asymmetry_is_bounded(pops, base, sampler):
 
 
 def test_gaussian_truncation(pops, base):
-    """+/- k applies to the model's factors and to every measurement."""
-    cs = sampler_for(3000, 0, {"3dfn-eur": 100}, 5, "gaussian", base, pops, truncate_sd=2.0)
-    X = np.array([m.values for m in cs.members()])
-    model = cs.model("3dfn-eur", "male")
-    z = (X - model.bound_mean) / model.bound_sd
-    assert np.abs(z).max() <= 2.0 + 1e-9
-    wide = sampler_for(3000, 0, {"3dfn-eur": 100}, 5, "gaussian", base, pops, truncate_sd=3.0)
-    wide_model = wide.model("3dfn-eur", "male")
-    zw = (np.array([m.values for m in wide.members()]) - wide_model.bound_mean) / wide_model.bound_sd
-    assert np.abs(zw).max() > 2.0
+    """+/- k applies to the model's factors and to every measurement, about its mean at the
+    member's age."""
+    def z_of(truncate_sd):
+        cs = sampler_for(3000, 0, {"3dfn-eur": 100}, 5, "gaussian", base, pops, truncate_sd=truncate_sd)
+        members = cs.members()
+        model = cs.model("3dfn-eur", "male")
+        centre = model.bound_mean + (np.array([m.age for m in members]) - model.reference_age)[:, None] * model.age_response
+        return (np.array([m.values for m in members]) - centre) / model.bound_sd
+
+    assert np.abs(z_of(2.0)).max() <= 2.0 + 1e-9
+    assert np.abs(z_of(3.0)).max() > 2.0
 
 
 def test_thesis_sampler_follows_its_rules(pops, base):

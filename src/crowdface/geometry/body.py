@@ -125,12 +125,18 @@ ACROMION_PLANE_MM = 15.0
 # that it only picks among controls the measures leave free.
 CONTROL_PRIOR = 0.05
 # Iterations stop when every measure is within a tenth of its tolerance (what a stored
-# weight's rounding, 1e-4, and the export's float32 then leave well inside it), or after 20:
-# on 120 ANSUR II records (60 per sex) every one met every tolerance within 20.
-SOLVE_ITERATIONS = 20
+# weight's rounding, 1e-4, and the export's float32 then leave well inside it), or after 40:
+# on 120 ANSUR II records (60 per sex) every one met every tolerance within 20, but of 120
+# NIOSH members aged 50-66 (MakeHuman's old target at 0.4-0.6) 11 still missed one after 20
+# and 7 after 40, all but one of those by weight alone. Members that meet theirs stop early.
+SOLVE_ITERATIONS = 40
 SOLVE_GOAL = 0.1
-# Umbrella-smoothing steps of the sex shapes on the head (smoothed_on_head).
+# Umbrella-smoothing steps of the sex shapes on the head (smoothed_on_head), per age stage.
+# MakeHuman's old target sags the skin under the jaw, where the face rig fades into the neck:
+# at 3 steps 3 of 120 NIOSH members aged 50-66 (its weight 0.4-0.6) folded 1-2 triangles
+# there, at 8 one of them, at the nape (16 did no better).
 SEX_SHAPE_SMOOTHING = 3
+SHAPE_SMOOTHING = {"young": SEX_SHAPE_SMOOTHING, "old": 8}
 MACRO_CONTROLS = ("height", "weight", "muscle")
 CONTROL_LIMITS = np.array([MACRO_LIMIT if name in MACRO_CONTROLS else MEASURE_LIMIT for name in CONTROLS])
 # A section is cut this far above its reference vertex, so that no vertex lies in its plane
@@ -522,7 +528,8 @@ def body_shaper(engine) -> BodyShaper:
         arrays = _read_targets(base)
         for sex in sexes:
             for age in AGE_STAGES:
-                arrays[f"sex/{sex}/{age}"] = smoothed_on_head(arrays[f"sex/{sex}/{age}"], engine)
+                arrays[f"sex/{sex}/{age}"] = smoothed_on_head(arrays[f"sex/{sex}/{age}"], engine,
+                                                              SHAPE_SMOOTHING[age])
         return arrays
 
     arrays = cached_arrays("bodies", key, build, valid=lambda a: all(n in a for n in names))

@@ -203,6 +203,46 @@ def body_fidelity(crowd: Crowd, meshes: np.ndarray) -> dict:
             "members_within_all_tolerances": float((miss <= tol).all(axis=1).mean())}
 
 
+# The age trends shown per group (report "Ages"): the body measures that change most with age
+# in the records, and a group needs this many members over this many years for a slope.
+AGE_TREND_BODY = ("stature", "weight", "waist_circumference")
+AGE_TREND_MIN_MEMBERS = 30
+AGE_TREND_MIN_SPAN_YEARS = 5
+
+
+def age_fidelity(crowd: Crowd) -> list[dict]:
+    """Per group: its members' ages, and per measure with the records' slope (head measures
+    the population measured; AGE_TREND_BODY) the crowd's own least-squares slope on age
+    (with its standard error) against the records'."""
+    rows = []
+    for key in sorted(crowd.norms):
+        idx = np.array([i for i, g in enumerate(crowd.groups) if group_key(*g) == key])
+        ages = crowd.ages[idx] if len(idx) else np.zeros(0)
+        if not len(idx) or not np.isfinite(ages).all():
+            continue
+        population, sex = key.split("/")
+        row = {"population": population, "sex": sex, "n": len(idx), "age_min": float(ages.min()),
+               "age_max": float(ages.max()), "age_mean": float(ages.mean()),
+               "reference_age": crowd.norms[key].reference_age, "trends": []}
+        if len(idx) >= AGE_TREND_MIN_MEMBERS and np.ptp(ages) >= AGE_TREND_MIN_SPAN_YEARS:
+            table = crowd.norms[key]
+            measured = [k for k, mid in enumerate(crowd.measurement_ids) if not table.derived[k]]
+            series = [(crowd.measurement_ids[k], "mm", crowd.requested[idx, k], table.age_slope[k], table.sd[k])
+                      for k in measured if table.age_slope is not None]
+            body = crowd.body_norms.get(key)
+            if body is not None and body.age_slope is not None:
+                series += [(b, m.unit, crowd.body_requested[idx, BODY_IDS.index(b)], body.age_slope[BODY_IDS.index(b)],
+                            body.sd[BODY_IDS.index(b)]) for b, m in zip(BODY_IDS, BODY_MEASURES) if b in AGE_TREND_BODY]
+            for name, unit, values, records, sd in series:
+                fit = stats.linregress(ages, values)
+                row["trends"].append({"measure": name, "unit": unit, "crowd_per_year": float(fit.slope),
+                                      "crowd_se": float(fit.stderr), "records_per_year": float(records),
+                                      "difference_se": float((fit.slope - records) / fit.stderr) if fit.stderr else 0.0,
+                                      "per_decade_sd": float(10 * records / sd)})
+        rows.append(row)
+    return rows
+
+
 def z_scores(data: CrowdData, requested: np.ndarray | None = None, groups=None) -> np.ndarray:
     """z-scores under each member's norms at its age (other draws `requested` of the same
     request have the same members, so the same ages)."""
@@ -344,7 +384,7 @@ def build_report(crowd: Crowd, progress=None) -> dict:
                          "members_with_flips": sum(m["flipped_triangles"] > 0 for m in members),
                          "max_eyeball_penetration_mm": max((m["eyeball_penetration_mm"] for m in members), default=0.0)},
         "members": members, "diversity": diversity, "unconstrained_axes": unconstrained_axes(crowd),
-        "bodies": body_fidelity(crowd, positions),
+        "bodies": body_fidelity(crowd, positions), "ages": age_fidelity(crowd),
         "_arrays": {"z": z, "nn_z": nn_z, "nn_mm": nn_mm, "positions": positions, "heads": heads, "engine": engine,
                     "data": data,
                     "other_nn_z": nearest_neighbours(other_z)[0] if other_z is not None else None, "other": other},

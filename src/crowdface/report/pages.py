@@ -70,14 +70,14 @@ def write_report(crowd_dir: Path, progress=None) -> Path:
             ax = axes[r][c]
             k = data.mset.ids.index(mid)
             mean, sd, derived = data.norms[g].mean[k], data.norms[g].sd[k], data.norms[g].derived[k]
-            ax.hist(data.requested[idx, k], bins=20, density=True, alpha=0.6)
+            ax.hist(data.requested[idx, k] - data.age_shift[idx, k], bins=20, density=True, alpha=0.6)
             xs = np.linspace(mean - 4 * sd, mean + 4 * sd, 200)
             ax.plot(xs, stats.norm.pdf(xs, mean, sd), "k-", lw=1)
             ax.set_title(f"{mid} {'(derived)' if derived else ''}", fontsize=7)
             ax.tick_params(labelsize=6)
             if c == 0:
                 ax.set_ylabel(f"{g[0]}\n{g[1]}", fontsize=7)
-    fig.suptitle("Crowd histograms (mm) with the norm's density")
+    fig.suptitle("Crowd histograms (mm), each member taken to the records' own age, with the norm's density")
     fig.tight_layout(rect=(0, 0, 1, 0.97))
     savefig(fig, "histograms.png")
 
@@ -124,17 +124,19 @@ def write_report(crowd_dir: Path, progress=None) -> Path:
         for r, key in enumerate(body_groups):
             idx = [i for i, g in enumerate(crowd.groups) if group_key(*g) == key]
             norms = crowd.body_norms[key]
+            # Each member as if at the records' own age, where the density is theirs.
+            values = crowd.body_requested[idx] - (norms.means_at(crowd.ages[idx]) - norms.mean)
             for c, m in enumerate(BODY_MEASURES):
                 ax = axes[r][c]
                 mean, sd = norms.mean[c], norms.sd[c]
-                ax.hist(crowd.body_requested[idx, c], bins=15, density=True, alpha=0.6)
+                ax.hist(values[:, c], bins=15, density=True, alpha=0.6)
                 xs = np.linspace(mean - 4 * sd, mean + 4 * sd, 200)
                 ax.plot(xs, stats.norm.pdf(xs, mean, sd), "k-", lw=1)
                 ax.set_title(f"{m.id} ({m.unit}){' derived' if norms.derived[c] else ''}", fontsize=6)
                 ax.tick_params(labelsize=5)
                 if c == 0:
                     ax.set_ylabel(key.replace("/", "\n"), fontsize=7)
-        fig.suptitle("Body measures of the crowd with the records' density")
+        fig.suptitle("Body measures of the crowd, each member taken to the records' own age, with the records' density")
         fig.tight_layout(rect=(0, 0, 1, 0.96))
         savefig(fig, "bodies.png")
 
@@ -190,6 +192,7 @@ def render_markdown(report: dict, images: list[str], sheet: str) -> str:
         lines += ["", f"Correlations are compared for groups of at least {CORRELATION_MIN_MEMBERS} members with "
                       "known correlations; this crowd has none."]
     lines += _body_lines(report.get("bodies") or {})
+    lines += _age_lines(report.get("ages") or [])
     lines += ["", "## Plausibility", "",
               f"- members with every measure within +/- 3 SD: {100 * p['share_within_3sd']:.1f} %",
               f"- members flagged: {p['members_flagged']}; with flipped triangles: {p['members_with_flips']}; "
@@ -234,6 +237,28 @@ def _body_lines(bodies: dict) -> list[str]:
         lines += [f"| {r['population']} | {r['sex']} | {r['n']} | {r['source']} | {r['head_body_mean_abs_diff']:.3f} | "
                   f"{r['body_body_mean_abs_diff']:.3f} | {r['stature_weight_r']:.2f} / {r['records_stature_weight_r']:.2f} |"
                   for r in bodies["correlations"]]
+    return lines
+
+
+def _age_lines(groups: list[dict]) -> list[str]:
+    """The ages section: who is how old, and whether the crowd changes with age as the records do."""
+    if not groups:
+        return []
+    lines = ["", "## Ages", "",
+             "Members' ages (whole years) and, where a group spans enough years, the crowd's own change per year "
+             "of each measure against the records' (the line crowdface draws about; anthropometry.ages). "
+             "Largest changes per decade first.", "",
+             "| population | sex | n | ages | mean age | records' reference age |", "|---|---|---|---|---|---|"]
+    lines += [f"| {g['population']} | {g['sex']} | {g['n']} | {g['age_min']:.0f}-{g['age_max']:.0f} | "
+              f"{g['age_mean']:.1f} | {g['reference_age']:.1f} |" for g in groups]
+    trends = [(g, t) for g in groups for t in g["trends"]]
+    if trends:
+        lines += ["", "| population | sex | measure | crowd per year | records per year | difference (SE) | "
+                      "records per decade (SD) |", "|---|---|---|---|---|---|---|"]
+        trends.sort(key=lambda gt: -abs(gt[1]["per_decade_sd"]))
+        lines += [f"| {g['population']} | {g['sex']} | {t['measure']} | {t['crowd_per_year']:+.3f} ± {t['crowd_se']:.3f} "
+                  f"{t['unit']} | {t['records_per_year']:+.3f} | {t['difference_se']:+.1f} | {t['per_decade_sd']:+.2f} |"
+                  for g, t in trends[:12]]
     return lines
 
 

@@ -74,20 +74,29 @@ test("create a crowd, edit a member, export, restart and find the edit", { timeo
     const mixInputs = page.locator("#mix-table input");
     await mixInputs.nth(0).fill("60");
     await page.fill('input[name="asymmetry"]', "1.5");
+    await page.fill('input[name="ages"]', "40-20");
     await page.click("#generate");
     await page.waitForFunction(() => document.querySelector('.error[data-field="mix"]').textContent.includes("not 100")
       && document.querySelector('.error[data-field="size"]').textContent.includes("whole number")
-      && document.querySelector('.error[data-field="asymmetry"]').textContent.includes("from 0"));
+      && document.querySelector('.error[data-field="asymmetry"]').textContent.includes("from 0")
+      && document.querySelector('.error[data-field="ages"]').textContent.includes("younger to an older"));
     assert.ok(!(await page.textContent("#tab-new")).includes("--"), "no command-line flags in the form's messages");
     await page.screenshot({ path: join(artifacts, "studio-new-crowd-error.png") });
     await page.fill('input[name="size"]', "6");
     await page.fill('input[name="asymmetry"]', "0.5");
     await mixInputs.nth(1).fill("40");
     assert.equal(await page.textContent("#mix-total"), "100");
+    // Ages a population of the mix does not cover are refused, naming it and its ages.
+    await page.fill('input[name="ages"]', "45-60");
+    await page.click("#generate");
+    await page.waitForFunction(() => /covers .* aged \d+-\d+ only/.test(document.querySelector('.error[data-field="ages"]').textContent));
+    await page.fill('input[name="ages"]', "20-40");
     await page.screenshot({ path: join(artifacts, "studio-new-crowd.png") });
     await page.click("#generate");
     await page.waitForFunction(() => window.__crowdface.ready && !document.querySelector("#tab-browser").hidden, null, { timeout: 120_000 });
     assert.equal(await page.locator("#member-list li").count(), 6);
+    const ages = (await page.locator("#member-list li").allTextContents()).map((t) => Number(/· (\d+) y ·/.exec(t)?.[1]));
+    assert.ok(ages.every((a) => a >= 20 && a <= 40), `members aged 20-40, got ${ages}`);
     // The filter matches words: "male" finds the men only, not every "female" too.
     await page.fill("#member-filter", "male");
     const shown = await page.locator("#member-list li").allTextContents();

@@ -229,7 +229,7 @@ function renderMemberList() {
   const list = $("#member-list");
   list.innerHTML = crowd.members
     .filter(matches)
-    .map((m) => `<li data-id="${m.id}" class="${member?.id === m.id ? "selected" : ""}">${m.id} · ${m.sex[0].toUpperCase()}${m.age_years === null ? "" : m.age_years} · ${m.population}</li>`)
+    .map((m) => `<li data-id="${m.id}" class="${member?.id === m.id ? "selected" : ""}">${m.id} · ${m.sex[0].toUpperCase()} ·${m.age_years === null ? "" : ` ${m.age_years} y ·`} ${m.population}</li>`)
     .join("");
   // A click on the member already open keeps it as it is (and what was typed into it).
   list.querySelectorAll<HTMLLIElement>("li").forEach((li) => li.addEventListener("click", () => {
