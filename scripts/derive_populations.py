@@ -183,11 +183,13 @@ def body_stat(mean: float, sd: float, n: int, unit: str, technique: str, source:
 
 
 def slope_of(age: np.ndarray, values: np.ndarray, weights: np.ndarray | None = None) -> float:
-    """The change per year of the (weighted) least-squares line of values on age."""
+    """The change per year of the (weighted) least-squares line of values on age; NaN where
+    the records have one age only (age_block leaves such a measure out)."""
     w = np.ones_like(age, dtype=float) if weights is None else np.asarray(weights, float)
     a_mean = (w * age).sum() / w.sum()
     v_mean = (w * values).sum() / w.sum()
-    return float((w * (age - a_mean) * (values - v_mean)).sum() / (w * (age - a_mean) ** 2).sum())
+    spread = (w * (age - a_mean) ** 2).sum()
+    return float((w * (age - a_mean) * (values - v_mean)).sum() / spread) if spread > 0 else float("nan")
 
 
 def age_block(counts: np.ndarray, spans: list[tuple[int, int]], reference: float,
@@ -198,7 +200,7 @@ def age_block(counts: np.ndarray, spans: list[tuple[int, int]], reference: float
     return {"coverage": [int(min(a for a, _b in spans)), int(max(b for _a, b in spans))],
             "distribution": [[int(a), int(b), int(n)] for (a, b), n in zip(spans, counts)],
             "reference_age": round(float(reference), 3),
-            "slope_per_year": {k: round(v, 5) for k, v in slopes.items()},
+            "slope_per_year": {k: round(v, 5) for k, v in slopes.items() if np.isfinite(v)},
             "method": AGE_METHOD[method], "source": source}
 
 
@@ -338,7 +340,8 @@ def derive_ansur(data: Path, min_group_n: int = MIN_GROUP_N) -> list[dict]:
             sexes[sex] = {"n": len(rows), "age_min": int(ages.min()), "age_max": int(ages.max()), "stats": stats,
                           "correlation": correlation_block(columns, {c: v[0] for c, v in ANSUR_COLUMNS.items()},
                                                            source),
-                          "body": {**body, "age_slope_per_year": {k: round(v, 5) for k, v in body_slopes.items()},
+                          "body": {**body, "age_slope_per_year": {k: round(v, 5) for k, v in body_slopes.items()
+                                                                  if np.isfinite(v)},
                                    "reference_age": round(float(ages.mean()), 3)},
                           "age": age_block(counts, spans, ages.mean(), head_slopes, "records", source)}
         ages = [s[k] for s in sexes.values() for k in ("age_min", "age_max")]
@@ -383,7 +386,8 @@ def niosh_body(sel: list[dict], num, source: str) -> dict:
     ids_of = {**{c: [bid] for c, (bid, _u, _t) in NIOSH_BODY.items()}, **{c: [v[0][0]] for c, v in NIOSH_COLUMNS.items()}}
     ages = niosh_group_middles(sel)[complete]
     return {"n": int(complete.sum()), "stats": stats, "correlation": correlation_block(columns, ids_of, source),
-            "age_slope_per_year": {bid: round(slope_of(ages, columns[c]), 5) for c, (bid, _u, _t) in NIOSH_BODY.items()},
+            "age_slope_per_year": {bid: round(v, 5) for c, (bid, _u, _t) in NIOSH_BODY.items()
+                                   if np.isfinite(v := slope_of(ages, columns[c]))},
             "reference_age": round(float(ages.mean()), 3)}
 
 

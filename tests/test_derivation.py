@@ -213,3 +213,31 @@ def test_3dfn_pooling_matches_the_independent_derivation():
         assert stat["n"] == int(r["n"])
         checked += 1
     assert checked >= 15
+
+
+def test_ages_come_from_the_records(derived):
+    """Each group's ages: the whole years its records cover, how many records each holds, the
+    mean age the norms pool, and per measure the least-squares line's slope on age (ANSUR II:
+    each record's age; NIOSH: its age group's middle; 3DFN: the adult bins' means, by n)."""
+    male = rows_of(FIXTURE / "ansur2" / "ANSUR_II_MALE_Public.csv", "latin-1")
+    white = [r for r in male if r["DODRace"] == "1"]
+    age = np.array([float(r["Age"]) for r in white])
+    block = derived["ansur2-white"]["sexes"]["male"]["age"]
+    assert block["coverage"] == [int(age.min()), int(age.max())]
+    assert sum(n for _a, _b, n in block["distribution"]) == len(white)
+    assert block["reference_age"] == pytest.approx(age.mean(), abs=1e-3)
+    zy = np.array([float(r["bizygomaticbreadth"]) for r in white])
+    assert block["slope_per_year"]["zy-zy"] == pytest.approx(np.polyfit(age, zy, 1)[0], abs=1e-5)
+    stature = np.array([float(r["stature"]) for r in white])
+    body = derived["ansur2-white"]["sexes"]["male"]["body"]
+    assert body["age_slope_per_year"]["stature"] == pytest.approx(np.polyfit(age, stature, 1)[0], abs=1e-5)
+    # NIOSH: group middles (18-29: 23.5, 30-44: 37, 45-66: 55.5).
+    for pop in (p for pid, p in derived.items() if pid.startswith("niosh2003")):
+        for sex_block in pop["sexes"].values():
+            spans = [(a, b) for a, b, _n in sex_block["age"]["distribution"]]
+            assert set(spans) <= {(18, 29), (30, 44), (45, 66)}
+    # 3DFN: only the adult bins (18 and up; the fixture's 17-year-old bin is left out).
+    tdfn = derived["3dfn-eur"]["sexes"]["male"]["age"]
+    assert tdfn["coverage"][0] == 18 and all(a >= 18 for a, _b, _n in tdfn["distribution"])
+    for sex_block in (b for p in derived.values() for b in p["sexes"].values()):
+        assert all(np.isfinite(v) for v in sex_block["age"]["slope_per_year"].values())

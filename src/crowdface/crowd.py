@@ -23,16 +23,19 @@ definitions and norms):
 - `populations` (label, file version, ages, citation), `measurement_set` (file, version, ids);
 - `norms`: per "population/sex" the mean and SD (mm), derived flag, method, source and
   definition (x, y, z: a projection on that axis; 3d: the straight line) of every
-  measurement, in `measurement_set.ids` order;
-- `members`: id, index, sex, population, rerolls, `landmarks_mm` (L x 3, in
+  measurement, in `measurement_set.ids` order, at the records' own age, with each mean's
+  change per year (`age_slope_mm_per_year`) and that age (`reference_age_years`);
+- `members`: id, index, sex, population, `age_years` (whole years; null: unknown), rerolls, `landmarks_mm` (L x 3, in
   `measurement_set.landmark_ids` order) and `sampled_mm`, `requested_mm`, `achieved_mm`
   (null until a mesh was measured), each in `measurement_set.ids` order; with bodies also
   `body_requested` and `body_achieved` (mm, weight kg, in `bodies.ids` order; achieved null
-  until a mesh was measured), `body_controls` (MakeHuman target weights, `bodies.controls`)
-  and `nuance` (weights of `bodies.nuance_axes`);
+  until a mesh was measured), `body_controls` (MakeHuman target weights, `bodies.controls`),
+  `makehuman_age_weights` (the young and old stages its macro targets were blended by; a
+  record, decided by the age) and `nuance` (weights of `bodies.nuance_axes`);
 - `bodies` (MakeHuman's mesh only): ids, units, controls, nuance_axes, and per
-  "population/sex" the body norms (mean, SD, derived, source) and how the body follows the
-  head (head_ids, gain, residual: anthropometry.body.BodyNorms).
+  "population/sex" the body norms (mean, SD, derived, source, change per year and its
+  reference age) and how the body follows the head (head_ids, gain, residual:
+  anthropometry.body.BodyNorms).
 """
 
 from __future__ import annotations

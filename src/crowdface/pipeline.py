@@ -310,11 +310,13 @@ class MemberWriter:
             if self.gallery:  # only the bust, in float32, for the gallery writer
                 busts.append((member.id, heads[k][self.bust.vertices].astype(np.float32)))
             if self.contact_sheet and i < CONTACT_SHEET_MEMBERS:
-                sheet.append((f"{member.id}  {member.sex[0].upper()}  {member.population}", heads[k]))
+                age = f"  {member.age:.0f} y" if np.isfinite(member.age) else ""
+                sheet.append((f"{member.id}  {member.sex[0].upper()}{age}  {member.population}", heads[k]))
             if self.contact_sheet and crowd.has_bodies and not crowd.faces.head_only and i < LINEUP_MEMBERS:
                 stature, weight = member.body_requested[:2]
+                age = f"{member.age:.0f} y, " if np.isfinite(member.age) else ""
                 lineup.append((f"{member.id} {member.sex[0].upper()} {member.population}\n"
-                               f"{stature:.0f} mm, {weight:.1f} kg", bodies[k]))
+                               f"{age}{stature:.0f} mm, {weight:.1f} kg", bodies[k]))
         return WrittenBatch(start, achieved, body_achieved, written, busts, sheet, lineup)
 
 

@@ -85,7 +85,7 @@ async function buildForm() {
   const body = form.querySelector("#mix-table tbody")!;
   body.innerHTML = populations.map((p, k) => `<tr><td title="${p.id}">${p.label}</td>
       <td><input data-pop="${p.id}" type="number" min="0" max="100" step="1" value="${k === 0 ? 100 : 0}" /></td>
-      <td title="${p.citation}">${p.citation.split("(")[0].slice(0, 40)}</td><td title="ages its records cover: women / men">${ageCoverage(p)}</td>
+      <td title="${p.citation}">${p.citation.split("(")[0].slice(0, 40)}</td><td class="ages" title="ages its records cover: women / men">${ageCoverage(p)}</td>
       <td>${p.sample_sizes.female ?? "-"} / ${p.sample_sizes.male ?? "-"}</td></tr>`).join("");
   body.querySelectorAll("input").forEach((i) => i.addEventListener("input", mixTotal));
   mixTotal();
