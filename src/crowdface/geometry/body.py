@@ -138,14 +138,7 @@ SOLVE_GOAL = 0.1
 SEX_SHAPE_SMOOTHING = 3
 SHAPE_SMOOTHING = {"young": SEX_SHAPE_SMOOTHING, "old": 8}
 MACRO_CONTROLS = ("height", "weight", "muscle")
-# The calves carry weight only to MakeHuman's own extent: at twice it, heavy members' lower
-# legs swelled into a bulge above the ankle (docs/ages.png's 87 kg woman at 60); held to
-# 1, one more of 200 NIOSH members aged 50-66 missed a tolerance (20, not 19) and none of
-# 200 at the populations' own ages. (Costing all three limb carriers 4 times the others, to
-# put the weight in the trunk, looked better but left 17 of those 200 off a tolerance, not 3.)
-CALVES_LIMIT = 1.0
-CONTROL_LIMITS = np.array([MACRO_LIMIT if name in MACRO_CONTROLS else CALVES_LIMIT if name == "calves" else MEASURE_LIMIT
-                           for name in CONTROLS])
+CONTROL_LIMITS = np.array([MACRO_LIMIT if name in MACRO_CONTROLS else MEASURE_LIMIT for name in CONTROLS])
 # A section is cut this far above its reference vertex, so that no vertex lies in its plane
 # (a symmetric mesh has mirror vertices at exactly the reference height, which would split
 # the ring); far below any measurement's precision.
