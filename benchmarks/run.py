@@ -180,14 +180,20 @@ def case_bodies(n: int) -> dict:
     from dataclasses import replace
 
     from crowdface.anthropometry.populations import load_populations
+    from crowdface.anthropometry.sampling import CrowdSampler
     from crowdface.crowd import CrowdSpec
     from crowdface.pipeline import sample_crowd, with_bodies
 
     spec = CrowdSpec(name="bench", size=n, female_percent=50, mix=MIX, seed=3)
     sample_crowd(replace(spec, size=2))  # models, rig, targets and nuance basis built and cached
-    t0 = time.perf_counter()
     crowd = sample_crowd(spec)
-    total = time.perf_counter() - t0
+    # Each part timed on its own (the crowd's total less the bodies came out negative once:
+    # the two runs of the body solve do not take the same time to the millisecond).
+    engine = crowd.engine
+    t0 = time.perf_counter()
+    CrowdSampler(n, 50, MIX, 3, "gaussian", crowd.base_values, load_populations(),
+                 structure=engine.landmark_structure).members()
+    faces = time.perf_counter() - t0
     faces_only = replace(crowd, body_norms={}, body_requested=None, body_achieved=None, body_controls=None,
                          nuance=None)
     t0 = time.perf_counter()
@@ -199,7 +205,7 @@ def case_bodies(n: int) -> dict:
         for _start, _batch in which.mesh_batches():
             pass
         timings[f"{label}_ms_per_member"] = round((time.perf_counter() - t0) / n * 1000, 2)
-    return {"faces_ms_per_member": round((total - bodies) / n * 1000, 2),
+    return {"faces_ms_per_member": round(faces / n * 1000, 2),
             "bodies_ms_per_member": round(bodies / n * 1000, 2), **timings}
 
 
