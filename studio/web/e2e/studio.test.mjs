@@ -91,6 +91,7 @@ test("create a crowd, edit a member, export, restart and find the edit", { timeo
     await page.click("#generate");
     await page.waitForFunction(() => /covers .* aged \d+-\d+ only/.test(document.querySelector('.error[data-field="ages"]').textContent));
     await page.fill('input[name="ages"]', "20-40");
+    assert.equal(await page.textContent('.error[data-field="ages"]'), "", "a corrected field drops its error");
     await page.screenshot({ path: join(artifacts, "studio-new-crowd.png") });
     await page.click("#generate");
     await page.waitForFunction(() => window.__crowdface.ready && !document.querySelector("#tab-browser").hidden, null, { timeout: 120_000 });

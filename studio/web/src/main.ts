@@ -94,6 +94,14 @@ async function buildForm() {
   range.addEventListener("input", () => { number.value = range.value; });
   number.addEventListener("input", () => { range.value = number.value; });
 }
+// A field's error goes when the user changes that field: a corrected value must not stand
+// beside the complaint about the old one until the next Generate.
+form.addEventListener("input", (e) => {
+  const input = e.target as HTMLInputElement;
+  const field = input.dataset.pop ? "mix" : input.name === "female-range" ? "female" : input.name;
+  const el = form.querySelector<HTMLElement>(`.error[data-field="${field}"]`);
+  if (el) el.textContent = "";
+});
 form.addEventListener("submit", async (e) => {
   e.preventDefault();
   form.querySelectorAll<HTMLElement>(".error").forEach((el) => { el.textContent = ""; });
