@@ -255,7 +255,14 @@ class NormTable:
         SDs stay: anthropometry.ages); unchanged for an unknown age or norms without ages."""
         if self.age_slope is None or not (np.isfinite(age) and np.isfinite(self.reference_age)):
             return self
-        return replace(self, mean=_frozen(self.mean + self.age_slope * (age - self.reference_age)))
+        return replace(self, mean=_frozen(self.means_at(np.array([age]))[0]))
+
+    def means_at(self, ages: np.ndarray) -> np.ndarray:
+        """(N, M) mm: the means for members aged `ages` (N,) years (NaN: the records' own age)."""
+        ages = np.asarray(ages, dtype=float)
+        if self.age_slope is None or not np.isfinite(self.reference_age):
+            return np.repeat(self.mean[None], len(ages), axis=0)
+        return self.mean[None] + self.age_slope[None] * np.nan_to_num(ages - self.reference_age)[:, None]
 
     @property
     def mset(self) -> MeasurementSet:

@@ -107,10 +107,10 @@ def with_bodies(crowd: Crowd, pops, progress: Progress = quiet) -> Crowd:
     requested = np.zeros((len(crowd), len(BODY_IDS)))
     for key, table in norms.items():
         rows = np.array([i for i, g in enumerate(crowd.groups) if group_key(*g) == key])
-        head_mean = np.array([crowd.norms_of(i).mean for i in rows])
-        requested[rows] = draw_bodies(table, crowd.sampled[rows], head_mean, crowd.norms[key].sd, crowd.measurement_ids,
-                                      crowd.spec.seed, rows, crowd.rerolls[rows], crowd.spec.truncate_sd,
-                                      crowd.ages[rows])
+        head = crowd.norms[key]
+        requested[rows] = draw_bodies(table, crowd.sampled[rows], head.means_at(crowd.ages[rows]), head.sd,
+                                      crowd.measurement_ids, crowd.spec.seed, rows, crowd.rerolls[rows],
+                                      crowd.spec.truncate_sd, crowd.ages[rows])
     nuance = draw_nuance(crowd.spec.seed, range(len(crowd)), crowd.rerolls, crowd.spec.nuance)
     crowd = replace(crowd, body_norms=norms, body_requested=stored_array(requested), nuance=stored_array(nuance))
     done, started = 0, time.perf_counter()

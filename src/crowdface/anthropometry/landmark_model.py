@@ -326,13 +326,18 @@ class LandmarkModel:
         self.age_response = J @ self.age_step
         self.reference_age = float(reference_age)
 
+    def _years(self, ages: np.ndarray | None) -> np.ndarray | None:
+        """(N,) years from the reference age (an age of NaN: 0); None where the model has no
+        ages or none are given."""
+        if ages is None or self.age_step is None or not np.isfinite(self.reference_age):
+            return None
+        return np.nan_to_num(np.asarray(ages, dtype=float) - self.reference_age)
+
     def age_shift(self, ages: np.ndarray | None) -> np.ndarray | None:
         """(N, F) the free coordinates' change for members aged `ages` (N,) years; None where
         the model has no ages or none are given (an age of NaN: no change)."""
-        if ages is None or self.age_step is None or not np.isfinite(self.reference_age):
-            return None
-        years = np.nan_to_num(np.asarray(ages, dtype=float) - self.reference_age)
-        return years[:, None] * self.age_step[None]
+        years = self._years(ages)
+        return None if years is None else years[:, None] * self.age_step[None]
 
     # ------------------------------------------------------------ sampling
 
@@ -461,9 +466,9 @@ class LandmarkModel:
 
     def _bound_shift(self, ages: np.ndarray | None, n: int) -> np.ndarray:
         """(N, M) mm: how far each member's bounds move with its age (the linear response)."""
-        if self.age_shift(ages) is None:
+        years = self._years(ages)
+        if years is None:
             return np.zeros((n, len(self.bound_mean)))
-        years = np.nan_to_num(np.asarray(ages, dtype=float) - self.reference_age)
         return years[:, None] * self.age_response[None]
 
     def condition(self, z0: np.ndarray, a: np.ndarray, observe, targets: np.ndarray,

@@ -70,9 +70,11 @@ class CrowdData:
 def crowd_data(crowd: Crowd) -> CrowdData:
     groups = crowd.groups
     norms = {g: crowd.norms[group_key(*g)] for g in sorted(set(groups))}
-    shift = np.array([crowd.norms_of(i).mean - norms[g].mean for i, g in enumerate(groups)])
-    return CrowdData(crowd, crowd.mset, np.asarray(crowd.requested), np.array(crowd.achieved), groups, norms,
-                     shift.reshape(len(groups), len(crowd.mset.ids)))
+    shift = np.zeros((len(groups), len(crowd.mset.ids)))
+    for g, table in norms.items():
+        rows = np.array([i for i, gg in enumerate(groups) if gg == g])
+        shift[rows] = table.means_at(crowd.ages[rows]) - table.mean
+    return CrowdData(crowd, crowd.mset, np.asarray(crowd.requested), np.array(crowd.achieved), groups, norms, shift)
 
 
 def accuracy(data: CrowdData) -> list[dict]:
