@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import resource
 import subprocess
@@ -209,7 +210,47 @@ def case_bodies(n: int) -> dict:
             "bodies_ms_per_member": round(bodies / n * 1000, 2), **timings}
 
 
-CASES = {"sampling": case_sampling, "heads": case_heads, "faces": case_faces, "crowd": case_crowd, "peer": case_peer,
+def case_disk(mb: int) -> dict:
+    """The disk's sequential write speed, as `dd` measures it (flushed to the disk before it
+    stops): the yardstick for the crowd's own write speed, in the same run."""
+    with tempfile.TemporaryDirectory(dir=ROOT) as tmp:
+        t0 = time.perf_counter()
+        subprocess.run(["dd", "if=/dev/zero", f"of={tmp}/dd", "bs=8M", f"count={mb // 8}", "conv=fdatasync"],
+                       check=True, capture_output=True)
+        seconds = time.perf_counter() - t0
+    return {"dd_mb_per_s": round(mb / seconds)}
+
+
+def case_scale(n: int, files: bool, workers: int) -> dict:
+    """The whole job (sample -> landmarks -> bodies -> deform -> write, crowd.json and the
+    gallery included) as `crowdface generate` runs it, with or without per-member files
+    (static GLBs: no rig, no morphs, one level, so that the figure is the pipeline's, not the
+    rig writer's); its bytes per second against the disk's (case_disk); crowd.json's size and
+    load time. Peak memory is the process's and its workers'."""
+    from crowdface.crowd import Crowd, CrowdSpec
+    from crowdface.pipeline import generate_crowd
+
+    spec = CrowdSpec(name="bench", size=n, female_percent=50, mix=MIX, seed=3)
+    with tempfile.TemporaryDirectory(dir=ROOT) as tmp:
+        out = Path(tmp) / "c"
+        t0 = time.perf_counter()
+        generate_crowd(spec, out, formats=["glb"] if files else [], rig="none", morphs=["none"], lods=1,
+                       contact_sheet=False, workers=workers)
+        seconds = time.perf_counter() - t0
+        written = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
+        crowd_json = (out / "crowd.json").stat().st_size
+        gallery = (out / "gallery.glb").stat().st_size
+        t0 = time.perf_counter()
+        Crowd.load(out)
+        load = time.perf_counter() - t0
+    children = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+    return {"seconds": round(seconds, 1), "members_per_s": round(n / seconds, 1),
+            "written_mb": round(written / 2**20), "write_mb_per_s": round(written / 2**20 / seconds, 1),
+            "gallery_mb": round(gallery / 2**20, 1), "crowd_json_mb": round(crowd_json / 2**20, 1),
+            "crowd_json_load_s": round(load, 2), "peak_rss_workers_mb": round(children)}
+
+
+CASES = {"disk": case_disk, "scale": case_scale, "sampling": case_sampling, "heads": case_heads, "faces": case_faces, "crowd": case_crowd, "peer": case_peer,
          "characters": case_characters, "workers": case_workers, "bodies": case_bodies}
 
 
@@ -226,6 +267,8 @@ def main() -> None:
     parser.add_argument("--sizes", default="10,1000,10000")
     parser.add_argument("--case")
     parser.add_argument("--kwargs", default="{}")
+    parser.add_argument("--scale", help="only the whole-job cases at these sizes (e.g. 1000,10000,100000), "
+                                        "into benchmarks/scale.json; per-member files up to 10,000")
     args = parser.parse_args()
     if args.case:
         result = CASES[args.case](**json.loads(args.kwargs))
@@ -235,6 +278,9 @@ def main() -> None:
     from crowdface.geometry.engine import face_engine
 
     face_engine()  # build the cached rig once, outside every timing
+    if args.scale:
+        scale_main([int(s) for s in args.scale.split(",")])
+        return
     sizes = [int(s) for s in args.sizes.split(",")]
     rows = []
     for sampler in ("gaussian", "thesis"):
@@ -256,6 +302,26 @@ def main() -> None:
     (ROOT / "benchmarks" / "results.json").write_text(json.dumps(out, indent=1) + "\n")
     for r in rows:
         print(" | ".join(f"{k}={v}" for k, v in r.items()))
+
+
+# Per-member files past this many members would fill a laptop's disk (about 0.4 MB a static
+# GLB; 100,000 members are 40 GB): larger crowds are timed with the gallery alone.
+FILES_UP_TO = 10_000
+
+
+def scale_main(sizes: list[int]) -> None:
+    run_case("scale", n=2, files=True, workers=1)  # caches (rig, targets, models) built outside the timings
+    rows = [run_case("disk", mb=1024)]
+    for n in sizes:
+        for files in (False, True) if n <= FILES_UP_TO else (False,):
+            for workers in (1, 2):
+                row = run_case("scale", n=n, files=files, workers=workers)
+                if "write_mb_per_s" in row:
+                    row["disk_over_crowd_write"] = round(rows[0]["dd_mb_per_s"] / max(row["write_mb_per_s"], 1e-9), 1)
+                rows.append(row)
+                print(" | ".join(f"{k}={v}" for k, v in row.items()), flush=True)
+    out = {"machine": platform.platform(), "python": platform.python_version(), "cpus": os.cpu_count(), "results": rows}
+    (ROOT / "benchmarks" / "scale.json").write_text(json.dumps(out, indent=1) + "\n")
 
 
 if __name__ == "__main__":

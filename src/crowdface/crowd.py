@@ -575,11 +575,13 @@ class Crowd:
             out[mine] += self.body.offsets(sex, controls[mine], self.ages[rows[mine]])
         return out
 
-    def meshes(self, start: int, stop: int, landmarks: np.ndarray | None = None) -> np.ndarray:
-        """(stop - start, V, 3) mm: members start..stop-1, faces on their bodies, standing on
-        the base mesh's floor (the body frame of full-body exports)."""
+    def meshes(self, start: int, stop: int, landmarks: np.ndarray | None = None,
+               controls: np.ndarray | None = None) -> np.ndarray:
+        """(stop - start, V, 3) mm: members start..stop-1, faces on their bodies (their target
+        weights, or `controls` in their place), standing on the base mesh's floor (the body
+        frame of full-body exports)."""
         landmarks = self.landmarks[start:stop] if landmarks is None else landmarks
-        return self.engine.deform_with(landmarks, self.body_offsets(np.arange(start, stop)))
+        return self.engine.deform_with(landmarks, self.body_offsets(np.arange(start, stop), controls))
 
     def head_frame(self, meshes: np.ndarray, start: int) -> np.ndarray:
         """Meshes of members start.. in the head frame (busts, head-only exports, the studio):
@@ -610,18 +612,25 @@ class Crowd:
         requested = np.atleast_2d(requested)
         landmarks = self.landmarks[rows] if landmarks is None else np.asarray(landmarks)
         controls = np.zeros((len(rows), len(CONTROLS)))
-        for sex in sorted(set(self.sexes[i] for i in rows)):
-            mine = np.array([k for k, i in enumerate(rows) if self.sexes[i] == sex])
-            for start in range(0, len(mine), BATCH):
-                chunk = mine[start:start + BATCH]
+        # Solved together: one sex of one export batch (members start..start+BATCH-1), so a
+        # member's weights come out the same, bit for bit, whichever batches, processes or
+        # machines solve the crowd (numpy's batched products need not round alike otherwise).
+        for key in sorted({(i // BATCH, self.sexes[i]) for i in rows}):
+            chunk = np.array([k for k, i in enumerate(rows) if (i // BATCH, self.sexes[i]) == key])
 
-                def face(offsets, rows, chunk=chunk):
-                    return self.engine.deform_with(landmarks[chunk[rows]], offsets)
+            def face(offsets, solving, chunk=chunk):
+                return self.engine.deform_with(landmarks[chunk[solving]], offsets)
 
-                controls[chunk], _reached = self.body.solve(sex, requested[chunk], face, self.ages[rows[chunk]])
-                if progress:
-                    progress(len(chunk))
+            controls[chunk], _reached = self.body.solve(key[1], requested[chunk], face, self.ages[rows[chunk]])
+            if progress:
+                progress(len(chunk))
         return controls
+
+    @property
+    def bodies_shaped(self) -> bool:
+        """Whether every member's target weights are solved (sampling leaves them NaN when the
+        export's batches are to solve them: pipeline.sample_crowd)."""
+        return not self.has_bodies or bool(np.isfinite(self.body_controls).all())
 
     def measure_bodies(self, meshes: np.ndarray) -> np.ndarray:
         """(N, B) body measures (mm, weight kg) of member meshes (N, V, 3); (N, 0) without bodies."""
@@ -701,6 +710,8 @@ class Crowd:
     def save(self, directory: Path) -> None:
         """A custom base mesh first (copied beside the crowd), then measurements.csv, and
         crowd.json last: crowd.json is the source of truth."""
+        if not self.bodies_shaped:  # a programming error, never a user's: the export solves them
+            raise CrowdfaceError(f"crowd '{self.spec.name}': its bodies are not shaped yet (pipeline.shape_bodies)")
         directory = Path(directory)
         _copy_base_mesh(self.base_mesh, directory)
         doc = self.to_json(directory)

@@ -5,6 +5,7 @@ landmarks and meshes (geometry) -> files (exchange). The CLI and the studio call
 from __future__ import annotations
 
 import importlib.util
+import io
 import json
 import os
 import shutil
@@ -35,6 +36,7 @@ from crowdface.exchange.usd import write_crowd_usd, write_member_usd
 from crowdface.exchange.topology import LOD_RATIOS, bust_topology, full_topology, landmark_file_for, lod_topology
 from crowdface.geometry.faceshapes import member_shapes
 from crowdface.geometry.nuance import draw_nuance
+from crowdface.geometry.body import CONTROLS
 from crowdface.geometry.morphs import measure_morphs
 from crowdface.geometry.skeleton import RIG_NAMES, load_skeleton
 from crowdface.progress import Progress, Step, quiet
@@ -62,10 +64,14 @@ DEFAULT_MORPHS = ("arkit",)
 
 
 def sample_crowd(spec: CrowdSpec, faces: FaceSettings = FaceSettings(),
-                 base_mesh: BaseMeshRef = BaseMeshRef(), progress: Progress = quiet) -> Crowd:
+                 base_mesh: BaseMeshRef = BaseMeshRef(), progress: Progress = quiet,
+                 shape_bodies: bool = True) -> Crowd:
     """Every member's sex, population and face (mm): a landmark configuration and its
     measurements. The gaussian sampler draws configurations, so what a member requests is what
-    its face measures; the thesis sampler draws numbers, which the solver turns into a face."""
+    its face measures; the thesis sampler draws numbers, which the solver turns into a face.
+    Bodies are drawn too; without `shape_bodies` their target weights are left for the
+    export's batches to solve (NaN until then: `generate_crowd` does so, in parallel and
+    resumably), since the solve is most of a member's time."""
     pops = load_populations()
     spec.palette.check_populations(pops)
     mset = load_measurement_set()
@@ -96,13 +102,13 @@ def sample_crowd(spec: CrowdSpec, faces: FaceSettings = FaceSettings(),
                   member_populations=tuple(d.population for d in draws), rerolls=np.zeros(len(draws), int),
                   landmarks=stored_array(landmarks), sampled=sampled, requested=sampled,
                   achieved=np.full(sampled.shape, np.nan), ages=np.array([d.age for d in draws]))
-    return with_bodies(crowd, pops, progress) if base_mesh.default else crowd
+    return with_bodies(crowd, pops, progress, shape_bodies) if base_mesh.default else crowd
 
 
-def with_bodies(crowd: Crowd, pops, progress: Progress = quiet) -> Crowd:
+def with_bodies(crowd: Crowd, pops, progress: Progress = quiet, shape: bool = True) -> Crowd:
     """Every member's body: its measures drawn given its head (anthropometry.body), its nuance
-    (geometry.nuance), then the MakeHuman target weights that shape the mesh to them
-    (geometry.body), faces on top."""
+    (geometry.nuance), then (with `shape`) the MakeHuman target weights that shape the mesh
+    to them (geometry.body), faces on top."""
     norms = {group_key(p, s): body_norms(pops[p], s, crowd.measurement_ids, pops) for p, s in sorted(set(crowd.groups))}
     requested = np.zeros((len(crowd), len(BODY_IDS)))
     for key, table in norms.items():
@@ -112,7 +118,10 @@ def with_bodies(crowd: Crowd, pops, progress: Progress = quiet) -> Crowd:
                                       crowd.measurement_ids, crowd.spec.seed, rows, crowd.rerolls[rows],
                                       crowd.spec.truncate_sd, crowd.ages[rows])
     nuance = draw_nuance(crowd.spec.seed, range(len(crowd)), crowd.rerolls, crowd.spec.nuance)
-    crowd = replace(crowd, body_norms=norms, body_requested=stored_array(requested), nuance=stored_array(nuance))
+    crowd = replace(crowd, body_norms=norms, body_requested=stored_array(requested), nuance=stored_array(nuance),
+                    body_controls=np.full((len(crowd), len(CONTROLS)), np.nan))
+    if not shape:
+        return crowd
     done, started = 0, time.perf_counter()
 
     def solved(count: int) -> None:
@@ -197,12 +206,13 @@ class WrittenBatch:
     """What one batch of members left: their measured values, their files, their busts."""
 
     start: int
-    achieved: np.ndarray  # (B, M) mm, re-measured on the meshes
+    achieved: np.ndarray  # (B, M) mm, re-measured on the meshes (NaN when only shaping bodies)
     body_achieved: np.ndarray  # (B, body measures) mm (weight kg), re-measured on the meshes; (B, 0) without bodies
     written: list[Path]
     busts: list[tuple[str, np.ndarray]]  # (id, bust positions float32 mm) for the gallery
     sheet: list[tuple[str, np.ndarray]]  # (label, positions) of the first CONTACT_SHEET_MEMBERS
     lineup: list[tuple[str, np.ndarray]]  # (label, positions) of the first LINEUP_MEMBERS, full bodies
+    body_controls: np.ndarray  # (B, C) the target weights the bodies were shaped with; (B, 0) without bodies
 
 
 @dataclass(frozen=True)
@@ -224,19 +234,32 @@ class MemberWriter:
     gallery: bool
     contact_sheet: bool
 
+    @classmethod
+    def shaping_only(cls, crowd: Crowd) -> "MemberWriter":
+        """A writer that only solves the members' bodies (`generate --no-meshes`)."""
+        return cls(crowd, (), None, (), None, None, (), (), 0.0, Path(), False, False)
+
+    def prepare(self) -> None:
+        """Build here what every batch reads (the body targets and their Jacobians), so that
+        forked workers inherit it instead of each building its own."""
+        if self.crowd.has_bodies:
+            self.crowd.body.prepare(set(self.crowd.sexes))
+
     def batches(self) -> list[tuple[int, int]]:
         return [(start, min(start + BATCH, len(self.crowd))) for start in range(0, len(self.crowd), BATCH)]
 
-    def run(self, workers: int, scheduler: str | None = None, done: frozenset[int] = frozenset()):
+    def run(self, workers: int, scheduler: str | None = None, done: dict[int, np.ndarray] | None = None):
         """Each batch's WrittenBatch, in member order: here, on `workers` local processes, or
         on the Dask cluster whose scheduler is at `scheduler` (its workers must see this
-        crowd's folder at the same path: a shared file system). Batches in `done` (by their
-        first member) already wrote their files in a run that was killed: they are only
-        deformed and measured again, here (about a millisecond a member)."""
+        crowd's folder at the same path: a shared file system). Batches in `done` (first
+        member -> its bodies' target weights) already wrote their files in a run that was
+        killed: they are only deformed and measured again, here (about a millisecond a member)."""
+        done = done or {}
+        self.prepare()
         todo = [b for b in self.batches() if b[0] not in done]
         fresh = iter(self._write_all(todo, workers, scheduler))
         for start, stop in self.batches():
-            yield self.write(start, stop, files=False) if start in done else next(fresh)
+            yield self.write(start, stop, files=False, controls=done[start]) if start in done else next(fresh)
 
     def _write_all(self, batches: list[tuple[int, int]], workers: int, scheduler: str | None):
         if scheduler:
@@ -273,12 +296,20 @@ class MemberWriter:
             for future in futures:
                 yield future.result()
 
-    def write(self, start: int, stop: int, files: bool = True) -> WrittenBatch:
-        """Deform and measure members start..stop-1 and (with `files`) write their files."""
+    def write(self, start: int, stop: int, files: bool = True, controls: np.ndarray | None = None) -> WrittenBatch:
+        """Shape the bodies of members start..stop-1 (unless their target weights, `controls`
+        or the crowd's, are known), deform and measure them and (with `files`) write their files."""
         crowd, engine = self.crowd, self.crowd.engine
-        bodies = crowd.meshes(start, stop)
-        heads = crowd.head_frame(bodies, start)
         rows = np.arange(start, stop)
+        if controls is None:
+            controls = crowd.body_controls[rows]
+            if not np.isfinite(controls).all():  # rounded as crowd.json keeps them, before any mesh is made
+                controls = stored_array(crowd.solve_bodies(rows, crowd.body_requested[rows]))
+        if self.topology is None:
+            return WrittenBatch(start, np.full((len(rows), len(crowd.measurement_ids)), np.nan),
+                                np.full(crowd.body_requested[rows].shape, np.nan), [], [], [], [], controls)
+        bodies = crowd.meshes(start, stop, controls=controls if crowd.has_bodies else None)
+        heads = crowd.head_frame(bodies, start)
         achieved = crowd.measure(engine.landmarks_on(bodies), rows)
         body_achieved = crowd.measure_bodies(bodies)
         # Head-only files, like the gallery's busts, keep the head where the face put it.
@@ -317,7 +348,7 @@ class MemberWriter:
                 age = f"{member.age:.0f} y, " if np.isfinite(member.age) else ""
                 lineup.append((f"{member.id} {member.sex[0].upper()} {member.population}\n"
                                f"{age}{stature:.0f} mm, {weight:.1f} kg", bodies[k]))
-        return WrittenBatch(start, achieved, body_achieved, written, busts, sheet, lineup)
+        return WrittenBatch(start, achieved, body_achieved, written, busts, sheet, lineup, controls)
 
 
 _WORKER_WRITER: MemberWriter | None = None
@@ -393,22 +424,18 @@ def export_meshes(crowd: Crowd, out_dir: Path, *, formats: list[str], gallery: b
     lineup_members: list[tuple[str, np.ndarray]] = []
     achieved = np.zeros(crowd.requested.shape)
     body_achieved = np.zeros(crowd.body_requested.shape)
-    t0 = time.perf_counter()
-    done = batch_log.done if batch_log else frozenset()
-    for batch in writer.run(workers, scheduler, done):
-        if batch_log:
-            batch_log.finished(batch.start)
+    body_controls = np.array(crowd.body_controls)
+    for batch in _run_batches(writer, workers, scheduler, batch_log, progress):
         rows = np.arange(batch.start, batch.start + len(batch.achieved))
         achieved[rows] = batch.achieved
         body_achieved[rows] = batch.body_achieved
+        body_controls[rows] = batch.body_controls
         written += batch.written
         for k, (name, bust) in enumerate(batch.busts):
             gallery_writer.add(name, bust, looks[batch.start + k])
         sheet_members += batch.sheet
         lineup_members += batch.lineup
-        done = int(rows[-1]) + 1
-        progress(Step("faces", done, n, f"faces {done}/{n} ({(time.perf_counter() - t0) / done * 1000:.1f} ms per member, "
-                                        "exports included)"))
+    crowd = replace(crowd, body_controls=body_controls)
     if "obj" in formats:
         atomic_write_text(mesh_dir / MTL_NAME, mtl_text(topology, looks))
     if ("obj" in formats or "usd" in formats) and "eye" in engine.base.part_names:  # both name the eye textures
@@ -463,6 +490,33 @@ def export_meshes(crowd: Crowd, out_dir: Path, *, formats: list[str], gallery: b
     return crowd.with_achieved(achieved, exports, body_achieved), written
 
 
+def _run_batches(writer: MemberWriter, workers: int, scheduler: str | None, batch_log: "BatchLog | None",
+                 progress: Progress):
+    """The writer's batches, each logged as finished (for --resume) and reported as it comes."""
+    n, t0 = len(writer.crowd), time.perf_counter()
+    what = "bodies shaped" if writer.topology is None else ("members shaped, deformed and written"
+                                                            if writer.crowd.has_bodies else "faces deformed and written")
+    for batch in writer.run(workers, scheduler, batch_log.done if batch_log else None):
+        if batch_log:
+            batch_log.finished(batch.start, batch.body_controls)
+        done = batch.start + len(batch.achieved)
+        progress(Step("faces", done, n, f"{done}/{n} {what} ({(time.perf_counter() - t0) / done * 1000:.1f} ms "
+                                        "per member)"))
+        yield batch
+
+
+def shape_bodies(crowd: Crowd, workers: int = 1, scheduler: str | None = None, batch_log: "BatchLog | None" = None,
+                 progress: Progress = quiet) -> Crowd:
+    """The crowd with every member's body target weights solved (geometry.body), batch by
+    batch as the export would, on `workers` processes or a Dask cluster; no files."""
+    if crowd.bodies_shaped:
+        return crowd
+    controls = np.array(crowd.body_controls)
+    for batch in _run_batches(MemberWriter.shaping_only(crowd), workers, scheduler, batch_log, progress):
+        controls[batch.start:batch.start + len(batch.body_controls)] = batch.body_controls
+    return replace(crowd, body_controls=controls)
+
+
 def save_with_exports(crowd: Crowd, out_dir: Path) -> None:
     """Save the crowd; a gallery written for it (before crowd.json, the source of truth, by
     design) is then marked as current, so the studio does not rebuild it as stale."""
@@ -496,7 +550,8 @@ def generate_crowd(spec: CrowdSpec, out_dir: Path, *, force: bool = False, meshe
     check_export_options(gallery_encoding, lods, gallery_lod)
     check_parallel_options(workers, scheduler)
     started = time.perf_counter()
-    crowd = sample_crowd(spec, FaceSettings(solver, head_only), base_mesh, progress)
+    # Bodies are shaped in the export's batches: in parallel, and kept by --resume.
+    crowd = sample_crowd(spec, FaceSettings(solver, head_only), base_mesh, progress, shape_bodies=False)
     progress(Step("sampling", len(crowd), len(crowd), f"sampled {len(crowd)} members in "
                                                       f"{time.perf_counter() - started:.2f} s"))
     made_folder = not out_dir.exists()
@@ -513,33 +568,49 @@ def generate_crowd(spec: CrowdSpec, out_dir: Path, *, force: bool = False, meshe
 
 
 RESUME_FILE = "BATCHES.json"  # in a staging folder: the request and the batches whose files are complete
+# Beside it, per finished batch, the target weights its bodies were shaped with (float64
+# .npy): a resumed run rebuilds those meshes without solving them again.
+BATCH_CONTROLS_DIR = "batch_controls"
 
 
 class BatchLog:
     """A generation's record of its finished batches, in its staging folder, so that
-    `--resume` after a kill writes only the rest (`request`: everything the files depend on)."""
+    `--resume` after a kill writes only the rest (`request`: everything the files depend on;
+    `done`: first member -> the batch's body target weights)."""
 
-    def __init__(self, staging: Path, request: dict, done: frozenset[int] = frozenset()):
-        self.path, self.request, self.done = staging / RESUME_FILE, request, frozenset(done)
+    def __init__(self, staging: Path, request: dict, done: dict[int, np.ndarray] | None = None):
+        self.path, self.request, self.done = staging / RESUME_FILE, request, dict(done or {})
+        (staging / BATCH_CONTROLS_DIR).mkdir(exist_ok=True)
         self._save()
 
-    def finished(self, start: int) -> None:
-        self.done = self.done | {start}
-        self._save()
+    def finished(self, start: int, controls: np.ndarray) -> None:
+        buffer = io.BytesIO()
+        np.save(buffer, np.asarray(controls, dtype=float))
+        atomic_write_bytes(self.path.parent / BATCH_CONTROLS_DIR / f"{start}.npy", buffer.getvalue())
+        self.done[start] = controls
+        self._save()  # after its weights: a batch logged as done always has them
 
     def _save(self) -> None:
         atomic_write_text(self.path, json.dumps({"request": self.request, "done": sorted(self.done)}))
 
+    @staticmethod
+    def read(staging: Path) -> tuple[dict, dict[int, np.ndarray]]:
+        """(request, finished batches) of a staging folder's log; OSError or ValueError if unreadable."""
+        doc = json.loads((staging / RESUME_FILE).read_text())
+        done = {int(start): np.load(staging / BATCH_CONTROLS_DIR / f"{int(start)}.npy", allow_pickle=False)
+                for start in doc.get("done", [])}
+        return doc.get("request"), done
 
-def _resumable(out_dir: Path, request: dict) -> tuple[Path, frozenset[int]] | None:
+
+def _resumable(out_dir: Path, request: dict) -> tuple[Path, dict[int, np.ndarray]] | None:
     """The staging folder a killed run of the same request left, and its finished batches."""
     for staging in sorted(Path(out_dir).glob(f"{STAGING_PREFIX}*")):
         try:
-            doc = json.loads((staging / RESUME_FILE).read_text())
+            found, done = BatchLog.read(staging)
         except (OSError, ValueError):
             continue
-        if doc.get("request") == request and (staging / "new").is_dir() and not (staging / SWAP_MANIFEST).exists():
-            return staging, frozenset(int(start) for start in doc.get("done", []))
+        if found == request and (staging / "new").is_dir() and not (staging / SWAP_MANIFEST).exists():
+            return staging, done
     return None
 
 
@@ -554,7 +625,7 @@ def _write_crowd_folder(crowd: Crowd, out_dir: Path, force: bool, meshes: bool, 
     with folder_lock(out_dir):
         staging = out_dir / f"{STAGING_PREFIX}{os.getpid()}"
         found = _resumable(out_dir, request) if resume else None
-        done: frozenset[int] = frozenset()
+        done: dict[int, np.ndarray] = {}
         if found:
             earlier, done = found
             if earlier != staging:  # a restarted job may get the killed one's process id
@@ -573,12 +644,14 @@ def _write_crowd_folder(crowd: Crowd, out_dir: Path, force: bool, meshes: bool, 
         written: list[Path] = []
         keep = False
         try:
+            (staging / "new").mkdir(parents=True, exist_ok=True)
+            log = BatchLog(staging, request, done)
             if meshes:
-                (staging / "new").mkdir(parents=True, exist_ok=True)
-                log = BatchLog(staging, request, done)
                 crowd, written = export_meshes(crowd, staging / "new", formats=formats, gallery=gallery,
                                                contact_sheet=contact_sheet, progress=progress, batch_log=log,
                                                **options)
+            else:
+                crowd = shape_bodies(crowd, options["workers"], options["scheduler"], log, progress)
             save_with_exports(crowd, staging / "new")
             # Half files of writers that died (a killed run's, a cluster worker's whose task was
             # retried) are never part of the crowd.
@@ -586,7 +659,7 @@ def _write_crowd_folder(crowd: Crowd, out_dir: Path, force: bool, meshes: bool, 
                 leftover.unlink(missing_ok=True)
             swap_in(staging, out_dir)
         except KeyboardInterrupt:
-            keep = meshes and (staging / RESUME_FILE).exists()  # Ctrl-C: --resume can finish it
+            keep = (staging / RESUME_FILE).exists()  # Ctrl-C: --resume can finish it
             raise
         finally:
             if not keep:

@@ -320,17 +320,20 @@ class BodyShaper:
     def volume(self, meshes: np.ndarray) -> np.ndarray:
         """(N,) mm^3 enclosed by the skin: the divergence theorem, sum of a . (b x c) / 6 over
         its triangles, about each mesh's centroid (so the few open rims, at the eyes and
-        mouth, cost little). Written per coordinate on (N, T) arrays: np.cross on (N, T, 3)
-        gathers took ten times as long."""
+        mouth, cost little). One mesh at a time, per coordinate: its gathers then stay in the
+        cache (N meshes at once on (N, T) arrays took 11 times as long, np.cross on (N, T, 3)
+        gathers longer still)."""
         tris = self.skin_tris
-        skin = meshes[:, :self.base.skin_vertex_count]
-        c = skin.mean(axis=1)
-        x, y, z = (skin[..., k] - c[:, k:k + 1] for k in range(3))
-        ax, ay, az = x[:, tris[:, 0]], y[:, tris[:, 0]], z[:, tris[:, 0]]
-        bx, by, bz = x[:, tris[:, 1]], y[:, tris[:, 1]], z[:, tris[:, 1]]
-        cx, cy, cz = x[:, tris[:, 2]], y[:, tris[:, 2]], z[:, tris[:, 2]]
-        det = ax * (by * cz - bz * cy) + ay * (bz * cx - bx * cz) + az * (bx * cy - by * cx)
-        return np.abs(det.sum(axis=1) / 6.0)
+        out = np.empty(len(meshes))
+        for n, mesh in enumerate(meshes):
+            skin = mesh[:self.base.skin_vertex_count]
+            x, y, z = (np.ascontiguousarray(column) for column in (skin - skin.mean(axis=0)).T)
+            ax, ay, az = x[tris[:, 0]], y[tris[:, 0]], z[tris[:, 0]]
+            bx, by, bz = x[tris[:, 1]], y[tris[:, 1]], z[tris[:, 1]]
+            cx, cy, cz = x[tris[:, 2]], y[tris[:, 2]], z[tris[:, 2]]
+            det = ax * (by * cz - bz * cy) + ay * (bz * cx - bx * cz) + az * (bx * cy - by * cx)
+            out[n] = abs(det.sum() / 6.0)
+        return out
 
     # ------------------------------------------------------------ the shape
 
@@ -391,6 +394,15 @@ class BodyShaper:
             cols.append((plus - minus) / 1.0)
         return m0, np.array(cols).T
 
+    def prepare(self, sexes) -> None:
+        """Build what solving and shaping members of `sexes` reads (their stacked targets, the
+        Jacobians of both age stages, the measures' sections), once."""
+        self.sections
+        for sex in sorted(sexes):
+            self._stacked(sex)
+            for age in AGE_STAGES:
+                self.jacobian(sex, age)
+
     def solve(self, sex: str, targets: np.ndarray, face=None, ages=np.nan) -> tuple[np.ndarray, np.ndarray]:
         """Signed control weights (N, C) and the body measures (N, B) they reach, for body
         values (N, B) of members aged `ages` (N,) years. `face(offsets, rows) -> meshes`
@@ -423,7 +435,7 @@ class BodyShaper:
             c_new = np.linalg.solve(normal, np.einsum("nbc,nb->nc", A, rhs)[..., None])[..., 0]
             for k in np.flatnonzero((np.abs(c_new) > CONTROL_LIMITS).any(axis=1)):
                 c_new[k] = lsq_linear(np.vstack([A[k], prior]), np.r_[rhs[k], np.zeros(len(CONTROLS))],
-                                      bounds=(-CONTROL_LIMITS, CONTROL_LIMITS)).x
+                                      bounds=(-CONTROL_LIMITS, CONTROL_LIMITS), method="bvls").x
             step = c_new - c[rows]
             now = self.measure(finish(self.offsets(sex, c_new, ages[rows]), rows))
             # Broyden's update (Broyden 1965, Math. Comp. 19: 577-593): each member's Jacobian
