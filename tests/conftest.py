@@ -1,14 +1,63 @@
-"""Shared fixtures: an isolated cache and population directory, and one small crowd with meshes."""
+"""Shared fixtures: an isolated cache and population directory, and one small crowd with meshes;
+the external tools that judge the exports (node's three.js and Khronos validator, Blender)."""
 
 from __future__ import annotations
 
+import json
 import os
+import shutil
+import subprocess
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+WEB = Path(__file__).resolve().parents[1] / "studio" / "web"
+VALIDATOR_SCRIPT = WEB / "scripts" / "validate-gltf.mjs"
+
+
+def node_tool(name: str) -> str:
+    """node, where studio/web/node_modules has `name`; a skip here, a failure in CI."""
+    node = shutil.which("node")
+    if node is None or not (WEB / "node_modules" / name).is_dir():
+        if os.environ.get("CI"):
+            pytest.fail(f"{name} check unavailable in CI: node or studio/web/node_modules/{name} is missing")
+        pytest.skip(f"node or {name} missing (run `npm ci` in studio/web)")
+    return node
+
+
+def node_json(script: str, *args) -> dict:
+    """The one JSON line a studio/web/scripts node script prints (three.js's loader in node)."""
+    proc = subprocess.run([node_tool("three"), str(WEB / "scripts" / script), *map(str, args)], capture_output=True,
+                          text=True, timeout=300, cwd=WEB)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    return json.loads(proc.stdout)
+
+
+def validator_reports(*files) -> list[dict]:
+    """The Khronos glTF validator's report on each file."""
+    proc = subprocess.run([node_tool("gltf-validator"), str(VALIDATOR_SCRIPT), *map(str, files)], capture_output=True,
+                          text=True, timeout=300, cwd=WEB)
+    return [json.loads(line) for line in proc.stdout.splitlines()]
+
+
+def blender_python() -> str:
+    """The Python with Blender's bpy (CROWDFACE_BLENDER_PYTHON); a skip here, a failure in CI."""
+    python = os.environ.get("CROWDFACE_BLENDER_PYTHON", "")
+    if not Path(python).is_file():
+        if os.environ.get("CI"):
+            pytest.fail("Blender check unavailable in CI: CROWDFACE_BLENDER_PYTHON names no Python with bpy")
+        pytest.skip("no Blender Python (run the tests through `make test`)")
+    return python
+
+
+def blender_json(script: str, *args) -> dict:
+    """The last JSON line a tests/ script run by Blender's Python prints."""
+    proc = subprocess.run([blender_python(), str(Path(__file__).with_name(script)), *map(str, args)],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
 @pytest.fixture(scope="session", autouse=True)

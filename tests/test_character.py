@@ -2,14 +2,13 @@
 their own materials and colours, one origin across formats, and the gallery's encodings."""
 
 import json
-import os
-import shutil
 import subprocess
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from conftest import blender_json, blender_python, node_json, validator_reports
 from crowdface.appearance import MONK_SKIN_TONES, Palette, member_look
 from crowdface.crowd import CrowdSpec
 from crowdface.errors import CrowdfaceError
@@ -18,8 +17,6 @@ from crowdface.geometry.faceshapes import ARKIT_SHAPES, face_units, member_shape
 from crowdface.geometry.morphs import MORPH_PREFIX
 from crowdface.pipeline import generate_crowd, resolve_morphs
 
-WEB = Path(__file__).resolve().parents[1] / "studio" / "web"
-VALIDATOR_SCRIPT = WEB / "scripts" / "validate-gltf.mjs"
 PARTS = {"crowdface_skin", "crowdface_eye", "crowdface_lashes", "crowdface_teeth", "crowdface_tongue"}
 
 
@@ -263,21 +260,11 @@ def test_morph_choices_are_checked(tmp_path):
     assert not (tmp_path / "g").exists()
 
 
-def _node_tool(name: str) -> str:
-    node = shutil.which("node")
-    if node is None or not (WEB / "node_modules" / name).is_dir():
-        if os.environ.get("CI"):
-            pytest.fail(f"{name} check unavailable in CI: node or studio/web/node_modules/{name} is missing")
-        pytest.skip(f"node or {name} missing (run `npm ci` in studio/web)")
-    return node
-
-
 @pytest.mark.parametrize("encoding", ["plain", "quantized"])
 def test_the_khronos_validator_passes_members_and_galleries(characters, tmp_path, encoding):
     """A member with every morph, skin and texture, its lowest level of detail, and the gallery
     in both encodings: no errors, no warnings. The plain gallery needs no extension."""
     crowd, out = characters
-    node = _node_tool("gltf-validator")
     gallery = out / "gallery.glb"
     if encoding == "plain":
         spec = CrowdSpec(name="g", size=2, female_percent=50, mix={"3dfn-eur": 100}, seed=3)
@@ -286,19 +273,13 @@ def test_the_khronos_validator_passes_members_and_galleries(characters, tmp_path
     gltf, _ = read_glb(gallery.read_bytes())
     assert ("KHR_mesh_quantization" in gltf.get("extensionsRequired", [])) == (encoding == "quantized")
     files = [member_file(out, crowd, 0, "glb"), out / "meshes" / f"{crowd.ids[0]}_lod2.glb", gallery]
-    proc = subprocess.run([node, str(VALIDATOR_SCRIPT), *map(str, files)], capture_output=True, text=True, timeout=300,
-                          cwd=WEB)
-    reports = [json.loads(line) for line in proc.stdout.splitlines()]
-    assert [(r["errors"], r["warnings"]) for r in reports] == [(0, 0)] * 3, proc.stdout[-3000:]
+    reports = validator_reports(*files)
+    assert [(r["errors"], r["warnings"]) for r in reports] == [(0, 0)] * 3, reports
 
 
 def test_three_js_plays_jaw_open_and_turns_a_bone(characters):
     crowd, out = characters
-    node = _node_tool("three")
-    proc = subprocess.run([node, str(WEB / "scripts" / "pose-rigged.mjs"), str(member_file(out, crowd, 0, "glb")),
-                           "jaw", "15", "jawOpen"], capture_output=True, text=True, timeout=120, cwd=WEB)
-    assert proc.returncode == 0, proc.stderr
-    report = json.loads(proc.stdout)
+    report = node_json("pose-rigged.mjs", member_file(out, crowd, 0, "glb"), "jaw", "15", "jawOpen")
     assert set(report["parts"]) == PARTS
     assert report["morphTargets"][:52] == list(ARKIT_SHAPES)
     assert report["morphMove"]["crowdface_teeth"] > 0.01 and report["morphMove"]["crowdface_eye"] == 0
@@ -310,7 +291,7 @@ def test_blender_imports_shape_keys_materials_and_opens_the_jaw(characters):
     """Blender 5.0 headless: the 52 ARKit shape keys and every measure morph, the five
     materials, and both the jaw bone and the jawOpen key moving the lower teeth."""
     crowd, out = characters
-    report = _blender_report(member_file(out, crowd, 0, "glb"))
+    report = blender_json("blender_inspect.py", member_file(out, crowd, 0, "glb"))
     assert report["shape_keys"][:52] == list(ARKIT_SHAPES)
     assert len([k for k in report["shape_keys"] if k.startswith(MORPH_PREFIX)]) == len(crowd.measurement_ids)
     assert set(report["materials"]) == PARTS
@@ -351,22 +332,6 @@ def test_levels_of_detail_keep_the_rig_the_morphs_and_a_closed_surface(character
         assert len(pos) < len(full_pos)
         np.testing.assert_array_equal(pos, full_pos[same])
         assert _boundary_edges(base_of[level][levels[level].gl_indices.reshape(-1, 3)]) <= full_boundary
-
-
-def _blender_python() -> str:
-    blender_python = os.environ.get("CROWDFACE_BLENDER_PYTHON", "")
-    if not Path(blender_python).is_file():
-        if os.environ.get("CI"):
-            pytest.fail("Blender check unavailable in CI: CROWDFACE_BLENDER_PYTHON names no Python with bpy")
-        pytest.skip("no Blender Python (run the tests through `make test`)")
-    return blender_python
-
-
-def _blender_report(path: Path) -> dict:
-    proc = subprocess.run([_blender_python(), str(Path(__file__).with_name("blender_inspect.py")), str(path)],
-                          capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
 @pytest.fixture(scope="module")
@@ -414,7 +379,7 @@ def test_usd_members_pass_the_validators_and_skin_to_their_rest_pose(usd_crowd):
 
 def test_blender_imports_a_usd_member_with_its_armature_and_shape_keys(usd_crowd):
     crowd, out = usd_crowd
-    report = _blender_report(out / "meshes" / f"{crowd.ids[0]}.usdc")
+    report = blender_json("blender_inspect.py", out / "meshes" / f"{crowd.ids[0]}.usdc")
     assert report["armatures"] == 1 and report["bones"] == 163
     assert report["shape_keys"] == list(ARKIT_SHAPES)
     assert set(report["materials"]) == PARTS
@@ -423,14 +388,14 @@ def test_blender_imports_a_usd_member_with_its_armature_and_shape_keys(usd_crowd
 
 
 def test_fbx_is_converted_by_blender_with_rig_and_shape_keys(tmp_path):
-    python = _blender_python()
+    python = blender_python()
     spec = CrowdSpec(name="f", size=1, female_percent=0, mix={"3dfn-eur": 100}, seed=2)
     with pytest.MonkeyPatch.context() as patch:
         patch.setenv("CROWDFACE_BLENDER_PYTHON", python)
         crowd, _ = generate_crowd(spec, tmp_path / "f", formats=["fbx"], gallery=False, contact_sheet=False)
     fbx = tmp_path / "f" / "meshes" / f"{crowd.ids[0]}.fbx"
     assert fbx.read_bytes()[:18] == b"Kaydara FBX Binary"
-    report = _blender_report(fbx)
+    report = blender_json("blender_inspect.py", fbx)
     assert report["armatures"] == 1 and report["bones"] == 56
     assert report["shape_keys"] == list(ARKIT_SHAPES)
     assert report["rest_error_m"] < 1e-4 and 1.5 < report["height_m"] < 1.9  # metres, as exported
@@ -457,7 +422,7 @@ def test_blender_renders_a_member_with_an_expression(characters, tmp_path):
     images = {}
     for label, keys in (("neutral", ["jawOpen=0"]), ("smile", ["mouthSmileLeft=1", "mouthSmileRight=1"])):
         path = tmp_path / f"{label}.png"
-        proc = subprocess.run([_blender_python(), str(script), str(member_file(out, crowd, 0, "glb")), str(path),
+        proc = subprocess.run([blender_python(), str(script), str(member_file(out, crowd, 0, "glb")), str(path),
                                "96", "4", *keys], capture_output=True, text=True, timeout=300)
         assert proc.returncode == 0, proc.stderr[-2000:]
         images[label] = np.asarray(Image.open(path).convert("RGB"), float)

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from conftest import blender_json, node_json
 from crowdface.crowd import BaseMeshRef, CrowdSpec
 from crowdface.errors import CrowdfaceError
 from crowdface.exchange.gltf import glb_accessor, read_glb
@@ -154,23 +155,8 @@ def test_rig_choices_are_checked(tmp_path):
 def test_three_js_loads_the_rig_and_nods_the_head(rigged):
     """three.js's GLTFLoader in node: the skinned rest pose is the mesh, a head nod moves the
     head and not the feet."""
-    import json
-    import os
-    import shutil
-    import subprocess
-    from pathlib import Path
-
-    web = Path(__file__).resolve().parents[1] / "studio" / "web"
-    node = shutil.which("node")
-    if node is None or not (web / "node_modules" / "three").is_dir():
-        if os.environ.get("CI"):
-            pytest.fail("three.js check unavailable in CI: node or studio/web/node_modules/three is missing")
-        pytest.skip("node or three.js missing (run `npm ci` in studio/web)")
     crowd, out = rigged
-    proc = subprocess.run([node, str(web / "scripts" / "pose-rigged.mjs"), str(out / "meshes" / f"{crowd.ids[0]}.glb"),
-                           "head", "30"], capture_output=True, text=True, timeout=120, cwd=web)
-    assert proc.returncode == 0, proc.stderr
-    report = json.loads(proc.stdout)
+    report = node_json("pose-rigged.mjs", out / "meshes" / f"{crowd.ids[0]}.glb", "head", "30")
     assert report["bones"] == 56
     assert report["restError"] < 1e-6  # metres
     assert report["maxFeet"] < 1e-6
@@ -180,22 +166,8 @@ def test_three_js_loads_the_rig_and_nods_the_head(rigged):
 def test_blender_imports_the_rig_and_nods_the_head(rigged):
     """Blender 5.0 (the bpy wheel in .venv-blender, which `make test` installs): one armature
     of 56 bones driving the mesh, rest pose the static mesh, a head nod moving the head only."""
-    import json
-    import os
-    import subprocess
-    from pathlib import Path
-
-    blender_python = os.environ.get("CROWDFACE_BLENDER_PYTHON", "")
-    if not Path(blender_python).is_file():
-        if os.environ.get("CI"):
-            pytest.fail("Blender check unavailable in CI: CROWDFACE_BLENDER_PYTHON names no Python with bpy")
-        pytest.skip("no Blender Python (run the tests through `make test`)")
     crowd, out = rigged
-    script = Path(__file__).with_name("blender_inspect.py")
-    proc = subprocess.run([blender_python, str(script), str(out / "meshes" / f"{crowd.ids[0]}.glb")],
-                          capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    report = json.loads(proc.stdout.strip().splitlines()[-1])
+    report = blender_json("blender_inspect.py", out / "meshes" / f"{crowd.ids[0]}.glb")
     assert report["armatures"] == 1 and report["skinned_meshes"] == 1, report
     assert report["bones"] == 56 and report["vertex_groups"] == 56
     assert report["rest_error_m"] < 1e-5

@@ -10,13 +10,13 @@ from crowdface.pipeline import generate_crowd
 
 def test_two_workers_write_the_same_files_as_one(tmp_path):
     """More members than one batch, so the second worker has work: every file (meshes,
-    gallery, crowd.json, measurements.csv) is the same, byte for byte."""
+    gallery, clustered here, crowd.json, measurements.csv) is the same, byte for byte."""
     spec = CrowdSpec(name="w", size=BATCH + 7, female_percent=50, mix={"3dfn-eur": 50, "ansur2-black": 50}, seed=4)
     outputs = []
     for workers in (1, 2):
         out = tmp_path / f"w{workers}"
         generate_crowd(spec, out, formats=["glb"], head_only=True, rig="none", morphs=["none"], lods=1,
-                       contact_sheet=False, workers=workers)
+                       contact_sheet=False, workers=workers, gallery_clusters=12)
         outputs.append({p.relative_to(out): p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()
                         and p.name != ".crowdface.lock"})
     assert list(outputs[0]) == list(outputs[1]) and len(outputs[0]) > BATCH
@@ -136,3 +136,82 @@ def test_memory_does_not_grow_with_the_crowd(tmp_path, monkeypatch):
         peaks.append(tracemalloc.get_traced_memory()[1])
         tracemalloc.stop()
     assert peaks[1] - peaks[0] < 6 * 2**20, [p / 2**20 for p in peaks]
+
+
+@pytest.fixture(scope="module")
+def two_galleries(tmp_path_factory):
+    """One crowd of two batches, its gallery written with one bust per member and with 24
+    shared busts (plain and quantised)."""
+    from crowdface.pipeline import export_meshes, sample_crowd
+
+    root = tmp_path_factory.mktemp("galleries")
+    crowd = sample_crowd(CrowdSpec(name="g", size=BATCH + 22, female_percent=50,
+                                   mix={"3dfn-eur": 50, "ansur2-black": 50}, seed=5))
+    out = {}
+    for label, options in (("exact", dict(gallery_clusters=0)), ("clustered", dict(gallery_clusters=24)),
+                           ("quantized", dict(gallery_clusters=24, gallery_encoding="quantized"))):
+        exported, _ = export_meshes(crowd, root / label, formats=[], contact_sheet=False, **options)
+        out[label] = root / label / "gallery.glb"
+        if label == "clustered":
+            record = exported.exports
+    return crowd, record, out
+
+
+def test_cluster_members_keeps_sexes_and_skins_apart_and_picks_real_members():
+    import numpy as np
+
+    from crowdface.exchange.clusters import cluster_members
+
+    rng = np.random.default_rng(0)
+    landmarks = rng.normal(size=(400, 64, 3))
+    sexes = ["female", "male"] * 200
+    skins = ["#111111"] * 300 + ["#eeeeee"] * 100
+    clusters = cluster_members(landmarks, sexes, skins, 40, seed=3)
+    again = cluster_members(landmarks, sexes, skins, 40, seed=3)
+    np.testing.assert_array_equal(clusters.of_member, again.of_member)  # the seed decides, nothing else
+    assert 4 <= len(clusters) <= 40
+    for c, representative in enumerate(clusters.representatives):
+        mine = np.flatnonzero(clusters.of_member == c)
+        assert representative in mine
+        assert len({(sexes[i], skins[i]) for i in mine}) == 1
+    assert np.bincount(clusters.of_member).min() >= 1  # no empty cluster
+
+
+def test_a_clustered_gallery_shows_every_member_at_its_place_in_three_js_and_blender(two_galleries):
+    """gallery_clusters: the gallery stores 24 busts or fewer, instanced (EXT_mesh_gpu_instancing)
+    at every member's grid place; three.js's loader and Blender's importer each find every
+    member once, where the one-bust-per-member gallery has it (within 30 mm: the shared bust
+    is another member's; the grid's spacing is 350 mm), and the Khronos validator passes it."""
+    import numpy as np
+
+    from conftest import blender_json, node_json, validator_reports
+    from crowdface.exchange.gltf import read_glb
+
+    crowd, record, files = two_galleries
+    gltf, _ = read_glb(files["clustered"].read_bytes())
+    assert "EXT_mesh_gpu_instancing" in gltf["extensionsRequired"]
+    assert len(gltf["meshes"]) == record.gallery_clusters <= 24
+    assert sorted(m for node in gltf["nodes"] for m in node["extras"]["members"]) == sorted(crowd.ids)
+    exact = node_json("gallery-members.mjs", files["exact"])
+    assert exact["drawCalls"] == 5 * len(crowd)  # one per part (skin, eyes, lashes, teeth, tongue) and member
+    for label in ("clustered", "quantized"):
+        shown = node_json("gallery-members.mjs", files[label])
+        assert sorted(shown["members"]) == sorted(crowd.ids)
+        assert shown["drawCalls"] == 5 * record.gallery_clusters
+        apart = [np.linalg.norm(np.subtract(shown["members"][i], exact["members"][i])) for i in crowd.ids]
+        assert max(apart) < 0.03, max(apart)
+    report = blender_json("blender_gallery.py", files["clustered"])
+    assert report["mesh_objects"] == len(crowd) and report["mesh_data"] == record.gallery_clusters
+    assert all(node["mesh_objects"] == len(node["members"]) for node in report["nodes"])
+    three = np.array(list(node_json("gallery-members.mjs", files["clustered"])["members"].values()))
+    nearest = [np.linalg.norm(three - c, axis=1).min() for c in report["centres"]]
+    assert max(nearest) < 1e-3  # Blender puts every instance where three.js does (metres)
+    reports = validator_reports(files["clustered"], files["quantized"])
+    assert [(r["errors"], r["warnings"]) for r in reports] == [(0, 0)] * 2, reports
+
+
+def test_a_bad_gallery_cluster_count_is_refused_and_nothing_is_written(tmp_path):
+    spec = CrowdSpec(name="w", size=1, female_percent=0, mix={"3dfn-eur": 100}, seed=1)
+    with pytest.raises(CrowdfaceError, match="--gallery-clusters must be a whole number of busts"):
+        generate_crowd(spec, tmp_path / "w", gallery_clusters=-3)
+    assert not (tmp_path / "w").exists()

@@ -138,7 +138,8 @@ def generate(
         no_meshes: bool = typer.Option(False, "--no-meshes", help="Only crowd.json and measurements.csv."),
         formats: str = typer.Option("obj,glb", help="Mesh formats to write, comma-separated: obj, glb, usd "
                                                     "(<id>.usdc per member and crowd.usda referencing them), fbx "
-                                                    "(converted from the GLB by Blender: needs crowdface[blender])."),
+                                                    "(converted from the GLB by Blender: needs crowdface\\[blender]), or none "
+                                                    "(no member files: crowd.json, measurements.csv and the gallery)."),
         rig: Optional[str] = typer.Option(None, help="Skeleton and skin weights in each member's GLB: game_engine "
                                                      "(MakeHuman's 53 bones with a jaw and eyes; the default on MakeHuman's mesh), "
                                                      "default (163 bones: fingers, jaw, eyes), mixamo (52 bones named "
@@ -158,11 +159,15 @@ def generate(
         lods: int = typer.Option(3, help="Levels of detail per member GLB, 1-3: <id>.glb (every triangle), "
                                          "<id>_lod1.glb (30 %) and <id>_lod2.glb (10 %), each with the rig and morphs."),
         gallery_lod: int = typer.Option(0, help="The level of detail of gallery.glb's busts, 0-2."),
+        gallery_clusters: Optional[int] = typer.Option(
+            None, help="Past this many members, gallery.glb shows clusters of similar members, each as one shared "
+                       "bust instanced at its members' places (EXT_mesh_gpu_instancing), so it stays the size of "
+                       "this many busts; 0: one bust per member whatever the size. Default: 1000."),
         workers: int = typer.Option(1, help="Processes that deform and write the members (the files are the same "
                                             "whatever their number)."),
         scheduler: Optional[str] = typer.Option(None, help="A Dask scheduler's address (tcp://host:8786): its "
                                                            "workers deform and write the members; they must see "
-                                                           "--out at the same path. Needs crowdface[cluster]."),
+                                                           "--out at the same path. Needs crowdface\\[cluster]."),
         contact_sheet: bool = typer.Option(True, "--contact-sheet/--no-contact-sheet", help="Render contact_sheet.png."),
         head_only: bool = typer.Option(False, "--head-only", help="Export the head alone instead of the full body."),
         base_mesh: Optional[Path] = typer.Option(None, help="A base mesh OBJ (needs --landmarks)."),
@@ -186,7 +191,12 @@ def generate(
     out = Path(out_text)
     fmt = [f.strip().lower() for f in formats.split(",") if f.strip()]
     if not fmt and not no_meshes:
-        raise CrowdfaceError("--formats names no format: give obj, glb or both, or --no-meshes")
+        raise CrowdfaceError("--formats names no format: give obj, glb or both, none (the gallery alone), "
+                             "or --no-meshes")
+    if "none" in fmt:
+        if fmt != ["none"]:
+            raise CrowdfaceError(f"--formats none writes no member files: it goes alone, got {formats!r}")
+        fmt = []
     if (base_mesh is None) != (landmarks is None):
         raise CrowdfaceError("--base-mesh and --landmarks go together (a mesh OBJ and its landmark file)")
     spec = CrowdSpec(name=name or out.resolve().name, size=size, female_percent=female, mix=parse_mix(mix),
@@ -198,8 +208,8 @@ def generate(
                                          gallery=gallery, contact_sheet=contact_sheet, head_only=head_only,
                                          mesh_path=base_mesh, landmark_path=landmarks, progress=show, rig=rig,
                                          morphs=morph_groups, gallery_encoding=gallery_encoding, lods=lods,
-                                         gallery_lod=gallery_lod, workers=workers, scheduler=scheduler,
-                                         resume=resume)
+                                         gallery_lod=gallery_lod, gallery_clusters=gallery_clusters,
+                                         workers=workers, scheduler=scheduler, resume=resume)
     if not quiet:
         typer.echo(summary)
 

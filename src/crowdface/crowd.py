@@ -350,12 +350,14 @@ class ExportRecord:
     gallery_encoding: str = "plain"  # exchange.gltf.GALLERY_ENCODINGS
     lods: int = 1  # levels of detail per member GLB (exchange.topology.LOD_RATIOS); 0 without GLBs
     gallery_lod: int = 0  # the gallery busts' level of detail
+    gallery_clusters: int = 0  # the gallery's shared busts (exchange.clusters); 0: one bust per member
 
     def options(self) -> dict:
         """What pipeline.export_meshes needs to export the crowd again as it was exported: the
         rig, morphs and levels where the last export had formats that carry them, else the
         defaults."""
-        options = {"gallery_encoding": self.gallery_encoding, "gallery_lod": self.gallery_lod}
+        options = {"gallery_encoding": self.gallery_encoding, "gallery_lod": self.gallery_lod,
+                   "gallery_clusters": self.gallery_clusters}
         if any(f in ("glb", "usd", "fbx") for f in self.formats):
             options.update(rig=self.rig, morphs=list(self.morphs) or ["none"])
         if self.lods:
@@ -365,7 +367,7 @@ class ExportRecord:
     def as_json(self) -> dict:
         return {"mesh_dir": self.mesh_dir, "formats": list(self.formats), "rig": self.rig,
                 "morphs": list(self.morphs), "gallery_encoding": self.gallery_encoding, "lods": self.lods,
-                "gallery_lod": self.gallery_lod,
+                "gallery_lod": self.gallery_lod, "gallery_clusters": self.gallery_clusters,
                 "files": {k: f.as_json() for k, f in self.files.items()},
                 "accuracy_mm": {"mean_abs": self.mean_abs_error_mm, "max_abs": self.max_abs_error_mm}}
 
@@ -378,7 +380,7 @@ class ExportRecord:
                    float(doc["accuracy_mm"]["mean_abs"]), float(doc["accuracy_mm"]["max_abs"]),
                    str(doc.get("rig", "none")), tuple(str(m) for m in doc.get("morphs", ())),
                    str(doc.get("gallery_encoding", "quantized" if "gallery" in doc["files"] else "plain")),
-                   int(doc.get("lods", 1)), int(doc.get("gallery_lod", 0)))
+                   int(doc.get("lods", 1)), int(doc.get("gallery_lod", 0)), int(doc.get("gallery_clusters", 0)))
 
 
 def group_key(population: str, sex: str) -> str:

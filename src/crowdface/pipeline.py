@@ -27,6 +27,7 @@ from crowdface.crowd import (CONTACT_SHEET_FILE, CROWD_FILE, LINEUP_FILE, GALLER
 from crowdface.errors import CrowdfaceError
 from crowdface.geometry.engine import BATCH
 from crowdface.atomic import atomic_write_bytes, atomic_write_text, folder_lock
+from crowdface.exchange.clusters import GALLERY_CLUSTERS, Clusters, cluster_members
 from crowdface.exchange.fbx import blender_python, convert_to_fbx
 from crowdface.exchange.gltf import DEFAULT_GALLERY_ENCODING, GALLERY_ENCODINGS, GalleryWriter, member_glb
 from crowdface.exchange.materials import eye_texture_png
@@ -163,7 +164,7 @@ def resolve_morphs(base_mesh: BaseMeshRef, morphs: list[str] | None) -> tuple[st
     return groups
 
 
-def check_export_options(gallery_encoding: str, lods: int, gallery_lod: int) -> None:
+def check_export_options(gallery_encoding: str, lods: int, gallery_lod: int, gallery_clusters: int | None = None) -> None:
     if gallery_encoding not in GALLERY_ENCODINGS:
         raise CrowdfaceError(f"--gallery-encoding must be {' or '.join(GALLERY_ENCODINGS)}, got {gallery_encoding!r}")
     if not (isinstance(lods, int) and 1 <= lods <= len(LOD_RATIOS)):
@@ -171,6 +172,19 @@ def check_export_options(gallery_encoding: str, lods: int, gallery_lod: int) -> 
                              f"of the triangles), got {lods}")
     if not (isinstance(gallery_lod, int) and 0 <= gallery_lod < len(LOD_RATIOS)):
         raise CrowdfaceError(f"--gallery-lod must be 0 to {len(LOD_RATIOS) - 1}, got {gallery_lod}")
+    if gallery_clusters is not None and not (isinstance(gallery_clusters, int) and gallery_clusters >= 0):
+        raise CrowdfaceError(f"--gallery-clusters must be a whole number of busts, 0 for one per member, "
+                             f"got {gallery_clusters}")
+
+
+def gallery_clusters_for(crowd: Crowd, looks, count: int | None) -> Clusters | None:
+    """The gallery's clusters (exchange.clusters): `count` shared busts, by default
+    GALLERY_CLUSTERS past that many members; None (one bust per member) for 0 or a crowd no
+    larger than `count`."""
+    count = GALLERY_CLUSTERS if count is None else count
+    if count == 0 or len(crowd) <= count:
+        return None
+    return cluster_members(crowd.landmarks, crowd.sexes, [look.skin for look in looks], count, crowd.spec.seed)
 
 
 def check_parallel_options(workers: int, scheduler: str | None) -> None:
@@ -381,14 +395,16 @@ def _write_batch(writer: MemberWriter, batch: tuple[int, int]) -> WrittenBatch:
 def export_meshes(crowd: Crowd, out_dir: Path, *, formats: list[str], gallery: bool = True,
                   contact_sheet: bool = True, progress: Progress = quiet, rig: str | None = None,
                   morphs: list[str] | None = None, gallery_encoding: str = DEFAULT_GALLERY_ENCODING,
-                  lods: int = len(LOD_RATIOS), gallery_lod: int = 0, workers: int = 1,
-                  scheduler: str | None = None, batch_log: "BatchLog | None" = None) -> tuple[Crowd, list[Path]]:
+                  lods: int = len(LOD_RATIOS), gallery_lod: int = 0, gallery_clusters: int | None = None,
+                  workers: int = 1, scheduler: str | None = None,
+                  batch_log: "BatchLog | None" = None) -> tuple[Crowd, list[Path]]:
     """Solve, deform, re-measure and write every member, on `workers` processes (the files are
     the same, byte for byte, whatever their number) or on a Dask cluster (`scheduler`); the crowd with its achieved values
     and a record of the files comes back (nothing is saved to crowd.json here). Member GLBs
     are skinned to `rig` (see resolve_rig) and carry the `morphs` groups (resolve_morphs), at
     `lods` levels of detail (LOD_RATIOS: <id>.glb is the full mesh, <id>_lod<k>.glb the others);
-    the gallery's busts are level `gallery_lod`."""
+    the gallery's busts are level `gallery_lod`, shared by clusters of similar members past
+    `gallery_clusters` members (gallery_clusters_for)."""
     out_dir = Path(out_dir)
     formats = list(dict.fromkeys(formats))
     started = time.perf_counter()
@@ -399,7 +415,7 @@ def export_meshes(crowd: Crowd, out_dir: Path, *, formats: list[str], gallery: b
         formats = list(dict.fromkeys([*formats, "glb"]))  # FBX is converted from the GLB
     rigged = any(f in formats for f in RIGGED_FORMATS)
     morphs = resolve_morphs(crowd.base_mesh, morphs) if rigged else ()
-    check_export_options(gallery_encoding, lods, gallery_lod)
+    check_export_options(gallery_encoding, lods, gallery_lod, gallery_clusters)
     check_parallel_options(workers, scheduler)
     skeleton = load_skeleton(engine, rig) if rig != "none" and rigged else None
     n = len(crowd)
@@ -411,6 +427,7 @@ def export_meshes(crowd: Crowd, out_dir: Path, *, formats: list[str], gallery: b
     mesh_dir = (out_dir.resolve() if scheduler else out_dir) / MESH_DIR
     looks = tuple(crowd.look(i) for i in range(len(crowd)))
     globe = engine.globe_radius_mm
+    clusters = gallery_clusters_for(crowd, looks, gallery_clusters) if gallery else None
     writer = MemberWriter(crowd, tuple(formats), topology, tuple(levels), bust, skeleton, tuple(morphs), looks, globe,
                           mesh_dir, gallery, contact_sheet)
     written: list[Path] = []
@@ -418,8 +435,8 @@ def export_meshes(crowd: Crowd, out_dir: Path, *, formats: list[str], gallery: b
     # bounded by a batch whatever the crowd's size.
     out_dir.mkdir(parents=True, exist_ok=True)
     gallery_writer = GalleryWriter(lod_topology(engine, True, gallery_lod), n, engine.ground_mm, looks=looks,
-                                   globe_radius_mm=globe, encoding=gallery_encoding,
-                                   spill_dir=out_dir) if gallery else None
+                                   globe_radius_mm=globe, encoding=gallery_encoding, spill_dir=out_dir,
+                                   clusters=clusters) if gallery else None
     sheet_members: list[tuple[str, np.ndarray]] = []
     lineup_members: list[tuple[str, np.ndarray]] = []
     achieved = np.zeros(crowd.requested.shape)
@@ -462,11 +479,14 @@ def export_meshes(crowd: Crowd, out_dir: Path, *, formats: list[str], gallery: b
         path = out_dir / GALLERY_FILE
         gallery_writer.finish(path)
         written.append(path)
-        progress(Step("gallery", n, n, f"gallery of {n} busts written ({path.stat().st_size / 2**20:.1f} MB)"))
+        shared = f" ({len(clusters)} shared: similar members clustered)" if clusters else ""
+        progress(Step("gallery", n, n, f"gallery of {n} busts{shared} written ({path.stat().st_size / 2**20:.1f} MB)"))
         doc = landmark_file_for(engine.base, lod_topology(engine, True, gallery_lod), UNIT_MM["glb"],
                                 f"{GALLERY_FILE} (each mesh)", gltf=True)
         atomic_write_text(out_dir / GALLERY_LANDMARK_FILE, json.dumps(doc, indent=1) + "\n")
-        files["gallery"] = ExportedFiles("metres", UNIT_MM["glb"], GALLERY_LANDMARK_FILE, layout="grid of busts",
+        layout = ("grid of busts" if clusters is None else f"grid of busts, {len(clusters)} shared by clusters of "
+                  "similar members (EXT_mesh_gpu_instancing): each member shows its cluster's representative")
+        files["gallery"] = ExportedFiles("metres", UNIT_MM["glb"], GALLERY_LANDMARK_FILE, layout=layout,
                                          positions=("quantised (KHR_mesh_quantization): apply each node's scale "
                                                     "and translation before re-measuring" if gallery_encoding ==
                                                     "quantized" else "float32, the floor on y = 0; each node's "
@@ -484,7 +504,8 @@ def export_meshes(crowd: Crowd, out_dir: Path, *, formats: list[str], gallery: b
     residual = np.abs(achieved - crowd.requested)
     exports = ExportRecord(tuple(formats), MESH_DIR, files, round(float(residual.mean()), 4),
                            round(float(residual.max()), 4), rig if rigged else "none", morphs,
-                           gallery_encoding, lods if "glb" in formats else 0, gallery_lod)
+                           gallery_encoding, lods if "glb" in formats else 0, gallery_lod,
+                           len(clusters) if gallery and clusters else 0)
     progress(Step("meshes", n, n, f"meshes done in {time.perf_counter() - started:.1f} s; |achieved - requested| mean "
                                   f"{residual.mean():.3f} mm, max {residual.max():.2f} mm"))
     return crowd.with_achieved(achieved, exports, body_achieved), written
@@ -532,8 +553,8 @@ def generate_crowd(spec: CrowdSpec, out_dir: Path, *, force: bool = False, meshe
                    landmark_path: Path | None = None, progress: Progress = quiet,
                    rig: str | None = None, morphs: list[str] | None = None,
                    gallery_encoding: str = DEFAULT_GALLERY_ENCODING, lods: int = len(LOD_RATIOS),
-                   gallery_lod: int = 0, workers: int = 1, scheduler: str | None = None,
-                   resume: bool = False) -> tuple[Crowd, str]:
+                   gallery_lod: int = 0, gallery_clusters: int | None = None, workers: int = 1,
+                   scheduler: str | None = None, resume: bool = False) -> tuple[Crowd, str]:
     """`crowdface generate`: sample, then (with `meshes`) export, then save crowd.json.
     Returns the crowd and a one-line summary."""
     formats = list(DEFAULT_FORMATS) if formats is None else formats
@@ -547,7 +568,7 @@ def generate_crowd(spec: CrowdSpec, out_dir: Path, *, force: bool = False, meshe
     base_mesh = BaseMeshRef(mesh_path, landmark_path)
     rig = resolve_rig(base_mesh, rig)
     morphs = list(resolve_morphs(base_mesh, morphs))
-    check_export_options(gallery_encoding, lods, gallery_lod)
+    check_export_options(gallery_encoding, lods, gallery_lod, gallery_clusters)
     check_parallel_options(workers, scheduler)
     started = time.perf_counter()
     # Bodies are shaped in the export's batches: in parallel, and kept by --resume.
@@ -558,8 +579,8 @@ def generate_crowd(spec: CrowdSpec, out_dir: Path, *, force: bool = False, meshe
     try:
         return _write_crowd_folder(crowd, out_dir, force, meshes, formats, gallery, contact_sheet, progress, started,
                                    dict(rig=rig, morphs=morphs, gallery_encoding=gallery_encoding, lods=lods,
-                                        gallery_lod=gallery_lod, workers=workers, scheduler=scheduler,
-                                        resume=resume))
+                                        gallery_lod=gallery_lod, gallery_clusters=gallery_clusters,
+                                        workers=workers, scheduler=scheduler, resume=resume))
     except BaseException as exc:
         resumable = isinstance(exc, KeyboardInterrupt) and any(out_dir.glob(f"{STAGING_PREFIX}*/{RESUME_FILE}"))
         if made_folder and not resumable:  # a failed run leaves no trace; a cancelled one, what --resume needs

@@ -17,6 +17,7 @@ import numpy as np
 
 from scipy.spatial.transform import Rotation
 
+from crowdface.exchange.clusters import Clusters
 from crowdface.appearance import Look
 from crowdface.atomic import atomic_file
 from crowdface.exchange.materials import eye_texture_png, material_for
@@ -305,11 +306,14 @@ class GalleryWriter:
 
     Every member on a grid (rows of busts at their standing height) sharing one index buffer
     per part and one UV buffer; each member's parts take its look's materials (`looks`: every
-    look the crowd has, so the materials are known before the first bust)."""
+    look the crowd has, so the materials are known before the first bust). With `clusters`
+    (exchange.clusters), only each cluster's representative is stored, as one mesh instanced
+    (EXT_mesh_gpu_instancing) at the grid places of all its members, each bust's centre where
+    the member's own would be."""
 
     def __init__(self, topology: Topology, count: int, ground_mm: float, *, looks: Sequence[Look],
                  globe_radius_mm: float, encoding: str = DEFAULT_GALLERY_ENCODING, spacing_m: float = 0.35,
-                 spill_dir=None):
+                 spill_dir=None, clusters: Clusters | None = None):
         if encoding not in GALLERY_ENCODINGS:
             raise ValueError(f"gallery encoding must be one of {GALLERY_ENCODINGS}, got {encoding!r}")
         self.topology, self.ground_mm, self.encoding, self.spacing_m = topology, ground_mm, encoding, spacing_m
@@ -324,9 +328,28 @@ class GalleryWriter:
                                                                 globe_radius_mm)
         self.nodes: list[dict] = []
         self.meshes: list[dict] = []
+        self.clusters = clusters
+        self.names: list[str] = []
+        self.centres = np.zeros((count, 3))  # m: each bust's centre above the floor (clustered)
+        self.shared: dict[int, tuple[int, list[float], float]] = {}  # cluster -> (mesh, its centre, scale)
 
     def add(self, name: str, positions_mm: np.ndarray, look: Look) -> None:
-        b, k = self.builder, len(self.meshes)
+        if self.clusters is not None:
+            self._add_clustered(name, positions_mm, look)
+            return
+        k = len(self.meshes)
+        self._add_mesh(name, positions_mm, look)
+        row, col = divmod(k, self.columns)
+        attrs, centre, scale = self._last
+        node = {"name": name, "mesh": k,
+                "translation": [col * self.spacing_m + centre[0], centre[1], -row * self.spacing_m + centre[2]],
+                "extras": {"member": name}}
+        if self.encoding == "quantized":
+            node["scale"] = [scale, scale, scale]
+        self.nodes.append(node)
+
+    def _add_mesh(self, name: str, positions_mm: np.ndarray, look: Look) -> None:
+        b = self.builder
         if self.encoding == "quantized":
             attrs, centre, scale = _quantized_attributes(b, self.topology, positions_mm, self.ground_mm)
         else:
@@ -335,19 +358,54 @@ class GalleryWriter:
         self.meshes.append({"name": name, "primitives": [{"attributes": attrs, "indices": indices,
                                                            "material": self.material[(part, look)]}
                                                           for part, indices in self.part_indices]})
-        row, col = divmod(k, self.columns)
-        node = {"name": name, "mesh": k,
-                "translation": [col * self.spacing_m + centre[0], centre[1], -row * self.spacing_m + centre[2]],
-                "extras": {"member": name}}
-        if self.encoding == "quantized":
-            node["scale"] = [scale, scale, scale]
-        self.nodes.append(node)
+        self._last = attrs, centre, scale
+
+    def _add_clustered(self, name: str, positions_mm: np.ndarray, look: Look) -> None:
+        k = len(self.names)
+        self.names.append(name)
+        kept = positions_mm if len(positions_mm) == len(self.topology.vertices) else positions_mm[self.topology.vertices]
+        self.centres[k] = (kept.mean(axis=0) - np.array([0.0, self.ground_mm, 0.0])) / 1000.0
+        cluster = int(self.clusters.of_member[k])
+        if self.clusters.representatives[cluster] == k:
+            self._add_mesh(f"cluster_{cluster:04d} ({name})", positions_mm, look)
+            _attrs, centre, scale = self._last
+            self.shared[cluster] = (len(self.meshes) - 1, centre, scale)
+
+    def _instanced_nodes(self) -> list[dict]:
+        """One node per cluster: its representative's mesh at every member's grid place (in the
+        node's frame: the quantised mesh's centre and scale are the node's)."""
+        members = np.arange(len(self.names))
+        rows, cols = np.divmod(members, self.columns)
+        cells = np.stack([cols * self.spacing_m, np.zeros(len(members)), -rows * self.spacing_m], axis=1)
+        nodes = []
+        for cluster, representative in enumerate(self.clusters.representatives):
+            mesh, centre, scale = self.shared[cluster]
+            mine = np.flatnonzero(self.clusters.of_member[:len(self.names)] == cluster)
+            places = (cells[mine] + self.centres[mine] - self.centres[representative]) / scale
+            node = {"name": f"cluster_{cluster:04d}", "mesh": mesh,
+                    "extensions": {"EXT_mesh_gpu_instancing": {"attributes": {
+                        "TRANSLATION": self.builder.add(places.astype(np.float32), FLOAT, "VEC3")}}},
+                    "extras": {"members": [self.names[i] for i in mine], "representative": self.names[representative]}}
+            if self.encoding == "quantized":
+                node["translation"], node["scale"] = list(centre), [scale, scale, scale]
+            nodes.append(node)
+        return nodes
 
     def _document(self) -> dict:
         gltf = dict(self.gltf)
-        if self.encoding == "quantized":
-            gltf["extensionsUsed"] = gltf["extensionsRequired"] = ["KHR_mesh_quantization"]
-        gltf.update({"scenes": [{"nodes": list(range(len(self.nodes)))}], "nodes": self.nodes, "meshes": self.meshes})
+        extensions = ["KHR_mesh_quantization"] if self.encoding == "quantized" else []
+        nodes = self.nodes
+        if self.clusters is not None:
+            extensions.append("EXT_mesh_gpu_instancing")  # required: without it a loader shows one bust per cluster
+            nodes = self._instanced_nodes()
+            gltf["extras"] = {**gltf["extras"], "clustered": {
+                "members": len(self.names), "clusters": len(self.clusters),
+                "rule": "members grouped by sex and skin tone, then k-means on their landmarks' leading principal "
+                        "components; each cluster shows its representative (the member nearest its centre) at "
+                        "every member's place (node extras: members, in instance order)"}}
+        if extensions:
+            gltf["extensionsUsed"] = gltf["extensionsRequired"] = extensions
+        gltf.update({"scenes": [{"nodes": list(range(len(nodes)))}], "nodes": nodes, "meshes": self.meshes})
         return gltf
 
     def finish(self, path) -> None:

@@ -657,12 +657,31 @@ async function loadGallery() {
   const draw = () => gRenderer.render(gScene, gCamera);
   gControls.addEventListener("change", draw);
   draw();
-  const busts = [...gltf.scene.children];  // one top-level node per member, named by its id
-  hooks.galleryMembers = busts.map((o) => o.name);
-  hooks.galleryPoint = (name: string) => {
-    const node = busts.find((o) => o.name === name);
+  // One top-level node per member, named by its id; or, in a large crowd's gallery, one per
+  // cluster of similar members, its shared bust instanced at each of them (extras.members, in
+  // instance order: GLTFLoader makes each part an InstancedMesh).
+  const busts = [...gltf.scene.children];
+  const membersOf = (node: THREE.Object3D): string[] => node.userData.members ?? [node.name];
+  hooks.galleryMembers = busts.flatMap(membersOf);
+  const centreOf = (name: string): THREE.Vector3 | null => {
+    const node = busts.find((o) => membersOf(o).includes(name));
     if (!node) return null;
-    const p = new THREE.Box3().setFromObject(node).getCenter(new THREE.Vector3()).project(gCamera);
+    if (!node.userData.members) return new THREE.Box3().setFromObject(node).getCenter(new THREE.Vector3());
+    const k = node.userData.members.indexOf(name);
+    const box = new THREE.Box3();
+    node.traverse((o) => {
+      if (!(o instanceof THREE.InstancedMesh)) return;
+      const m = new THREE.Matrix4();
+      o.getMatrixAt(k, m);
+      o.geometry.computeBoundingBox();
+      box.union(o.geometry.boundingBox!.clone().applyMatrix4(m).applyMatrix4(o.matrixWorld));
+    });
+    return box.getCenter(new THREE.Vector3());
+  };
+  hooks.galleryPoint = (name: string) => {
+    const centre = centreOf(name);
+    if (!centre) return null;
+    const p = centre.project(gCamera);
     const rect = gRenderer.domElement.getBoundingClientRect();
     return { x: rect.left + ((p.x + 1) / 2) * rect.width, y: rect.top + ((1 - p.y) / 2) * rect.height };
   };
@@ -675,7 +694,10 @@ async function loadGallery() {
     // Up to the member's own node (a bust's parts are child meshes of it, named after it).
     let node: THREE.Object3D | null = hit.object;
     while (node && !busts.includes(node)) node = node.parent;
-    if (node) { showTab("browser"); await openMember(node.name); }
+    if (!node) return;
+    const name = node.userData.members ? node.userData.members[hit.instanceId ?? 0] : node.name;
+    showTab("browser");
+    await openMember(name);
   };
 }
 
