@@ -250,7 +250,30 @@ def case_scale(n: int, files: bool, workers: int) -> dict:
             "crowd_json_load_s": round(load, 2), "peak_rss_workers_mb": round(children)}
 
 
-CASES = {"disk": case_disk, "scale": case_scale, "sampling": case_sampling, "heads": case_heads, "faces": case_faces, "crowd": case_crowd, "peer": case_peer,
+def case_cluster(n: int) -> dict:
+    """The same whole job on one process and on a two-worker Dask LocalCluster (processes, one
+    thread each), same run: the speed-up, and whether every file is the same."""
+    from distributed import LocalCluster
+
+    from crowdface.crowd import CrowdSpec
+    from crowdface.pipeline import generate_crowd
+
+    spec = CrowdSpec(name="bench", size=n, female_percent=50, mix=MIX, seed=3)
+    out, files = {}, []
+    with tempfile.TemporaryDirectory(dir=ROOT) as tmp:
+        with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+            for label, scheduler in (("one_process", None), ("local_cluster_2", cluster.scheduler_address)):
+                folder = Path(tmp) / label
+                t0 = time.perf_counter()
+                generate_crowd(spec, folder, formats=[], contact_sheet=False, scheduler=scheduler)
+                out[f"{label}_s"] = round(time.perf_counter() - t0, 1)
+                files.append({p.relative_to(folder): p.read_bytes() for p in folder.rglob("*") if p.is_file()})
+    out["speed_up"] = round(out["one_process_s"] / out["local_cluster_2_s"], 2)
+    out["identical_files"] = files[0] == files[1]
+    return out
+
+
+CASES = {"disk": case_disk, "scale": case_scale, "cluster": case_cluster, "sampling": case_sampling, "heads": case_heads, "faces": case_faces, "crowd": case_crowd, "peer": case_peer,
          "characters": case_characters, "workers": case_workers, "bodies": case_bodies}
 
 
@@ -304,8 +327,8 @@ def main() -> None:
         print(" | ".join(f"{k}={v}" for k, v in r.items()))
 
 
-# Per-member files past this many members would fill a laptop's disk (about 0.4 MB a static
-# GLB; 100,000 members are 40 GB): larger crowds are timed with the gallery alone.
+# Per-member files past this many members would fill a laptop's disk (about 0.6 MB a static
+# full-body GLB; 100,000 members are 60 GB): larger crowds are timed with the gallery alone.
 FILES_UP_TO = 10_000
 
 
@@ -314,12 +337,15 @@ def scale_main(sizes: list[int]) -> None:
     rows = [run_case("disk", mb=1024)]
     for n in sizes:
         for files in (False, True) if n <= FILES_UP_TO else (False,):
-            for workers in (1, 2):
+            # Past FILES_UP_TO, on 2 workers only: one process would take over an hour here.
+            for workers in (1, 2) if n <= FILES_UP_TO else (2,):
                 row = run_case("scale", n=n, files=files, workers=workers)
                 if "write_mb_per_s" in row:
                     row["disk_over_crowd_write"] = round(rows[0]["dd_mb_per_s"] / max(row["write_mb_per_s"], 1e-9), 1)
                 rows.append(row)
                 print(" | ".join(f"{k}={v}" for k, v in row.items()), flush=True)
+    rows.append(run_case("cluster", n=min(sizes)))
+    print(" | ".join(f"{k}={v}" for k, v in rows[-1].items()), flush=True)
     out = {"machine": platform.platform(), "python": platform.python_version(), "cpus": os.cpu_count(), "results": rows}
     (ROOT / "benchmarks" / "scale.json").write_text(json.dumps(out, indent=1) + "\n")
 

@@ -620,8 +620,10 @@ class Crowd:
         for key in sorted({(i // BATCH, self.sexes[i]) for i in rows}):
             chunk = np.array([k for k, i in enumerate(rows) if (i // BATCH, self.sexes[i]) == key])
 
-            def face(offsets, solving, chunk=chunk):
-                return self.engine.deform_with(landmarks[chunk[solving]], offsets)
+            nuance = nuance_basis(self.engine).offsets(self.nuance[rows[chunk]])
+
+            def face(offsets, solving, chunk=chunk, nuance=nuance):  # the member's mesh, as exported
+                return self.engine.deform_with(landmarks[chunk[solving]], offsets + nuance[solving])
 
             controls[chunk], _reached = self.body.solve(key[1], requested[chunk], face, self.ages[rows[chunk]])
             if progress:
