@@ -37,7 +37,7 @@ def test_generate_without_meshes_writes_crowd_and_csv(tmp_path):
                  "--mix", "3dfn-eur=40,ansur2-black=35,niosh2003-hispanic=25", "--seed", "7", "--no-meshes")
     assert result.exit_code == 0, result.output
     doc = json.loads((out / "crowd.json").read_text())
-    assert doc["format"] == "crowdface-crowd/5" and doc["spec"]["seed"] == 7
+    assert doc["format"] == "crowdface-crowd/6" and doc["spec"]["seed"] == 7
     assert doc["members"][0]["id"] == "crowd_0001" and len(doc["members"]) == 30
     assert sum(m["sex"] == "female" for m in doc["members"]) == 18
     assert set(doc["populations"]) == {"3dfn-eur", "ansur2-black", "niosh2003-hispanic"}

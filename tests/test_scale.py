@@ -215,3 +215,48 @@ def test_a_bad_gallery_cluster_count_is_refused_and_nothing_is_written(tmp_path)
     with pytest.raises(CrowdfaceError, match="--gallery-clusters must be a whole number of busts"):
         generate_crowd(spec, tmp_path / "w", gallery_clusters=-3)
     assert not (tmp_path / "w").exists()
+
+
+def test_a_large_crowd_keeps_its_members_arrays_in_a_sidecar_that_loads_back_exactly(tmp_path, monkeypatch):
+    """Past INLINE_MEMBERS (made 3 here), crowd.json keeps each member's scalars and names the
+    numpy sidecar with its arrays; the crowd loads back bit for bit, a later save replaces
+    the sidecar (the old one goes), and a damaged or missing one is refused with a message
+    that names it. Swapped in by generate (with --force), the old crowd's sidecar goes too."""
+    import json
+
+    import numpy as np
+
+    import crowdface.crowd as crowd_module
+    from crowdface.crowd import CROWD_FORMAT, MEMBER_ARRAYS_PREFIX, Crowd
+
+    monkeypatch.setattr(crowd_module, "INLINE_MEMBERS", 3)
+    spec = CrowdSpec(name="c", size=5, female_percent=50, mix={"3dfn-eur": 50, "ansur2-black": 50}, seed=2)
+    out = tmp_path / "c"
+    crowd, _ = generate_crowd(spec, out, formats=[], contact_sheet=False)
+    doc = json.loads((out / "crowd.json").read_text())
+    [sidecar] = out.glob(f"{MEMBER_ARRAYS_PREFIX}*.npz")
+    assert doc["format"] == CROWD_FORMAT and doc["member_arrays"]["file"] == sidecar.name
+    assert "landmarks_mm" not in doc["members"][0] and doc["members"][0]["id"] == crowd.ids[0]
+    loaded = Crowd.load(out)
+    for name in ("landmarks", "sampled", "requested", "achieved", "body_requested", "body_achieved",
+                 "body_controls", "nuance", "ages", "rerolls"):
+        np.testing.assert_array_equal(getattr(loaded, name), getattr(crowd, name), err_msg=name)
+    assert np.isfinite(loaded.achieved).all() and loaded.ids == crowd.ids and loaded.sexes == crowd.sexes
+
+    edited = loaded.with_member(1, requested=loaded.requested[1] + 0.5)
+    edited.save(out)
+    [replaced] = out.glob(f"{MEMBER_ARRAYS_PREFIX}*.npz")
+    assert replaced != sidecar
+    np.testing.assert_array_equal(Crowd.load(out).requested, edited.requested)
+
+    damaged = replaced.read_bytes()
+    replaced.write_bytes(damaged[:-200] + bytes(200))
+    with pytest.raises(CrowdfaceError, match=f"{replaced.name}"):
+        Crowd.load(out)
+    replaced.unlink()
+    with pytest.raises(CrowdfaceError, match=f"the members' arrays are missing: .*{replaced.name}"):
+        Crowd.load(out)
+
+    generate_crowd(spec, out, formats=[], contact_sheet=False, force=True)
+    assert [p.name for p in out.glob(f"{MEMBER_ARRAYS_PREFIX}*.npz")] == [sidecar.name]  # the same crowd's arrays
+    np.testing.assert_array_equal(Crowd.load(out).landmarks, crowd.landmarks)

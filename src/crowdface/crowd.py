@@ -41,10 +41,13 @@ definitions and norms):
 from __future__ import annotations
 
 import csv
+import hashlib
 import io
 import json
 import os
+import re
 import shutil
+import zipfile
 from dataclasses import asdict, dataclass, field, replace
 from functools import cached_property, lru_cache
 from pathlib import Path
@@ -61,19 +64,32 @@ from crowdface.cache import VERSION_DIGITS, file_digest
 from crowdface.data import DEFAULT_LANDMARK_FILE, MEASUREMENT_FILE
 from crowdface.appearance import Look, Palette, member_look
 from crowdface.errors import CrowdfaceError, NotFound
-from crowdface.atomic import atomic_write_bytes, atomic_write_text, folder_lock
+from crowdface.atomic import atomic_file, atomic_write_bytes, atomic_write_text, folder_lock
 from crowdface.geometry.basemesh import DEFAULT_MESH_IN_ANNY, base_values, read_landmark_file
 from crowdface.geometry.engine import BATCH, FaceEngine, MemberGeometry, SolverWeights, face_engine
 from crowdface.geometry.body import AGE_STAGES, CONTROLS, age_weights, body_shaper
 from crowdface.geometry.nuance import NUANCE_IDS, nuance_basis, valid_strength
 from crowdface.geometry.solver import SOLVERS
 
-CROWD_FORMAT = "crowdface-crowd/5"
+CROWD_FORMAT = "crowdface-crowd/6"
+FORMAT_5 = "crowdface-crowd/5"  # format 6 with every member's arrays inline: loads as it is
 LEGACY_FORMAT_1 = "crowdface-crowd/1"
 LEGACY_FORMAT_2 = "crowdface-crowd/2"
 FORMAT_3 = "crowdface-crowd/3"  # format 4 without bodies: loads as a crowd whose members keep the base body
 FORMAT_4 = "crowdface-crowd/4"  # format 5 without ages: loads as a crowd of members at their norms' own age
 CROWD_FILE = "crowd.json"
+# Past this many members, the members' arrays (landmarks, values, body values, target
+# weights, nuance) go to a numpy sidecar beside crowd.json, crowdface-members-<digest>.npz,
+# which crowd.json names: a 10,000-member crowd.json with them inline is 34 MB and took 7 s to
+# save and 4 s to load here (the JSON coder's time), a 100,000-member one would take a
+# minute and 2 GB. Up to it, everything stays in crowd.json, readable with any JSON parser.
+INLINE_MEMBERS = 1000
+MEMBER_ARRAYS_PREFIX = "crowdface-members-"
+# The per-member arrays (crowd.json member keys, Crowd fields): mm, body values mm (weight kg).
+MEMBER_ARRAYS = {"landmarks_mm": "landmarks", "sampled_mm": "sampled", "requested_mm": "requested",
+                 "achieved_mm": "achieved"}
+BODY_ARRAYS = {"body_requested": "body_requested", "body_achieved": "body_achieved",
+               "body_controls": "body_controls", "nuance": "nuance"}
 CSV_FILE = "measurements.csv"
 BASE_MESH_DIR = "base_mesh"
 # Values are stored to 0.1 um: far below any anthropometric precision (calipers read 1 mm,
@@ -718,12 +734,34 @@ class Crowd:
             raise CrowdfaceError(f"crowd '{self.spec.name}': its bodies are not shaped yet (pipeline.shape_bodies)")
         directory = Path(directory)
         _copy_base_mesh(self.base_mesh, directory)
-        doc = self.to_json(directory)
+        sidecar = self._write_member_arrays(directory) if len(self) > INLINE_MEMBERS else None
+        doc = self.to_json(directory, sidecar)
         atomic_write_text(directory / CSV_FILE, self.measurements_csv())
-        # Compact JSON: a 10,000-member crowd is tens of MB, and the C encoder writes it in a blink.
+        # Compact JSON: the C encoder writes it in a blink.
         atomic_write_text(directory / CROWD_FILE, json.dumps(doc, separators=(",", ":")) + "\n")
+        for old in directory.glob(f"{MEMBER_ARRAYS_PREFIX}*.npz"):  # an earlier save's, now unnamed
+            if old.name != sidecar:
+                old.unlink(missing_ok=True)
 
-    def to_json(self, directory: Path) -> dict:
+    def _member_arrays(self) -> dict[str, np.ndarray]:
+        fields = {**MEMBER_ARRAYS, **(BODY_ARRAYS if self.has_bodies else {})}
+        return {key: np.ascontiguousarray(getattr(self, name), dtype=float) for key, name in fields.items()}
+
+    def _write_member_arrays(self, directory: Path) -> str:
+        """The sidecar of the members' arrays (float64, NaN rows where nothing was measured),
+        named by the digest of its contents, so a crowd.json never names another save's."""
+        arrays = self._member_arrays()
+        name = f"{MEMBER_ARRAYS_PREFIX}{_arrays_digest(arrays)}.npz"
+        if not (directory / name).exists():
+            with atomic_file(directory / name) as tmp:
+                np.savez(tmp, **arrays)
+        return name
+
+    def to_json(self, directory: Path, sidecar: str | None = None) -> dict:
+        """crowd.json's document; with `sidecar`, the members' arrays are in that file
+        (_write_member_arrays), not in their entries."""
+        inline = sidecar is None
+        old = age_weights(self.ages) if self.has_bodies else None
         return {
             "format": CROWD_FORMAT, "crowdface_version": __version__, "name": self.name, "units": UNITS,
             "spec": self.spec.as_json(),
@@ -737,26 +775,31 @@ class Crowd:
             "norms": {key: table.as_json() for key, table in self.norms.items()},
             "members": [{"id": self.ids[i], "index": i, "sex": self.sexes[i], "population": self.member_populations[i],
                          "age_years": float(self.ages[i]) if np.isfinite(self.ages[i]) else None,
-                         "rerolls": int(self.rerolls[i]), "landmarks_mm": self.landmarks[i].tolist(),
-                         "sampled_mm": self.sampled[i].tolist(),
-                         "requested_mm": self.requested[i].tolist(),
-                         "achieved_mm": self.achieved[i].tolist() if np.isfinite(self.achieved[i]).all() else None,
-                         **(self._body_json(i) if self.has_bodies else {})}
+                         "rerolls": int(self.rerolls[i]),
+                         **({"landmarks_mm": self.landmarks[i].tolist(), "sampled_mm": self.sampled[i].tolist(),
+                             "requested_mm": self.requested[i].tolist(),
+                             "achieved_mm": self.achieved[i].tolist() if np.isfinite(self.achieved[i]).all() else None}
+                            if inline else {}),
+                         **(self._body_json(i, inline, old[i]) if self.has_bodies else {})}
                         for i in range(len(self))],
+            **({} if inline else {"member_arrays": {
+                "file": sidecar, "format": "numpy .npz, float64, one row per member in members' order",
+                "arrays": {key: list(array.shape) for key, array in self._member_arrays().items()},
+                "units": "landmarks and values mm; body values mm, weight kg; achieved rows NaN where no "
+                         "mesh was measured"}}),
             **({"bodies": {"ids": list(BODY_IDS), "units": [m.unit for m in BODY_MEASURES],
                            "controls": list(CONTROLS), "nuance_axes": list(NUANCE_IDS),
                            "norms": {key: norms.as_json() for key, norms in self.body_norms.items()}}}
                if self.has_bodies else {}),
         }
 
-    def _body_json(self, i: int) -> dict:
+    def _body_json(self, i: int, inline: bool, age_weights_i: np.ndarray) -> dict:
         achieved = self.body_achieved[i]
-        return {"body_requested": self.body_requested[i].tolist(),
-                "body_achieved": achieved.tolist() if np.isfinite(achieved).all() else None,
-                "body_controls": self.body_controls[i].tolist(), "nuance": self.nuance[i].tolist(),
-                # What MakeHuman's macro targets were blended by (recorded, not read back: the
-                # age decides them).
-                "makehuman_age_weights": dict(zip(AGE_STAGES, age_weights(self.ages[i])[0].tolist()))}
+        arrays = {"body_requested": self.body_requested[i].tolist(),
+                  "body_achieved": achieved.tolist() if np.isfinite(achieved).all() else None,
+                  "body_controls": self.body_controls[i].tolist(), "nuance": self.nuance[i].tolist()}
+        # What MakeHuman's macro targets were blended by (recorded, not read back: the age decides them).
+        return {**(arrays if inline else {}), "makehuman_age_weights": dict(zip(AGE_STAGES, age_weights_i.tolist()))}
 
     def faces_json(self) -> dict:
         out = {"solver": self.faces.solver, "head_only": self.faces.head_only, "region": self.faces.region}
@@ -779,7 +822,8 @@ class Crowd:
             raise CrowdfaceError(f"cannot read {path}: {exc.strerror}") from exc
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise CrowdfaceError(f"{path} is not a valid crowd file: {exc}") from exc
-        if not isinstance(doc, dict) or doc.get("format") not in (CROWD_FORMAT, FORMAT_4, FORMAT_3, LEGACY_FORMAT_1, LEGACY_FORMAT_2):
+        if not isinstance(doc, dict) or doc.get("format") not in (CROWD_FORMAT, FORMAT_5, FORMAT_4, FORMAT_3,
+                                                                  LEGACY_FORMAT_1, LEGACY_FORMAT_2):
             raise CrowdfaceError(f"{path} is not a crowd file (expected \"format\": \"{CROWD_FORMAT}\")")
         if not isinstance(doc.get("members"), list):
             raise CrowdfaceError(f"{path}: 'members' is missing or not a list")
@@ -794,7 +838,7 @@ class Crowd:
     @classmethod
     def from_json(cls, doc: dict, directory: Path) -> "Crowd":
         mset = load_measurement_set()
-        legacy = doc.get("format") not in (CROWD_FORMAT, FORMAT_4, FORMAT_3)
+        legacy = doc.get("format") not in (CROWD_FORMAT, FORMAT_5, FORMAT_4, FORMAT_3)
         file_ids = list(doc["measurement_set"]["ids"])
         if not legacy and sorted(file_ids) != sorted(mset.ids):
             missing = sorted(set(mset.ids) - set(file_ids)) or sorted(set(file_ids) - set(mset.ids))
@@ -807,9 +851,20 @@ class Crowd:
             raise CrowdfaceError("'members' must be a non-empty list")
         m, n_lm = len(mset.ids), len(mset.landmark_ids)
 
+        arrays = _read_member_arrays(doc["member_arrays"], Path(directory), members) if "member_arrays" in doc else None
+
         def matrix(key: str, measured: bool = False) -> np.ndarray:
             """Requests must be positive lengths; a value measured on a mesh only finite (a
             torn face can measure negative along an axis, and says so)."""
+            if arrays is not None:
+                values = _sidecar_array(arrays, key, (len(members), len(file_ids)))
+                finite = np.isfinite(values).all(axis=1)
+                good = (finite | np.isnan(values).all(axis=1)) if measured else (finite & (values > 0).all(axis=1))
+                if not good.all():
+                    kind = "finite values" if measured else "positive lengths"
+                    raise CrowdfaceError(f"member {members[int(np.argmin(good))].get('id')}: {key} must be "
+                                         f"{len(file_ids)} {kind} in mm")
+                return np.where(column >= 0, values[:, np.maximum(column, 0)], np.nan)
             rows = []
             for member in members:
                 row = member.get(key)
@@ -825,6 +880,13 @@ class Crowd:
             return np.array(rows).reshape(len(members), m)
 
         def landmark_array() -> np.ndarray:
+            if arrays is not None:
+                X = _sidecar_array(arrays, "landmarks_mm", (len(members), n_lm, 3))
+                good = np.isfinite(X).all(axis=(1, 2))
+                if not good.all():
+                    raise CrowdfaceError(f"member {members[int(np.argmin(good))].get('id')}: landmarks_mm must be "
+                                         f"{n_lm} x 3 finite mm")
+                return X
             out = []
             for member in members:
                 X = np.asarray(member.get("landmarks_mm"), dtype=float)
@@ -850,7 +912,7 @@ class Crowd:
             if group_key(pop, sex) not in norms:
                 raise CrowdfaceError(f"member {member.get('id')}: no norms recorded for {pop} {sex}")
         faces = doc.get("faces", {})
-        bodies = _bodies_from_json(doc.get("bodies"), members, set(zip(pops, sexes)))
+        bodies = _bodies_from_json(doc.get("bodies"), members, set(zip(pops, sexes)), arrays)
         crowd = cls(spec=CrowdSpec.from_json(doc["spec"]),
                     faces=FaceSettings(str(faces.get("solver", "joint")), bool(faces.get("head_only", False))),
                     base_mesh=base_mesh, measurement_ids=tuple(mset.ids), base_values=base_vals,
@@ -900,8 +962,46 @@ def _age_of(member: dict) -> float:
     return float(age)
 
 
-def _bodies_from_json(doc: dict | None, members: list, groups) -> dict:
-    """The Crowd fields of a crowd.json `bodies` block and its members' body rows (none: {})."""
+def _arrays_digest(arrays: dict[str, np.ndarray]) -> str:
+    """16 hex digits of SHA-256 over the arrays' names, shapes and float64 bytes."""
+    digest = hashlib.sha256()
+    for key in sorted(arrays):
+        array = np.ascontiguousarray(arrays[key], dtype=float)
+        digest.update(f"{key}{array.shape}".encode())
+        digest.update(memoryview(array).cast("B"))
+    return digest.hexdigest()[:16]
+
+
+def _read_member_arrays(doc: dict, directory: Path, members: list) -> dict[str, np.ndarray]:
+    """The members' arrays from the sidecar crowd.json names, checked against the digest in
+    its name (a sidecar of another save, or a damaged one, is refused)."""
+    name = str(doc.get("file", ""))
+    if not re.fullmatch(re.escape(MEMBER_ARRAYS_PREFIX) + r"[0-9a-f]{16}\.npz", name):
+        raise CrowdfaceError(f"member_arrays.file must be {MEMBER_ARRAYS_PREFIX}<16 hex digits>.npz, got {name!r}")
+    try:
+        with np.load(directory / name, allow_pickle=False) as npz:
+            arrays = {key: npz[key] for key in npz.files}
+    except FileNotFoundError:
+        raise CrowdfaceError(f"the members' arrays are missing: {directory / name} (crowd.json names it)") from None
+    except (OSError, ValueError, zipfile.BadZipFile) as exc:  # an .npz is a zip archive
+        raise CrowdfaceError(f"cannot read the members' arrays {directory / name}: {exc}") from None
+    if _arrays_digest(arrays) != name[len(MEMBER_ARRAYS_PREFIX):-len(".npz")]:
+        raise CrowdfaceError(f"{directory / name} does not hold what its name says (damaged, or replaced by hand)")
+    return arrays
+
+
+def _sidecar_array(arrays: dict[str, np.ndarray], key: str, shape: tuple) -> np.ndarray:
+    if key not in arrays:
+        raise CrowdfaceError(f"the members' arrays lack '{key}'")
+    values = np.asarray(arrays[key], dtype=float)
+    if values.shape != shape:
+        raise CrowdfaceError(f"the members' arrays: {key} has shape {values.shape}, expected {shape}")
+    return values
+
+
+def _bodies_from_json(doc: dict | None, members: list, groups, arrays: dict | None = None) -> dict:
+    """The Crowd fields of a crowd.json `bodies` block and its members' body rows, from their
+    entries or the sidecar's `arrays` (none: {})."""
     if doc is None:
         return {}
     if (list(doc.get("ids", [])) != list(BODY_IDS) or list(doc.get("controls", [])) != list(CONTROLS)
@@ -915,6 +1015,13 @@ def _bodies_from_json(doc: dict | None, members: list, groups) -> dict:
     b, c = len(BODY_IDS), len(CONTROLS)
 
     def rows(key: str, width: int, optional: bool = False) -> np.ndarray:
+        if arrays is not None:
+            values = _sidecar_array(arrays, key, (len(members), width))
+            good = np.isfinite(values).all(axis=1) | (optional & np.isnan(values).all(axis=1))
+            if not good.all():
+                raise CrowdfaceError(f"member {members[int(np.argmin(good))].get('id')}: {key} must be {width} "
+                                     "finite numbers")
+            return values
         out = []
         for member in members:
             row = member.get(key)
@@ -1072,7 +1179,8 @@ def swap_in(staging: Path, out_dir: Path) -> None:
         atomic_write_text(manifest, json.dumps(names))
     names = json.loads(manifest.read_text())
     trash.mkdir(exist_ok=True)
-    for name in CROWD_ENTRIES:  # the old crowd out, except what is already the new one
+    old_arrays = sorted(p.name for p in out_dir.glob(f"{MEMBER_ARRAYS_PREFIX}*.npz"))
+    for name in (*CROWD_ENTRIES, *old_arrays):  # the old crowd out, except what is already the new one
         here = out_dir / name
         if not (here.exists() or here.is_symlink()) or (name in names and not (new / name).exists()):
             continue
