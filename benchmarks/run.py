@@ -213,7 +213,7 @@ def case_bodies(n: int) -> dict:
 def case_disk(mb: int) -> dict:
     """The disk's sequential write speed, as `dd` measures it (flushed to the disk before it
     stops): the yardstick for the crowd's own write speed, in the same run."""
-    with tempfile.TemporaryDirectory(dir=ROOT) as tmp:
+    with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
         subprocess.run(["dd", "if=/dev/zero", f"of={tmp}/dd", "bs=8M", f"count={mb // 8}", "conv=fdatasync"],
                        check=True, capture_output=True)
@@ -231,7 +231,7 @@ def case_scale(n: int, files: bool, workers: int) -> dict:
     from crowdface.pipeline import generate_crowd
 
     spec = CrowdSpec(name="bench", size=n, female_percent=50, mix=MIX, seed=3)
-    with tempfile.TemporaryDirectory(dir=ROOT) as tmp:
+    with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "c"
         t0 = time.perf_counter()
         generate_crowd(spec, out, formats=["glb"] if files else [], rig="none", morphs=["none"], lods=1,
@@ -260,7 +260,7 @@ def case_cluster(n: int) -> dict:
 
     spec = CrowdSpec(name="bench", size=n, female_percent=50, mix=MIX, seed=3)
     out, files = {}, []
-    with tempfile.TemporaryDirectory(dir=ROOT) as tmp:
+    with tempfile.TemporaryDirectory() as tmp:
         with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
             for label, scheduler in (("one_process", None), ("local_cluster_2", cluster.scheduler_address)):
                 folder = Path(tmp) / label
