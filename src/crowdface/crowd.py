@@ -636,12 +636,11 @@ class Crowd:
         for key in sorted({(i // BATCH, self.sexes[i]) for i in rows}):
             chunk = np.array([k for k, i in enumerate(rows) if (i // BATCH, self.sexes[i]) == key])
 
-            nuance = nuance_basis(self.engine).offsets(self.nuance[rows[chunk]])
-
-            def face(offsets, solving, chunk=chunk, nuance=nuance):  # the member's mesh, as exported
-                return self.engine.deform_with(landmarks[chunk[solving]], offsets + nuance[solving])
-
-            controls[chunk], _reached = self.body.solve(key[1], requested[chunk], face, self.ages[rows[chunk]])
+            # Each member's face and nuance on the base body; its body's offsets are added as the
+            # face rig carries them (FaceEngine.carried), so each step's mesh is the exported one.
+            rest = self.engine.deform_with(landmarks[chunk], nuance_basis(self.engine).offsets(self.nuance[rows[chunk]]))
+            controls[chunk], _reached = self.body.solve(key[1], requested[chunk], rest, self.ages[rows[chunk]],
+                                                        self.engine.carried)
             if progress:
                 progress(len(chunk))
         return controls

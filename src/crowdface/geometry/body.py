@@ -410,11 +410,20 @@ class BodyShaper:
             for age in AGE_STAGES:
                 self.jacobian(sex, age)
 
-    def solve(self, sex: str, targets: np.ndarray, face=None, ages=np.nan) -> tuple[np.ndarray, np.ndarray]:
+    @lru_cache(maxsize=4)
+    def _carried(self, sex: str, carry) -> np.ndarray:
+        """`_stacked` with each row carried through the face rig (FaceEngine.carried): one rig
+        pass per target here, none per step of the solve."""
+        stacked = self._stacked(sex)
+        return stacked if carry is None else carry(stacked.reshape(len(stacked), -1, 3)).reshape(len(stacked), -1)
+
+    def solve(self, sex: str, targets: np.ndarray, rest: np.ndarray | None = None, ages=np.nan,
+              carry=None) -> tuple[np.ndarray, np.ndarray]:
         """Signed control weights (N, C) and the body measures (N, B) they reach, for body
-        values (N, B) of members aged `ages` (N,) years. `face(offsets, rows) -> meshes`
-        finishes the meshes of members `rows` (the face rig); without it the base head is
-        used. Quasi-Newton iterations from the Jacobian of the member's age (its stages'
+        values (N, B) of members aged `ages` (N,) years. Each member's mesh is its `rest` (N,
+        V, 3) mm (its face and nuance on the base mesh; default the base mesh itself) plus its
+        body offsets as `carry` makes them (FaceEngine.carried: what the face rig does with
+        them, linear; default nothing). Quasi-Newton iterations from the Jacobian of the member's age (its stages'
         blended), each step measured on the mesh itself, until every measure is within
         SOLVE_GOAL of its tolerance (or SOLVE_ITERATIONS, or SOLVE_STALL iterations without
         progress); each member's best iterate comes back."""
@@ -425,7 +434,12 @@ class BodyShaper:
         starts = [self.jacobian(sex, age) for age in AGE_STAGES]
         m0 = sum(w[:, k, None] * m for k, (m, _J) in enumerate(starts))
         J0 = sum(w[:, k, None, None] * J[None] for k, (_m, J) in enumerate(starts))
-        finish = face or (lambda offsets, rows: self.base.positions[None] + offsets)
+        rest = np.broadcast_to(self.base.positions, (n, *self.base.positions.shape)) if rest is None else rest
+        stacked = self._carried(sex, carry)
+
+        def meshes(controls: np.ndarray, rows: np.ndarray) -> np.ndarray:
+            return rest[rows] + (self._coefficients(controls, ages[rows]) @ stacked).reshape(len(rows), -1, 3)
+
         c = np.zeros((n, len(CONTROLS)))
         reached = np.array(m0)
         prior = CONTROL_PRIOR * np.eye(len(CONTROLS))
@@ -448,7 +462,7 @@ class BodyShaper:
                 c_new[k] = lsq_linear(np.vstack([A[k], prior]), np.r_[rhs[k], np.zeros(len(CONTROLS))],
                                       bounds=(-CONTROL_LIMITS, CONTROL_LIMITS), method="bvls").x
             step = c_new - c[rows]
-            now = self.measure(finish(self.offsets(sex, c_new, ages[rows]), rows))
+            now = self.measure(meshes(c_new, rows))
             # Broyden's update (Broyden 1965, Math. Comp. 19: 577-593): each member's Jacobian
             # takes the change its step really made, so targets that act together (macro
             # height with the leg and neck lengths) stop pulling the iteration round in circles.

@@ -126,6 +126,19 @@ class FaceEngine:
         meshes[..., 1] += self.ground_mm - meshes[:, :self.base.skin_vertex_count, 1].min(axis=1)[:, None]
         return meshes
 
+    def carried(self, offsets: np.ndarray) -> np.ndarray:
+        """(N, V, 3) mm: what body offsets (N, V, 3) mm make of a member's mesh once the rig
+        has put its landmarks back where the face has them, ridden by the head. deform_with is
+        this plus the rig and the lids, and the rig is affine, so deform_with(L, a + b) is
+        deform_with(L, a) + carried(b) up to the lids' slide and the floor (a translation):
+        the body solve builds its meshes so, without the rig at each step."""
+        moved = self.landmarks_on(offsets)
+        ride = moved[:, self.pinned].mean(axis=1, keepdims=True)
+        out = np.array(offsets, dtype=float)
+        out[:, self.rig.moving] += self.rig.moved_batch(self.base_landmarks + ride - moved) - \
+            self.rig.base_positions[self.rig.moving]
+        return out
+
     def head_frame_of(self, meshes: np.ndarray, landmarks: np.ndarray) -> np.ndarray:
         """Meshes (N, V, 3) moved so that their landmarks' mean is that of `landmarks` (N, L, 3):
         a body-borne head back where its face's landmarks are (busts, contact sheets, the
