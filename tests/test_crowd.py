@@ -178,3 +178,24 @@ def test_a_custom_base_mesh_is_used_by_generate_report_studio_and_edit(tmp_path,
     copied.write_text(copied.read_text() + "# edited\n")
     with pytest.raises(CrowdfaceError, match="changed since the crowd was made"):
         Crowd.load(moved)
+
+
+def test_stored_array_rounds_every_value_as_python_round_does():
+    """stored_array is vectorised (a 100,000-member crowd has 50 million values); it must give
+    the very doubles that round(value, STORED_DECIMALS) gives, as every earlier crowd was
+    written: random values at every scale the crowd keeps, values a hair off a half, exact
+    halves, negative zero's neighbours, integers, and non-finite values."""
+    from crowdface.crowd import STORED_DECIMALS, stored_array
+
+    rng = np.random.default_rng(7)
+    values = np.concatenate([
+        rng.normal(0, 1, 20000), rng.uniform(-3000, 3000, 20000), rng.uniform(0, 1e-3, 2000),
+        (np.arange(-5000, 5000) + 0.5) / 10**STORED_DECIMALS,  # halves, as near as doubles come
+        np.nextafter((np.arange(1, 3000) + 0.5) / 10**STORED_DECIMALS, np.inf),
+        np.nextafter((np.arange(1, 3000) + 0.5) / 10**STORED_DECIMALS, -np.inf),
+        [-0.00004, -0.00005, -0.00006, 0.0, -0.0, 1.0, 1234.0, 1e17, -1e17, np.inf, -np.inf, np.nan]])
+    expected = np.array([round(float(v), STORED_DECIMALS) for v in values])
+    got = stored_array(values.reshape(-1, 2)).ravel()
+    same = (got == expected) | (np.isnan(got) & np.isnan(expected))
+    assert same.all(), values[~same][:10]
+    assert (np.signbit(got) == np.signbit(expected)).all()

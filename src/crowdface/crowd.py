@@ -42,7 +42,6 @@ from __future__ import annotations
 
 import csv
 import hashlib
-import io
 import json
 import os
 import re
@@ -95,6 +94,10 @@ BASE_MESH_DIR = "base_mesh"
 # Values are stored to 0.1 um: far below any anthropometric precision (calipers read 1 mm,
 # 3D scans ~0.1 mm), and short enough that a 10,000-member crowd.json stays tens of MB.
 STORED_DECIMALS = 4
+# How near a half (in units of the last stored digit) a scaled value must come for
+# stored_array to round it with Python's round(): far above x * 10^4's floating error (2e-9
+# for 2 m in mm), far below any real value's chance of landing there (2 in a million).
+STORED_HALF_MARGIN = 1e-6
 UNITS = {"measurements": "mm", "mesh_exports": "glTF in metres, OBJ in millimetres; Y up, Z forward"}
 
 
@@ -103,8 +106,18 @@ def stored(value: float) -> float:
 
 
 def stored_array(values: np.ndarray) -> np.ndarray:
-    # Python's round() per value (correctly rounded), as every earlier crowd was written.
-    return np.array([stored(v) for v in np.ravel(values)], dtype=float).reshape(np.shape(values))
+    """stored() of every value, as every earlier crowd was written (Python's correctly rounded
+    round()), vectorised: numpy's k / 10^d for the integer k nearest x * 10^d is the same double
+    wherever x * 10^d is not within its floating error of a half; those few values (and huge or
+    non-finite ones) go through round() itself. Five times faster, for 50 million values."""
+    x = np.asarray(values, dtype=float)
+    scale = 10.0 ** STORED_DECIMALS
+    scaled = x * scale
+    out = np.round(scaled) / scale
+    with np.errstate(invalid="ignore"):
+        doubtful = ~(np.abs(scaled - np.floor(scaled) - 0.5) > STORED_HALF_MARGIN) | ~(np.abs(scaled) < 2.0 ** 52)
+    out[doubtful] = [stored(v) for v in x[doubtful]]
+    return out
 
 
 def _frozen(array: np.ndarray) -> np.ndarray:
@@ -702,12 +715,12 @@ class Crowd:
 
     # ------------------------------------------------------------ files
 
-    def measurements_csv(self) -> str:
-        """One row per member, one column per measurement (mm): the requested value, and the
-        achieved value on the mesh where meshes exist."""
+    def write_measurements_csv(self, handle) -> None:
+        """measurements.csv to a text file: one row per member, one column per measurement
+        (mm): the requested value, and the achieved value on the mesh where meshes exist.
+        Row by row, so a crowd of any size never holds the whole text."""
         with_achieved = self.has_achieved
-        buffer = io.StringIO()
-        writer = csv.writer(buffer, lineterminator="\n")
+        writer = csv.writer(handle, lineterminator="\n")
         body_units = [m.unit for m in BODY_MEASURES] if self.has_bodies else []
         body_ids = BODY_IDS if self.has_bodies else ()
         header = ["id", "sex", "population", "age_years"] + [f"{mid}_mm" for mid in self.measurement_ids]
@@ -724,7 +737,6 @@ class Crowd:
                 row += [f"{v:.3f}" if np.isfinite(v) else "" for v in self.achieved[i]]
                 row += [f"{v:.3f}" if np.isfinite(v) else "" for v in self.body_achieved[i]]
             writer.writerow(row)
-        return buffer.getvalue()
 
     def save(self, directory: Path) -> None:
         """A custom base mesh first (copied beside the crowd), then measurements.csv, and
@@ -735,7 +747,8 @@ class Crowd:
         _copy_base_mesh(self.base_mesh, directory)
         sidecar = self._write_member_arrays(directory) if len(self) > INLINE_MEMBERS else None
         doc = self.to_json(directory, sidecar)
-        atomic_write_text(directory / CSV_FILE, self.measurements_csv())
+        with atomic_file(directory / CSV_FILE) as tmp, open(tmp, "w", encoding="utf-8", newline="") as handle:
+            self.write_measurements_csv(handle)
         # Compact JSON: the C encoder writes it in a blink.
         atomic_write_text(directory / CROWD_FILE, json.dumps(doc, separators=(",", ":")) + "\n")
         for old in directory.glob(f"{MEMBER_ARRAYS_PREFIX}*.npz"):  # an earlier save's, now unnamed

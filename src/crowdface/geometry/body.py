@@ -131,13 +131,6 @@ CONTROL_PRIOR = 0.05
 # and 7 after 40, all but one of those by weight alone. Members that meet theirs stop early.
 SOLVE_ITERATIONS = 40
 SOLVE_GOAL = 0.1
-# A member whose worst measure (in tolerances) has not improved by SOLVE_STALL_GAIN for
-# SOLVE_STALL iterations is done, at its best iterate. On 256 members of each of two mixes
-# (3DFN 40 %, ANSUR II Black 30 %, NIOSH Hispanic 30 %; NIOSH White) the solve took 27 % and
-# 12 % less time, and members missing a tolerance went from 7 to 8 and stayed at 6 (5
-# iterations and 5 % cut the time by a third but missed 11 and 12).
-SOLVE_STALL = 10
-SOLVE_STALL_GAIN = 0.02
 # Umbrella-smoothing steps of the sex shapes on the head (smoothed_on_head), per age stage.
 # MakeHuman's old target sags the skin under the jaw, where the face rig fades into the neck:
 # at 3 steps 3 of 120 NIOSH members aged 50-66 (its weight 0.4-0.6) folded 1-2 triangles
@@ -425,8 +418,7 @@ class BodyShaper:
         body offsets as `carry` makes them (FaceEngine.carried: what the face rig does with
         them, linear; default nothing). Quasi-Newton iterations from the Jacobian of the member's age (its stages'
         blended), each step measured on the mesh itself, until every measure is within
-        SOLVE_GOAL of its tolerance (or SOLVE_ITERATIONS, or SOLVE_STALL iterations without
-        progress); each member's best iterate comes back."""
+        SOLVE_GOAL of its tolerance (or SOLVE_ITERATIONS)."""
         targets = np.atleast_2d(np.asarray(targets, dtype=float))
         n = len(targets)
         ages = np.broadcast_to(np.asarray(ages, dtype=float), (n,))
@@ -445,11 +437,8 @@ class BodyShaper:
         prior = CONTROL_PRIOR * np.eye(len(CONTROLS))
         J = np.array(J0)  # (N, B, C), each member's own from here
         scale = 1.0 / tolerance(targets)  # (N, B)
-        best = (np.abs(targets - reached) * scale).max(axis=1)  # worst measure, in tolerances
-        best_c, best_reached = np.array(c), np.array(reached)
-        stalled = np.zeros(n, dtype=int)
         for _ in range(SOLVE_ITERATIONS):
-            rows = np.flatnonzero((best > SOLVE_GOAL) & (stalled < SOLVE_STALL))
+            rows = np.flatnonzero((np.abs(targets - reached) * scale > SOLVE_GOAL).any(axis=1))
             if not len(rows):
                 break
             A = J[rows] * scale[rows, :, None]  # (n, B, C)
@@ -471,12 +460,7 @@ class BodyShaper:
             update = (now - reached[rows] - np.einsum("nbc,nc->nb", J[rows], step))[:, :, None] * step[:, None, :]
             J[rows[moved]] += update[moved] / norm[moved, None, None]
             c[rows], reached[rows] = c_new, now
-            score = (np.abs(targets[rows] - now) * scale[rows]).max(axis=1)
-            better = score < best[rows]
-            stalled[rows] = np.where(score < best[rows] * (1 - SOLVE_STALL_GAIN), 0, stalled[rows] + 1)
-            improved = rows[better]
-            best[improved], best_c[improved], best_reached[improved] = score[better], c_new[better], now[better]
-        return best_c, best_reached
+        return c, reached
 
 
 def smoothed_on_head(offsets: np.ndarray, engine, iterations: int = SEX_SHAPE_SMOOTHING) -> np.ndarray:
