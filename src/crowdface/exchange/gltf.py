@@ -338,9 +338,8 @@ class GalleryWriter:
             self._add_clustered(name, positions_mm, look)
             return
         k = len(self.meshes)
-        self._add_mesh(name, positions_mm, look)
+        centre, scale = self._add_mesh(name, positions_mm, look)
         row, col = divmod(k, self.columns)
-        attrs, centre, scale = self._last
         node = {"name": name, "mesh": k,
                 "translation": [col * self.spacing_m + centre[0], centre[1], -row * self.spacing_m + centre[2]],
                 "extras": {"member": name}}
@@ -348,7 +347,8 @@ class GalleryWriter:
             node["scale"] = [scale, scale, scale]
         self.nodes.append(node)
 
-    def _add_mesh(self, name: str, positions_mm: np.ndarray, look: Look) -> None:
+    def _add_mesh(self, name: str, positions_mm: np.ndarray, look: Look) -> tuple[list[float], float]:
+        """One bust's mesh; its quantisation's centre (m) and scale (plain: none)."""
         b = self.builder
         if self.encoding == "quantized":
             attrs, centre, scale = _quantized_attributes(b, self.topology, positions_mm, self.ground_mm)
@@ -358,7 +358,7 @@ class GalleryWriter:
         self.meshes.append({"name": name, "primitives": [{"attributes": attrs, "indices": indices,
                                                            "material": self.material[(part, look)]}
                                                           for part, indices in self.part_indices]})
-        self._last = attrs, centre, scale
+        return centre, scale
 
     def _add_clustered(self, name: str, positions_mm: np.ndarray, look: Look) -> None:
         k = len(self.names)
@@ -367,8 +367,7 @@ class GalleryWriter:
         self.centres[k] = (kept.mean(axis=0) - np.array([0.0, self.ground_mm, 0.0])) / 1000.0
         cluster = int(self.clusters.of_member[k])
         if self.clusters.representatives[cluster] == k:
-            self._add_mesh(f"cluster_{cluster:04d} ({name})", positions_mm, look)
-            _attrs, centre, scale = self._last
+            centre, scale = self._add_mesh(f"cluster_{cluster:04d} ({name})", positions_mm, look)
             self.shared[cluster] = (len(self.meshes) - 1, centre, scale)
 
     def _instanced_nodes(self) -> list[dict]:
@@ -378,9 +377,12 @@ class GalleryWriter:
         rows, cols = np.divmod(members, self.columns)
         cells = np.stack([cols * self.spacing_m, np.zeros(len(members)), -rows * self.spacing_m], axis=1)
         nodes = []
+        of_member = self.clusters.of_member[:len(self.names)]
+        order = np.argsort(of_member, kind="stable")  # members by cluster, in member order within each
+        bounds = np.searchsorted(of_member[order], np.arange(len(self.clusters) + 1))
         for cluster, representative in enumerate(self.clusters.representatives):
             mesh, centre, scale = self.shared[cluster]
-            mine = np.flatnonzero(self.clusters.of_member[:len(self.names)] == cluster)
+            mine = order[bounds[cluster]:bounds[cluster + 1]]
             places = (cells[mine] + self.centres[mine] - self.centres[representative]) / scale
             node = {"name": f"cluster_{cluster:04d}", "mesh": mesh,
                     "extensions": {"EXT_mesh_gpu_instancing": {"attributes": {
