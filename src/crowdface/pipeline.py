@@ -381,6 +381,11 @@ def _adopt_writer(writer: MemberWriter, parent: int) -> None:
         ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
     if os.getppid() != parent:  # the parent died before the line above
         os._exit(1)
+    # The workers share the machine's cores: one BLAS thread each (a forked numpy keeps its
+    # parent's thread count). Dask's workers get theirs from its nanny (OMP_NUM_THREADS=1).
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(limits=1)
     _WORKER_WRITER = writer
 
 
