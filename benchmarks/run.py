@@ -343,11 +343,16 @@ def scale_main(sizes: list[int]) -> None:
                 if "write_mb_per_s" in row:
                     row["disk_over_crowd_write"] = round(rows[0]["dd_mb_per_s"] / max(row["write_mb_per_s"], 1e-9), 1)
                 rows.append(row)
-                print(" | ".join(f"{k}={v}" for k, v in row.items()), flush=True)
+                _save_scale(rows)
     rows.append(run_case("cluster", n=min(sizes)))
-    print(" | ".join(f"{k}={v}" for k, v in rows[-1].items()), flush=True)
+    _save_scale(rows)
+
+
+def _save_scale(rows: list[dict]) -> None:
+    """benchmarks/scale.json with the rows so far (a long run's figures survive its end), and the newest printed."""
     out = {"machine": platform.platform(), "python": platform.python_version(), "cpus": os.cpu_count(), "results": rows}
     (ROOT / "benchmarks" / "scale.json").write_text(json.dumps(out, indent=1) + "\n")
+    print(" | ".join(f"{k}={v}" for k, v in rows[-1].items()), flush=True)
 
 
 if __name__ == "__main__":
