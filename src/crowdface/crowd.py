@@ -80,7 +80,7 @@ CROWD_FILE = "crowd.json"
 # Past this many members, the members' arrays (landmarks, values, body values, target
 # weights, nuance) go to a numpy sidecar beside crowd.json, crowdface-members-<digest>.npz,
 # which crowd.json names: a 10,000-member crowd.json with them inline is 34 MB and took 7 s to
-# save and 4 s to load here (the JSON coder's time), a 100,000-member one would take a
+# save and 4 s to load here (the JSON coder's time); a 100,000-member one, extrapolated, a
 # minute and 2 GB. Up to it, everything stays in crowd.json, readable with any JSON parser.
 INLINE_MEMBERS = 1000
 MEMBER_ARRAYS_PREFIX = "crowdface-members-"
