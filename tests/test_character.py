@@ -462,13 +462,13 @@ def test_re_exports_keep_the_rig_morphs_and_levels_of_the_last_export(usd_crowd,
     crowd, _ = usd_crowd
     assert crowd.exports.rig == "default" and crowd.exports.morphs == ("arkit",)
     assert crowd.exports.options() == {"gallery_encoding": "plain", "gallery_lod": 0, "rig": "default",
-                                       "morphs": ["arkit"]}
+                                       "morphs": ["arkit"], "gallery_clusters": 1000}
     spec = CrowdSpec(name="g", size=1, female_percent=0, mix={"3dfn-eur": 100}, seed=1)
     again, _ = generate_crowd(spec, tmp_path / "g", formats=["glb"], contact_sheet=False, lods=2, gallery_lod=2,
                               morphs=["none"], gallery_encoding="quantized")
     loaded = type(again).load(tmp_path / "g" / "crowd.json")
     assert loaded.exports.options() == {"gallery_encoding": "quantized", "gallery_lod": 2, "rig": "game_engine",
-                                        "morphs": ["none"], "lods": 2}
+                                        "morphs": ["none"], "lods": 2, "gallery_clusters": 1000}
     gallery, _ = read_glb((tmp_path / "g" / "gallery.glb").read_bytes())
     from crowdface.exchange.topology import lod_topology
     low = lod_topology(again.engine, True, 2)

@@ -190,18 +190,19 @@ def test_a_clustered_gallery_shows_every_member_at_its_place_in_three_js_and_ble
     crowd, record, files = two_galleries
     gltf, _ = read_glb(files["clustered"].read_bytes())
     assert "EXT_mesh_gpu_instancing" in gltf["extensionsRequired"]
-    assert len(gltf["meshes"]) == record.gallery_clusters <= 24
+    shared = len(gltf["meshes"])
+    assert record.gallery_clusters == 24 and 4 <= shared <= 24  # at least one per (sex, skin) group here
     assert sorted(m for node in gltf["nodes"] for m in node["extras"]["members"]) == sorted(crowd.ids)
     exact = node_json("gallery-members.mjs", files["exact"])
     assert exact["drawCalls"] == 5 * len(crowd)  # one per part (skin, eyes, lashes, teeth, tongue) and member
     for label in ("clustered", "quantized"):
         shown = node_json("gallery-members.mjs", files[label])
         assert sorted(shown["members"]) == sorted(crowd.ids)
-        assert shown["drawCalls"] == 5 * record.gallery_clusters
+        assert shown["drawCalls"] == 5 * shared
         apart = [np.linalg.norm(np.subtract(shown["members"][i], exact["members"][i])) for i in crowd.ids]
         assert max(apart) < 0.03, max(apart)
     report = blender_json("blender_gallery.py", files["clustered"])
-    assert report["mesh_objects"] == len(crowd) and report["mesh_data"] == record.gallery_clusters
+    assert report["mesh_objects"] == len(crowd) and report["mesh_data"] == shared
     assert all(node["mesh_objects"] == len(node["members"]) for node in report["nodes"])
     three = np.array(list(node_json("gallery-members.mjs", files["clustered"])["members"].values()))
     nearest = [np.linalg.norm(three - c, axis=1).min() for c in report["centres"]]

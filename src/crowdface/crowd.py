@@ -63,6 +63,7 @@ from crowdface.cache import VERSION_DIGITS, file_digest
 from crowdface.data import DEFAULT_LANDMARK_FILE, MEASUREMENT_FILE
 from crowdface.appearance import Look, Palette, member_look
 from crowdface.errors import CrowdfaceError, NotFound
+from crowdface.exchange.clusters import GALLERY_CLUSTERS
 from crowdface.atomic import atomic_file, atomic_write_bytes, atomic_write_text, folder_lock
 from crowdface.geometry.basemesh import DEFAULT_MESH_IN_ANNY, base_values, read_landmark_file
 from crowdface.geometry.engine import BATCH, FaceEngine, MemberGeometry, SolverWeights, face_engine
@@ -379,7 +380,8 @@ class ExportRecord:
     gallery_encoding: str = "plain"  # exchange.gltf.GALLERY_ENCODINGS
     lods: int = 1  # levels of detail per member GLB (exchange.topology.LOD_RATIOS); 0 without GLBs
     gallery_lod: int = 0  # the gallery busts' level of detail
-    gallery_clusters: int = 0  # the gallery's shared busts (exchange.clusters); 0: one bust per member
+    # Past this many members the gallery's similar members share busts (exchange.clusters); 0: never.
+    gallery_clusters: int = GALLERY_CLUSTERS
 
     def options(self) -> dict:
         """What pipeline.export_meshes needs to export the crowd again as it was exported: the
@@ -409,7 +411,8 @@ class ExportRecord:
                    float(doc["accuracy_mm"]["mean_abs"]), float(doc["accuracy_mm"]["max_abs"]),
                    str(doc.get("rig", "none")), tuple(str(m) for m in doc.get("morphs", ())),
                    str(doc.get("gallery_encoding", "quantized" if "gallery" in doc["files"] else "plain")),
-                   int(doc.get("lods", 1)), int(doc.get("gallery_lod", 0)), int(doc.get("gallery_clusters", 0)))
+                   int(doc.get("lods", 1)), int(doc.get("gallery_lod", 0)),
+                   int(doc.get("gallery_clusters", GALLERY_CLUSTERS)))
 
 
 def group_key(population: str, sex: str) -> str:

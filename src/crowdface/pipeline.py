@@ -510,7 +510,7 @@ def export_meshes(crowd: Crowd, out_dir: Path, *, formats: list[str], gallery: b
     exports = ExportRecord(tuple(formats), MESH_DIR, files, round(float(residual.mean()), 4),
                            round(float(residual.max()), 4), rig if rigged else "none", morphs,
                            gallery_encoding, lods if "glb" in formats else 0, gallery_lod,
-                           len(clusters) if gallery and clusters else 0)
+                           GALLERY_CLUSTERS if gallery_clusters is None else gallery_clusters)
     progress(Step("meshes", n, n, f"meshes done in {time.perf_counter() - started:.1f} s; |achieved - requested| mean "
                                   f"{residual.mean():.3f} mm, max {residual.max():.2f} mm"))
     return crowd.with_achieved(achieved, exports, body_achieved), written

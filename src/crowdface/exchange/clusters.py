@@ -51,8 +51,9 @@ class Clusters:
 
 def cluster_members(landmarks: np.ndarray, sexes: Sequence[str], skins: Sequence[str], count: int,
                     seed: int) -> Clusters:
-    """At most `count` clusters of members with landmarks (N, L, 3) mm, within each (sex, skin)
-    group; each cluster's representative is the member nearest its centre."""
+    """About `count` clusters of members with landmarks (N, L, 3) mm, within each (sex, skin)
+    group (its share of `count`, rounded, and at least one); each cluster's representative is
+    the member nearest its centre."""
     n = len(landmarks)
     groups: dict[tuple[str, str], list[int]] = {}
     for i, key in enumerate(zip(sexes, skins)):
