@@ -2,8 +2,8 @@
 // Starts the real Python studio on a free port over a temporary folder, and restarts it once.
 import { test } from "node:test";
 import assert from "node:assert/strict";
-import { spawn } from "node:child_process";
-import { mkdtempSync, mkdirSync, readFileSync } from "node:fs";
+import { execFileSync, spawn } from "node:child_process";
+import { existsSync, mkdtempSync, mkdirSync, readFileSync } from "node:fs";
 import { createServer } from "node:net";
 import { tmpdir } from "node:os";
 import { join, resolve } from "node:path";
@@ -61,11 +61,14 @@ test("create a crowd, edit a member, export, restart and find the edit", { timeo
     await page.goto(url);
     await page.waitForSelector("#mix-table input");
 
-    // An empty studio: Export says there is nothing to export, instead of hanging.
+    // An empty studio: a download says there is nothing to download, instead of hanging.
     await page.click('button[data-tab="browser"]');
-    await page.click("#export-glb");
+    await page.click("#download-member");
     await page.waitForFunction(() => document.querySelector("#status").className === "error"
-      && document.querySelector("#status").textContent.includes("nothing to export"));
+      && document.querySelector("#status").textContent.includes("nothing to download"));
+    await page.click("#download-crowd");
+    await page.waitForFunction(() => document.querySelector("#status").className === "error"
+      && document.querySelector("#status").textContent.includes("nothing to download"));
     await page.click('button[data-tab="new"]');
 
     // New crowd (Fig. E.1): every bad field is explained next to it, all at once, in the studio's words.
@@ -104,6 +107,31 @@ test("create a crowd, edit a member, export, restart and find the edit", { timeo
     assert.ok(shown.length > 0 && shown.every((t) => t.includes("· M ·")), `filter "male" shows ${shown}`);
     await page.fill("#member-filter", "");
 
+    // Tab order: from the filter, Tab lands on the member list; the arrows open the next member.
+    const firstId = await page.locator("#member-list li").first().getAttribute("data-id");
+    const secondId = await page.locator("#member-list li").nth(1).getAttribute("data-id");
+    await page.focus("#member-filter");
+    await page.keyboard.press("Tab");
+    assert.equal(await page.evaluate(() => document.activeElement.closest("#member-list li")?.dataset.id), firstId);
+    await page.keyboard.press("ArrowDown");
+    await page.waitForFunction((id) => document.querySelector("#member-list li.selected")?.dataset.id === id
+      && document.querySelector("#status").textContent.startsWith(id), secondId);
+    assert.equal(await page.evaluate(() => document.activeElement.dataset.id), secondId, "focus follows the open member");
+    await page.keyboard.press("ArrowUp");
+    await page.waitForFunction((id) => document.querySelector("#status").textContent.startsWith(id), firstId);
+
+    // Search across all measurements: only the rows that match stay.
+    const allRows = await page.locator("#measure-panel .mrow").count();
+    await page.fill("#measure-search", "nose");
+    const noseRows = await page.locator("#measure-panel .mrow .name").allTextContents();
+    assert.ok(noseRows.length > 0 && noseRows.length < allRows, `search "nose": ${noseRows.length} of ${allRows} rows`);
+    assert.ok(noseRows.every((t) => /nose|nasal/i.test(t)), `search "nose" shows ${noseRows}`);
+    await page.fill("#measure-search", "ch-ch");
+    assert.equal(await page.locator("#measure-panel .mrow").count(), 1);
+    await page.fill("#measure-search", "zzz");
+    assert.match(await page.textContent("#measure-panel"), /No measurement matches/);
+    await page.fill("#measure-search", "");
+
     // Crowd browser (Fig. E.2): move a slider, the value shows and the mesh changes.
     const row = page.locator('.mrow[data-id="ch-ch"]');
     const before = Number(await row.locator('input[type="number"]').inputValue());
@@ -112,8 +140,17 @@ test("create a crowd, edit a member, export, restart and find the edit", { timeo
     const slider = row.locator('input[type="range"]');
     await slider.focus();  // grabbing a slider fetches its blend shape
     await page.waitForFunction(() => window.__crowdface.blendShapes > 0);
+    await page.evaluate(() => { window.__crowdface.measureLatency = true; window.__crowdface.inputMs.length = 0; window.__crowdface.frameMs.length = 0; });
     for (let i = 0; i < 25; i++) await page.keyboard.press("ArrowRight");
     await page.waitForFunction((v) => window.__crowdface.meshVersion > v && !Number.isNaN(window.__crowdface.lastUpdateMs), version);
+    // The app's own work per input event and per redrawn frame (reported, not asserted: timings
+    // on a loaded machine are not behaviour).
+    const work = await page.evaluate(() => ({ input: window.__crowdface.inputMs, frame: window.__crowdface.frameMs }));
+    const median = (a) => [...a].sort((x, y) => x - y)[Math.floor(a.length / 2)];
+    assert.equal(work.input.length, 25, "every key press was an input event");
+    assert.ok(work.frame.length >= 1 && work.frame.length <= 25, `${work.frame.length} frames for 25 inputs`);
+    console.log(`slider input events: app's own work median ${median(work.input).toFixed(2)} ms, max ${Math.max(...work.input).toFixed(2)} ms; `
+      + `${work.frame.length} blend-shape frames for 25 inputs, work median ${median(work.frame).toFixed(1)} ms, max ${Math.max(...work.frame).toFixed(1)} ms`);
     const shownValue = Number(await row.locator('input[type="number"]').inputValue());
     assert.ok(Math.abs(shownValue - (before + 2.5)) < 0.15, `slider shows ${shownValue}, expected ${before + 2.5}`);
     assert.notEqual(await page.evaluate(() => window.__crowdface.positionsSum), sum, "the mesh changed");
@@ -125,13 +162,57 @@ test("create a crowd, edit a member, export, restart and find the edit", { timeo
     await page.screenshot({ path: join(artifacts, "studio-browser.png") });
     const memberId = await page.locator("#member-list li.selected").getAttribute("data-id");
 
-    // Export from the UI.
-    await page.click("#export-glb");
-    await page.waitForFunction(() => document.querySelector("#status").textContent.startsWith("exported"), null, { timeout: 60_000 });
     const doc = JSON.parse(readFileSync(join(root, "e2e", "crowd.json"), "utf8"));
     const saved = doc.members.find((m) => m.id === memberId).requested_mm[doc.measurement_set.ids.indexOf("ch-ch")];
     assert.ok(Math.abs(saved - shownValue) < 0.15, `crowd.json has ${saved}, the page showed ${shownValue}`);
-    assert.ok(doc.faces.files.glb, "GLB export recorded");
+
+    // Before and after: the sampled face while "before edits" is ticked, the edited one after.
+    const editedSum = await page.evaluate(() => window.__crowdface.positionsSum);
+    await page.check("#show-sampled");
+    await page.waitForFunction((s) => window.__crowdface.positionsSum !== s && document.querySelector("#status").textContent.includes("as sampled"), editedSum);
+    await page.uncheck("#show-sampled");
+    await page.waitForFunction((s) => window.__crowdface.positionsSum === s, editedSum);
+
+    // Compare two members side by side, their differing measures listed (largest in SD first).
+    const other = await page.locator("#member-list li").nth(2).getAttribute("data-id");
+    await page.selectOption("#compare-with", other);
+    await page.waitForFunction(() => !document.querySelector("#compare-panel").hidden && document.querySelectorAll("#compare-panel tbody tr").length > 0);
+    assert.match(await page.textContent("#compare-panel h3"), new RegExp(`${memberId} \\(left\\) and ${other} \\(right\\)`));
+    const sds = await page.locator("#compare-panel tbody tr td:nth-child(4)").allTextContents();
+    const sdOf = (t) => Math.abs(Number(/\(([-+\d.]+) SD\)/.exec(t)[1]));
+    assert.ok(sds.every((t, k) => k === 0 || sdOf(sds[k - 1]) >= sdOf(t) - 0.05), `sorted by SD: ${sds.slice(0, 5)}`);
+    await page.screenshot({ path: join(artifacts, "studio-compare.png") });
+    await page.selectOption("#compare-with", "");
+    await page.waitForFunction(() => document.querySelector("#compare-panel").hidden);
+
+    // Downloads: the member as a GLB file, the whole crowd as a zip (with progress).
+    await page.selectOption("#member-format", "glb");
+    const [memberFile] = await Promise.all([page.waitForEvent("download"), page.click("#download-member")]);
+    assert.equal(memberFile.suggestedFilename(), `e2e-${memberId}.glb`);
+    const glb = readFileSync(await memberFile.path());
+    assert.equal(glb.subarray(0, 4).toString("latin1"), "glTF", "a binary glTF");
+    await page.waitForFunction(() => document.querySelector("#status").textContent.startsWith("downloaded"));
+    await page.selectOption("#crowd-formats", "glb");
+    const [crowdFile] = await Promise.all([page.waitForEvent("download", { timeout: 120_000 }), page.click("#download-crowd")]);
+    assert.equal(crowdFile.suggestedFilename(), "e2e.zip");
+    const listing = execFileSync("unzip", ["-Z1", await crowdFile.path()], { encoding: "utf8" }).split("\n");
+    for (const entry of ["e2e/crowd.json", "e2e/measurements.csv", "e2e/gallery.glb", `e2e/meshes/${memberId}.glb`]) {
+      assert.ok(listing.includes(entry), `${entry} in the crowd's zip: ${listing.slice(0, 12)}`);
+    }
+    assert.ok(!existsSync(join(root, "e2e", "meshes")), "a download writes nothing into the crowd's folder");
+
+    // The overview: one dot per member against its norm; a click on a dot opens that member.
+    await page.click('button[data-tab="overview"]');
+    await page.waitForSelector("#overview-plot circle.dot");
+    await page.selectOption("#overview-measure", "n-gn");
+    await page.waitForFunction(() => document.querySelector("#status").textContent.startsWith("Face height")
+      || document.querySelector("#status").textContent.includes("members,"));
+    assert.equal(await page.locator("#overview-plot circle.dot").count(), 6);
+    await page.screenshot({ path: join(artifacts, "studio-overview.png") });
+    const dotId = await page.locator("#overview-plot circle.dot").nth(3).getAttribute("data-id");
+    await page.locator("#overview-plot circle.dot").nth(3).click();
+    await page.waitForFunction((id) => !document.querySelector("#tab-browser").hidden
+      && document.querySelector("#member-list li.selected")?.dataset.id === id, dotId);
 
     // Gallery: every member stands in it, and clicking a face opens that member.
     await page.click('button[data-tab="gallery"]');
@@ -139,6 +220,18 @@ test("create a crowd, edit a member, export, restart and find the edit", { timeo
     const members = await page.locator("#member-list li").evaluateAll((lis) => lis.map((li) => li.dataset.id));
     assert.deepEqual([...(await page.evaluate(() => window.__crowdface.galleryMembers))].sort(), [...members].sort());
     await page.screenshot({ path: join(artifacts, "studio-gallery.png") });
+    // Filtered by sex it shows only the women; a second visit with nothing changed parses nothing.
+    const women = (await page.locator("#member-list li").allTextContents()).filter((t) => t.includes("· F ·")).map((t) => t.split(" ")[0]);
+    await page.selectOption("#gallery-sex", "female");
+    await page.waitForFunction((n) => window.__crowdface.galleryMembers.length === n, women.length);
+    assert.deepEqual([...(await page.evaluate(() => window.__crowdface.galleryMembers))].sort(), women.sort());
+    assert.match(await page.textContent("#gallery-count"), new RegExp(`^${women.length} of 6 members`));
+    await page.selectOption("#gallery-sex", "");
+    const loads = await page.evaluate(() => window.__crowdface.galleryLoads);
+    await page.click('button[data-tab="browser"]');
+    await page.click('button[data-tab="gallery"]');
+    await page.waitForFunction(() => document.querySelector("#status").textContent.includes("gallery: 6 members"));
+    assert.equal(await page.evaluate(() => window.__crowdface.galleryLoads), loads, "the unchanged gallery was not loaded again");
     // The busts' own materials load whole: the irises are textures embedded in the GLB, which
     // the page's content security policy must let three.js read.
     assert.deepEqual(consoleErrors.filter((t) => /texture|Content Security Policy/.test(t)), []);
@@ -206,6 +299,19 @@ test("create a crowd, edit a member, export, restart and find the edit", { timeo
     await page.waitForFunction((v) => document.querySelector('.mrow[data-id="ch-ch"] input[type="number"]').value === v
       && document.querySelector("#status").textContent.startsWith("saved"), keptWidth);
     assert.equal(await page.locator("#redo").isDisabled(), true);
+    // The history is the member's, kept across a reload: Undo still takes the edit back.
+    const editedMember = await page.locator("#member-list li.selected").getAttribute("data-id");
+    await page.reload();
+    await page.waitForFunction(() => window.__crowdface.ready, null, { timeout: 60_000 });
+    await page.click(`#member-list li[data-id="${editedMember}"]`);
+    await page.waitForFunction((id) => document.querySelector("#status").textContent.startsWith(id), editedMember);
+    assert.equal(await page.locator("#undo").isDisabled(), false, "undo history survives a reload");
+    await page.click("#undo");
+    await page.waitForFunction((v) => document.querySelector('.mrow[data-id="ch-ch"] input[type="number"]').value !== v
+      && document.querySelector("#status").textContent.startsWith("saved"), keptWidth);
+    await page.click("#redo");
+    await page.waitForFunction((v) => document.querySelector('.mrow[data-id="ch-ch"] input[type="number"]').value === v
+      && document.querySelector("#status").textContent.startsWith("saved"), keptWidth);
     await width.fill("-5");
     await width.press("Enter");
     await page.waitForFunction(() => document.querySelector("#status").className === "error"
@@ -226,6 +332,27 @@ test("create a crowd, edit a member, export, restart and find the edit", { timeo
     await page.waitForFunction(() => document.querySelector("#body-picture")?.complete
       && document.querySelector("#body-picture").naturalWidth > 100, null, { timeout: 30_000 });
     await page.locator("#body-panel").screenshot({ path: join(artifacts, "studio-body.png") });
+
+    // "Randomize facial measures" off (thesis Fig. E.1): members at their population's mean.
+    await page.click('button[data-tab="new"]');
+    await page.fill('input[name="name"]', "average");
+    await page.fill('input[name="size"]', "4");
+    await page.uncheck('input[name="randomize_faces"]');
+    await page.click("#generate");
+    await page.waitForFunction(() => document.querySelector("#generate-message").textContent === "generated average", null, { timeout: 120_000 });
+    assert.equal(JSON.parse(readFileSync(join(root, "average", "crowd.json"), "utf8")).spec.randomize_faces, false);
+    // A long generation can be cancelled from the page, and leaves no crowd behind.
+    await page.click('button[data-tab="new"]');
+    await page.check('input[name="randomize_faces"]');
+    await page.fill('input[name="name"]', "cancelled");
+    await page.fill('input[name="size"]', "3000");
+    await page.click("#generate");
+    await page.waitForSelector("#cancel-generate:not([hidden])");
+    await page.click("#cancel-generate");
+    await page.waitForFunction(() => document.querySelector('.error[data-field="name"]').textContent.includes("cancelled"), null, { timeout: 60_000 });
+    assert.ok(!existsSync(join(root, "cancelled", "crowd.json")), "a cancelled generation leaves no crowd");
+    assert.equal(await page.locator("#generate").isDisabled(), false);
+    await page.click('button[data-tab="browser"]');
 
     // The server goes away mid-edit: the page says so plainly instead of looking saved.
     await stop(studio);

@@ -1,8 +1,11 @@
-// crowdface studio: new crowd (thesis Fig. E.1), crowd browser (Fig. E.2), landmark editing, gallery.
+// crowdface studio: new crowd (thesis Fig. E.1), crowd browser (Fig. E.2), landmark editing,
+// crowd overview, gallery, downloads.
 // All geometry arrives from the server in millimetres; the scene works in millimetres too.
 import * as THREE from "three";
 import { OrbitControls } from "three/examples/jsm/controls/OrbitControls.js";
-import { GLTFLoader } from "three/examples/jsm/loaders/GLTFLoader.js";
+import { download, fraction, save as saveFile } from "./downloads";
+import { Gallery } from "./gallery";
+import { type Overview, renderOverview } from "./overview";
 
 interface Population { id: string; label: string; age_range: string; ages: Record<string, [number, number]>; citation: string; sexes: string[]; sample_sizes: Record<string, number | null>; }
 interface Norm { mean: number; sd: number; source: string; }
@@ -26,10 +29,15 @@ window.addEventListener("unhandledrejection", (e) => {
 // Test and diagnostics hooks (read by the browser tests).
 const hooks = {
   meshVersion: 0, lastUpdateMs: NaN, lastRenderMs: NaN, positionsSum: 0, ready: false, blendShapes: 0,
-  galleryMembers: [] as string[],
+  galleryMembers: [] as string[], galleryLoads: 0,
   unsaved: (): boolean => false,
   // Where a member's bust appears on the page (client pixels), so a test can click it.
   galleryPoint: (_name: string): { x: number; y: number } | null => null,
+  // The app's own work per slider input event and per redrawn frame (ms): the page stays
+  // responsive when both stay well under a frame (16 ms).
+  inputMs: [] as number[], frameMs: [] as number[],
+  // Wait for each blend-shape frame to be drawn (reads a pixel back) to time input to pixels.
+  measureLatency: new URLSearchParams(location.search).has("debug"),
 };
 (window as unknown as { __crowdface: typeof hooks }).__crowdface = hooks;
 
@@ -51,9 +59,10 @@ async function api<T>(path: string, init?: RequestInit): Promise<T> {
 let currentCrowd = "";
 function showTab(name: string) {
   document.querySelectorAll<HTMLButtonElement>("nav .tab").forEach((b) => b.classList.toggle("active", b.dataset.tab === name));
-  for (const t of ["new", "browser", "gallery"]) $(`#tab-${t}`).hidden = t !== name;
+  for (const t of ["new", "browser", "overview", "gallery"]) $(`#tab-${t}`).hidden = t !== name;
   if (name === "browser") resizeViewer();
-  if (name === "gallery") loadGallery();
+  if (name === "overview") void showOverview();
+  if (name === "gallery") void showGallery();
 }
 document.querySelectorAll<HTMLButtonElement>("nav .tab").forEach((b) => b.addEventListener("click", () => showTab(b.dataset.tab!)));
 
@@ -61,6 +70,7 @@ async function refreshCrowds(select?: string) {
   const state = await api<{ crowds: string[] }>("/api/state");
   const sel = $<HTMLSelectElement>("#crowd-select");
   sel.innerHTML = state.crowds.map((c) => `<option>${c}</option>`).join("");
+  if (!state.crowds.length) sel.innerHTML = '<option value="">none yet</option>';
   if (select) sel.value = select;
   if (sel.value) await openCrowd(sel.value);
 }
@@ -110,27 +120,21 @@ form.addEventListener("submit", async (e) => {
   form.querySelectorAll<HTMLInputElement>("#mix-table input").forEach((i) => { if (Number(i.value)) mix[i.dataset.pop!] = Number(i.value); });
   // Every field is checked by the server, by the same rules as the command line, all at once.
   const request = { name: value("name").trim(), size: Number(value("size")), female: Number(value("female")), mix, sampler: value("sampler"),
-    truncate: Number(value("truncate")), asymmetry: Number(value("asymmetry")), nuance: Number(value("nuance")), ages: value("ages"), solver: value("solver"), seed: Number(value("seed")) };
+    truncate: Number(value("truncate")), asymmetry: Number(value("asymmetry")), nuance: Number(value("nuance")), ages: value("ages"), solver: value("solver"), seed: Number(value("seed")),
+    randomize_faces: (form.elements.namedItem("randomize_faces") as HTMLInputElement).checked };
   const generate = $<HTMLButtonElement>("#generate");
   generate.disabled = true;
   try {
     const { job } = await api<{ job: string }>("/api/crowds", { method: "POST", body: JSON.stringify(request) });
-    $("#generate-progress").hidden = false;
-    for (;;) {
-      const s = await api<{ state: string; messages: string[]; error?: string }>(`/api/jobs/${job}`);
-      $("#generate-message").textContent = s.messages.at(-1) ?? "sampling…";
-      if (s.state === "error" || s.state === "cancelled") {
-        throw Object.assign(new Error(s.error), { body: { errors: { name: `not generated: ${s.error}` } } });
-      }
-      if (s.state === "done") break;
-      await new Promise((r) => setTimeout(r, 250));
+    const s = await followJob(job, $<HTMLProgressElement>("#generate-progress"), $<HTMLButtonElement>("#cancel-generate"),
+      (m) => { $("#generate-message").textContent = m ?? "sampling…"; });
+    if (s.state !== "done") {
+      throw Object.assign(new Error(s.error), { body: { errors: { name: `not generated: ${s.error}` } } });
     }
-    $("#generate-progress").hidden = true;
     $("#generate-message").textContent = `generated ${request.name}`;
     await refreshCrowds(request.name);
     showTab("browser");
   } catch (err) {
-    $("#generate-progress").hidden = true;
     const errors = (err as { body?: { errors?: Record<string, string> } }).body?.errors ?? { name: String(err) };
     for (const [field, message] of Object.entries(errors)) {
       const el = form.querySelector<HTMLElement>(`.error[data-field="${field}"]`) ?? form.querySelector<HTMLElement>('.error[data-field="name"]')!;
@@ -141,6 +145,36 @@ form.addEventListener("submit", async (e) => {
     generate.disabled = false;
   }
 });
+
+// A job on the server (a generation, a crowd's zip): its progress shown in `bar`, `cancel`
+// offered while it runs; resolves with its last state (done, error or cancelled).
+interface Job { state: string; messages: string[]; error?: string; download?: string; filename?: string; bytes?: number; }
+async function followJob(job: string, bar: HTMLProgressElement, cancel: HTMLButtonElement, say: (m: string | undefined) => void): Promise<Job> {
+  bar.hidden = false;
+  bar.removeAttribute("value");
+  cancel.hidden = false;
+  cancel.disabled = false;
+  cancel.onclick = async () => {
+    cancel.disabled = true;
+    say("cancelling at the next batch…");
+    await api(`/api/jobs/${job}`, { method: "DELETE" });
+  };
+  try {
+    for (;;) {
+      const s = await api<Job>(`/api/jobs/${job}`);
+      const last = s.messages.at(-1);
+      say(s.state === "running" ? last : s.error ?? last);
+      const done = fraction(last);
+      if (done !== null) bar.value = done;
+      if (s.state !== "running") return s;
+      await new Promise((r) => setTimeout(r, JOB_POLL_MS));
+    }
+  } finally {
+    bar.hidden = true;
+    cancel.hidden = true;
+  }
+}
+const JOB_POLL_MS = 250; // a job's progress lines come per 128-member batch, about a second apart
 
 // ------------------------------------------------------------------ 3D viewer
 const viewport = $("#viewport");
@@ -218,6 +252,26 @@ let member: MemberView | null = null;
 let edited: Record<string, number> = {};
 const undoStack: Record<string, number>[] = [];
 const redoStack: Record<string, number>[] = [];
+// Each member's undo history lives in the browser's storage, so it survives a reload; the
+// steps are whole sets of requested values (mm), so an undo is one save like any other.
+const HISTORY_STEPS = 50; // a session's worth of edits; older steps are dropped
+const historyKey = () => `crowdface-history:${currentCrowd}:${member?.id}`;
+function restoreHistory() {
+  undoStack.length = 0;
+  redoStack.length = 0;
+  try {
+    const kept = JSON.parse(localStorage.getItem(historyKey()) ?? "null");
+    if (kept && Array.isArray(kept.undo) && Array.isArray(kept.redo)) { undoStack.push(...kept.undo); redoStack.push(...kept.redo); }
+  } catch { /* a history this page cannot read is no history */ }
+}
+function keepHistory() {
+  if (!member) return;
+  undoStack.splice(0, Math.max(0, undoStack.length - HISTORY_STEPS));
+  redoStack.splice(0, Math.max(0, redoStack.length - HISTORY_STEPS));
+  try {
+    localStorage.setItem(historyKey(), JSON.stringify({ undo: undoStack, redo: redoStack }));
+  } catch { /* storage full or refused: the history still works until the page is left */ }
+}
 
 async function openCrowd(name: string) {
   currentCrowd = name;
@@ -235,16 +289,35 @@ function renderMemberList() {
     return words.every((w) => own.some((t) => t === w || (w.length > 2 && t.startsWith(w) && !(w === "male" && t === "female"))));
   };
   const list = $("#member-list");
-  list.innerHTML = crowd.members
-    .filter(matches)
-    .map((m) => `<li data-id="${m.id}" class="${member?.id === m.id ? "selected" : ""}">${m.id} · ${m.sex[0].toUpperCase()} ·${m.age_years === null ? "" : ` ${m.age_years} y ·`} ${m.population}</li>`)
+  const shown = crowd.members.filter(matches);
+  // One tab stop for the list (the open member, else the first): arrows move within it.
+  const focusId = shown.some((m) => m.id === member?.id) ? member!.id : shown[0]?.id;
+  list.innerHTML = shown
+    .map((m) => `<li data-id="${m.id}" role="option" aria-selected="${member?.id === m.id}" tabindex="${m.id === focusId ? 0 : -1}" class="${member?.id === m.id ? "selected" : ""}">${m.id} · ${m.sex[0].toUpperCase()} ·${m.age_years === null ? "" : ` ${m.age_years} y ·`} ${m.population}</li>`)
     .join("");
   // A click on the member already open keeps it as it is (and what was typed into it).
-  list.querySelectorAll<HTMLLIElement>("li").forEach((li) => li.addEventListener("click", () => {
-    if (li.dataset.id !== member?.id || opening) void openMember(li.dataset.id!);
-  }));
+  const choose = (li: HTMLLIElement) => { if (li.dataset.id !== member?.id || opening) void openMember(li.dataset.id!); };
+  list.querySelectorAll<HTMLLIElement>("li").forEach((li) => li.addEventListener("click", () => choose(li)));
+  fillCompareChoices();
 }
 $("#member-filter").addEventListener("input", renderMemberList);
+$("#member-list").addEventListener("keydown", (e) => {
+  const li = (e.target as HTMLElement).closest("li");
+  if (!li) return;
+  const step = { ArrowDown: 1, ArrowUp: -1 }[e.key];
+  if (step) {
+    e.preventDefault();
+    const next = (step > 0 ? li.nextElementSibling : li.previousElementSibling) as HTMLLIElement | null;
+    if (!next) return;
+    li.tabIndex = -1;
+    next.tabIndex = 0;
+    next.focus();
+    void openMember(next.dataset.id!).then(() => (document.querySelector(`#member-list li[data-id="${next.dataset.id}"]`) as HTMLElement | null)?.focus());
+  } else if (e.key === "Enter" || e.key === " ") {
+    e.preventDefault();
+    if (li.dataset.id !== member?.id) void openMember(li.dataset.id!);
+  }
+});
 
 // Opening a member waits on two requests; a member opened meanwhile (a click while the page
 // was still opening the first one) wins, and the older answer is dropped: it would otherwise
@@ -267,9 +340,9 @@ async function openMemberNow(id: string) {
   if (mine !== openRequest) return;
   member = view;
   edited = {};
-  undoStack.length = 0;
-  redoStack.length = 0;
+  restoreHistory();
   refreshUndo();
+  $<HTMLInputElement>("#show-sampled").checked = false;
   setPositions(positions, true);
   directions.clear();
   const lm = member.landmarks;
@@ -279,6 +352,7 @@ async function openMemberNow(id: string) {
   renderMeasurements();
   renderBody();
   renderMemberList();
+  void refreshCompare();
   status(`${member.id}: ${member.sex}, ${member.population}${member.age_years === null ? "" : `, ${member.age_years} years`}`);
   hooks.ready = true;
 }
@@ -300,6 +374,13 @@ function statsText(r: Row, value: number): string {
 }
 const zClass = (z: number) => (Math.abs(z) > 3 ? "z3" : Math.abs(z) > 2 ? "z2" : "");
 $<HTMLInputElement>("#out-of-range").addEventListener("change", () => renderMeasurements());
+$<HTMLInputElement>("#measure-search").addEventListener("input", () => renderMeasurements());
+// Search: every word must be found in the measurement's name, id, landmarks or group.
+function matchesSearch(r: Row): boolean {
+  const words = $<HTMLInputElement>("#measure-search").value.toLowerCase().split(/\s+/).filter(Boolean);
+  const text = `${r.name} ${r.id} ${r.landmarks.join(" ")} ${groupOf(r)}`.toLowerCase();
+  return words.every((w) => text.includes(w));
+}
 
 function renderMeasurements() {
   if (!member) return;
@@ -308,10 +389,13 @@ function renderMeasurements() {
   const byGroup = new Map<string, Row[]>();
   for (const r of member.measurements) {
     if (onlyOut && Math.abs(zOf(r, edited[r.id] ?? r.requested)) <= 2) continue;
+    if (!matchesSearch(r)) continue;
     byGroup.set(groupOf(r), [...(byGroup.get(groupOf(r)) ?? []), r]);
   }
-  if (onlyOut && byGroup.size === 0) {
-    panel.innerHTML = `<p class="hint">Every measurement of ${member.id} is within ±2 SD of its norm.</p>`;
+  if (byGroup.size === 0) {
+    const search = $<HTMLInputElement>("#measure-search").value.trim();
+    panel.innerHTML = `<p class="hint">${search ? `No measurement${onlyOut ? " beyond ±2 SD" : ""} matches “${search.replace(/[<&"]/g, "")}”.`
+      : `Every measurement of ${member.id} is within ±2 SD of its norm.`}</p>`;
     return;
   }
   panel.innerHTML = GROUPS.filter((g) => byGroup.has(g)).map((g) => `<h3>${g}</h3>` + byGroup.get(g)!.map((r) => {
@@ -331,6 +415,9 @@ function renderMeasurements() {
     const id = row.dataset.id!;
     const slider = row.querySelector<HTMLInputElement>('input[type="range"]')!;
     const number = row.querySelector<HTMLInputElement>('input[type="number"]')!;
+    // The blend shape is fetched as soon as the pointer or the focus reaches the row, so it is
+    // there by the time the slider is grabbed.
+    row.addEventListener("pointerenter", () => { void direction(id); });
     slider.addEventListener("pointerdown", () => { void direction(id); });
     slider.addEventListener("focus", () => { void direction(id); });
     const shownRow = member!.measurements.find((m) => m.id === id)!;
@@ -341,9 +428,11 @@ function renderMeasurements() {
       if (zClass(zOf(shownRow, value))) row.classList.add(zClass(zOf(shownRow, value)));
     };
     slider.addEventListener("input", () => {
+      const t0 = performance.now();
       number.value = Number(slider.value).toFixed(1);
       restate(Number(slider.value));
-      change(id, Number(slider.value), false);
+      void change(id, Number(slider.value), false);
+      hooks.inputMs.push(performance.now() - t0);
     });
     slider.addEventListener("change", () => change(id, Number(slider.value), true));
     number.addEventListener("change", () => {
@@ -453,23 +542,41 @@ async function change(id: string, value: number, commit: boolean) {
   // slider is grabbed): instant, client-side. The exact solve runs when the value is saved.
   const dir = directions.get(directionKey(id));
   if (dir && dir.length === committed.length) {
-    const row0 = member.measurements.find((r) => r.id === id)!;
-    const delta = value - row0.requested;
-    const out = new Float32Array(committed.length);
-    for (let i = 0; i < out.length; i++) out[i] = committed[i] + dir[i] * delta;
-    setPositions(out);
-    reportLatency(t0);
+    // Input events come faster than frames: the face is redrawn once per frame, with the
+    // latest value, so no input waits on a redraw.
+    blend = { dir, delta: value - row.requested, t0: blend?.t0 ?? t0 };
+    if (blendFrame === null) blendFrame = requestAnimationFrame(drawBlend);
     return;
   }
   pendingPreview = { values: { ...edited }, t0 };
   if (!previewInFlight) await flushPreview();
 }
 
-// Input-to-pixels latency: reading one pixel back waits until the frame is really drawn.
+let blend: { dir: Float32Array; delta: number; t0: number } | null = null;
+let blendFrame: number | null = null;
+const blended = { positions: new Float32Array(0) };
+function drawBlend() {
+  blendFrame = null;
+  if (!blend) return;
+  const { dir, delta, t0 } = blend;
+  blend = null;
+  const start = performance.now();
+  if (blended.positions.length !== committed.length) blended.positions = new Float32Array(committed.length);
+  const out = blended.positions;
+  for (let i = 0; i < out.length; i++) out[i] = committed[i] + dir[i] * delta;
+  setPositions(out);
+  hooks.frameMs.push(performance.now() - start);
+  reportLatency(t0);
+}
+
+// Input-to-pixels latency. With measureLatency, reading one pixel back waits until the frame
+// is really drawn (it stalls the page on a software renderer, so only when asked).
 const pixel = new Uint8Array(4);
 function reportLatency(t0: number) {
-  const gl = renderer.getContext();
-  gl.readPixels(0, 0, 1, 1, gl.RGBA, gl.UNSIGNED_BYTE, pixel);
+  if (hooks.measureLatency) {
+    const gl = renderer.getContext();
+    gl.readPixels(0, 0, 1, 1, gl.RGBA, gl.UNSIGNED_BYTE, pixel);
+  }
   hooks.lastUpdateMs = performance.now() - t0;
   // The latency readout is a developer's tool: shown only with ?debug in the address.
   if (new URLSearchParams(location.search).has("debug")) $("#update-ms").textContent = `update ${hooks.lastUpdateMs.toFixed(0)} ms`;
@@ -514,7 +621,6 @@ async function save(values: Record<string, number>, rebuildPanel = true) {
   for (const [k, v] of Object.entries(sent)) if (edited[k] === v) delete edited[k];
   for (const k of Object.keys(answer.limited ?? {})) delete edited[k];  // show what was stored
   await refreshMesh(rebuildPanel || limited.length > 0);
-  refreshUndo();
   status(limited.length ? `saved ${member.id}; ${limited.join("; ")}` : `saved ${member.id} to crowd.json`);
 }
 async function refreshMesh(rebuildPanel = true) {
@@ -523,11 +629,15 @@ async function refreshMesh(rebuildPanel = true) {
   directions.clear();
   renderLandmarks();
   if (rebuildPanel) { renderMeasurements(); renderBody(); }
+  refreshUndo();
+  $<HTMLInputElement>("#show-sampled").checked = false;
+  void refreshCompare();
 }
 // Undo and Redo are enabled only when there is something to undo or redo.
 function refreshUndo() {
   $<HTMLButtonElement>("#undo").disabled = undoStack.length === 0;
   $<HTMLButtonElement>("#redo").disabled = redoStack.length === 0;
+  keepHistory();
 }
 // Ctrl+Z / Ctrl+Shift+Z (and Ctrl+Y), except where a text field has its own undo.
 document.addEventListener("keydown", (e) => {
@@ -564,22 +674,106 @@ $("#reroll").addEventListener("click", async () => {
   await refreshMesh();
   status(`re-rolled ${member.id}, ${locks.size} measurements locked`);
 });
-for (const fmt of ["obj", "glb"]) {
-  $(`#export-${fmt}`).addEventListener("click", async () => {
-    if (!currentCrowd) { status("open or generate a crowd first: there is nothing to export", "error"); return; }
-    const button = $<HTMLButtonElement>(`#export-${fmt}`);
-    button.disabled = true;
-    status(`exporting ${fmt.toUpperCase()}…`, "busy");
-    try {
-      const out = await api<{ written: string[] }>(`/api/crowds/${currentCrowd}/export`, { method: "POST", body: JSON.stringify({ formats: [fmt] }) });
-      status(`exported ${out.written.length} files (${fmt.toUpperCase()}) into the crowd's folder on the server`);
-    } catch (err) {
-      status(`export failed: ${(err as Error).message}`, "error");
-    } finally {
-      button.disabled = false;
-    }
-  });
+// ------------------------------------------------------------------ downloads
+// The member as the command line's export writes it (the crowd's solver, region, rig), as a
+// file in the browser's downloads.
+$("#download-member").addEventListener("click", async () => {
+  if (!member) { status("open or generate a crowd first: there is nothing to download", "error"); return; }
+  const format = $<HTMLSelectElement>("#member-format").value;
+  const button = $<HTMLButtonElement>("#download-member");
+  button.disabled = true;
+  status(`making ${member.id}'s ${format.toUpperCase()}…`, "busy");
+  try {
+    const bytes = await download(`/api/crowds/${currentCrowd}/members/${member.id}/download?format=${format}`, `${currentCrowd}-${member.id}.${format === "glb" ? "glb" : "zip"}`);
+    status(`downloaded ${member.id} as ${format.toUpperCase()} (${(bytes / 1024).toFixed(0)} KB)`);
+  } catch (err) {
+    status(`download failed: ${(err as Error).message}`, "error");
+  } finally {
+    button.disabled = false;
+  }
+});
+// The whole crowd as one zip, made by a job on the server (with progress, and a cancel).
+$("#download-crowd").addEventListener("click", async () => {
+  if (!currentCrowd) { status("open or generate a crowd first: there is nothing to download", "error"); return; }
+  const button = $<HTMLButtonElement>("#download-crowd");
+  const formats = $<HTMLSelectElement>("#crowd-formats").value.split(",");
+  button.disabled = true;
+  try {
+    const { job } = await api<{ job: string }>(`/api/crowds/${currentCrowd}/download`, { method: "POST", body: JSON.stringify({ formats }) });
+    const s = await followJob(job, $<HTMLProgressElement>("#download-progress"), $<HTMLButtonElement>("#cancel-download"),
+      (m) => status(`zipping ${currentCrowd}: ${m ?? "starting…"}`, "busy"));
+    if (s.state !== "done") throw new Error(s.error ?? s.state);
+    saveFile(s.download!, s.filename!);
+    status(`downloading ${s.filename} (${(s.bytes! / 2 ** 20).toFixed(1)} MB)`);
+  } catch (err) {
+    status(`crowd download failed: ${(err as Error).message}`, "error");
+  } finally {
+    button.disabled = false;
+  }
+});
+
+// ------------------------------------------------------------------ compare
+// Before and after: the face as sampled, before any edit, while the box is ticked.
+$<HTMLInputElement>("#show-sampled").addEventListener("change", async (e) => {
+  if (!member) return;
+  if (!(e.target as HTMLInputElement).checked) { setPositions(committed); status(`${member.id} as edited`); return; }
+  const res = await fetch(`/api/crowds/${currentCrowd}/members/${member.id}/mesh?sampled=true`);
+  if (!res.ok) { status(`the sampled face could not be shown (${res.status})`, "error"); return; }
+  setPositions(await res.arrayBuffer());
+  status(`${member.id} as sampled, before any edit: untick "before edits" to return`);
+});
+// Two members side by side: the other one to the right, the measures that differ listed.
+const compareGeometry = new THREE.BufferGeometry();
+const compareMesh = new THREE.Mesh(compareGeometry, new THREE.MeshStandardMaterial({ color: 0xc9a791, roughness: 0.65, side: THREE.DoubleSide }));
+compareMesh.visible = false;
+scene.add(compareMesh);
+function fillCompareChoices() {
+  const sel = $<HTMLSelectElement>("#compare-with");
+  const kept = sel.value;
+  sel.innerHTML = '<option value="">nobody</option>' + (crowd?.members ?? []).filter((m) => m.id !== member?.id)
+    .map((m) => `<option value="${m.id}">${m.id} · ${m.sex[0].toUpperCase()} · ${m.population}</option>`).join("");
+  sel.value = crowd?.members.some((m) => m.id === kept && m.id !== member?.id) ? kept : "";
 }
+$<HTMLSelectElement>("#compare-with").addEventListener("change", () => { void refreshCompare(true); });
+let compareRequest = 0;
+async function refreshCompare(announce = false) {
+  const other = $<HTMLSelectElement>("#compare-with").value;
+  const panel = $("#compare-panel");
+  const mine = ++compareRequest;
+  if (!other || !member || other === member.id) {
+    panel.hidden = true;
+    if (compareMesh.visible) {
+      compareMesh.visible = false;
+      target.x = 0;
+      viewFrom(0);
+    }
+    return;
+  }
+  const [view, res] = await Promise.all([api<MemberView>(`/api/crowds/${currentCrowd}/members/${other}`),
+    fetch(`/api/crowds/${currentCrowd}/members/${other}/mesh`)]);
+  const positions = new Float32Array(await res.arrayBuffer());
+  if (mine !== compareRequest || !member) return;
+  compareGeometry.setIndex(geometry.getIndex());
+  compareGeometry.setAttribute("position", new THREE.BufferAttribute(positions, 3));
+  compareGeometry.computeVertexNormals();
+  geometry.computeBoundingBox();
+  const width = geometry.boundingBox!.max.x - geometry.boundingBox!.min.x;
+  compareMesh.position.x = width * COMPARE_GAP;
+  compareMesh.visible = true;
+  target.x = compareMesh.position.x / 2;
+  viewFrom(0);
+  const theirs = new Map(view.measurements.map((r) => [r.id, r.requested]));
+  const rows = member.measurements.map((r) => ({ r, d: (theirs.get(r.id) ?? r.requested) - r.requested }))
+    .filter(({ d }) => Math.abs(d) >= COMPARE_MIN_MM).sort((a, b) => Math.abs(b.d) / b.r.norm.sd - Math.abs(a.d) / a.r.norm.sd);
+  panel.hidden = false;
+  panel.innerHTML = `<h3>${member.id} (left) and ${other} (right): ${rows.length} of ${member.measurements.length} measurements differ by ${COMPARE_MIN_MM} mm or more</h3>
+    <table><thead><tr><th>measurement</th><th>${member.id}</th><th>${other}</th><th>difference</th></tr></thead><tbody>` +
+    rows.map(({ r, d }) => `<tr data-id="${r.id}"><td>${r.name}</td><td>${r.requested.toFixed(1)}</td><td>${(r.requested + d).toFixed(1)}</td>
+      <td>${d > 0 ? "+" : ""}${d.toFixed(1)} mm (${d > 0 ? "+" : ""}${(d / r.norm.sd).toFixed(1)} SD)</td></tr>`).join("") + "</tbody></table>";
+  if (announce) status(`comparing ${member.id} with ${other}: ${rows.length} measurements differ`);
+}
+const COMPARE_GAP = 1.15; // the other bust stands this many bust widths to the right
+const COMPARE_MIN_MM = 0.1; // below the slider's step, two values read the same
 
 // ------------------------------------------------------------------ direct landmark editing (thesis 3.2)
 const raycaster = new THREE.Raycaster();
@@ -626,80 +820,48 @@ renderer.domElement.addEventListener("pointerup", async () => {
   status(`moved ${name}; the measurements that use it followed`);
 });
 
-// ------------------------------------------------------------------ gallery (the thesis's museum of busts)
-let galleryRenderer: THREE.WebGLRenderer | null = null;
-async function loadGallery() {
-  if (!currentCrowd) return;
-  const host = $("#gallery-view");
-  const w = host.clientWidth || 800, h = host.clientHeight || 500;
-  if (!galleryRenderer) {
-    galleryRenderer = new THREE.WebGLRenderer({ antialias: true, preserveDrawingBuffer: true });
-    host.appendChild(galleryRenderer.domElement);
-  }
-  const gRenderer = galleryRenderer;
-  gRenderer.setSize(w, h);
-  const gScene = new THREE.Scene();
-  gScene.background = new THREE.Color(0xddd6cf);
-  gScene.add(new THREE.HemisphereLight(0xffffff, 0x886655, 1.4));
-  const sun = new THREE.DirectionalLight(0xffffff, 1.4);
-  sun.position.set(-2, 4, 5);
-  gScene.add(sun);
-  const gCamera = new THREE.PerspectiveCamera(35, w / h, 0.01, 100);
-  const gControls = new OrbitControls(gCamera, gRenderer.domElement);
-  const gltf = await new GLTFLoader().loadAsync(`/api/crowds/${currentCrowd}/gallery.glb?t=${Date.now()}`);
-  // The gallery's own materials: each member's skin tone and irises, as every engine shows them.
-  gScene.add(gltf.scene);
-  const box = new THREE.Box3().setFromObject(gltf.scene);
-  const centre = box.getCenter(new THREE.Vector3());
-  gCamera.position.set(centre.x, centre.y + 0.4, box.max.z + 1.2 + box.getSize(new THREE.Vector3()).x * 0.6);
-  gControls.target.copy(centre);
-  gControls.update();
-  const draw = () => gRenderer.render(gScene, gCamera);
-  gControls.addEventListener("change", draw);
-  draw();
-  // One top-level node per member, named by its id; or, in a large crowd's gallery, one per
-  // cluster of similar members, its shared bust instanced at each of them (extras.members, in
-  // instance order: GLTFLoader makes each part an InstancedMesh).
-  const busts = [...gltf.scene.children];
-  const membersOf = (node: THREE.Object3D): string[] => node.userData.members ?? [node.name];
-  hooks.galleryMembers = busts.flatMap(membersOf);
-  const centreOf = (name: string): THREE.Vector3 | null => {
-    const node = busts.find((o) => membersOf(o).includes(name));
-    if (!node) return null;
-    if (!node.userData.members) return new THREE.Box3().setFromObject(node).getCenter(new THREE.Vector3());
-    const k = node.userData.members.indexOf(name);
-    const box = new THREE.Box3();
-    node.traverse((o) => {
-      if (!(o instanceof THREE.InstancedMesh)) return;
-      const m = new THREE.Matrix4();
-      o.getMatrixAt(k, m);
-      o.geometry.computeBoundingBox();
-      box.union(o.geometry.boundingBox!.clone().applyMatrix4(m).applyMatrix4(o.matrixWorld));
-    });
-    return box.getCenter(new THREE.Vector3());
-  };
-  hooks.galleryPoint = (name: string) => {
-    const centre = centreOf(name);
-    if (!centre) return null;
-    const p = centre.project(gCamera);
-    const rect = gRenderer.domElement.getBoundingClientRect();
-    return { x: rect.left + ((p.x + 1) / 2) * rect.width, y: rect.top + ((1 - p.y) / 2) * rect.height };
-  };
-  gRenderer.domElement.onclick = async (e: MouseEvent) => {
-    const rect = gRenderer.domElement.getBoundingClientRect();
-    const ray = new THREE.Raycaster();
-    ray.setFromCamera(new THREE.Vector2(((e.clientX - rect.left) / rect.width) * 2 - 1, -((e.clientY - rect.top) / rect.height) * 2 + 1), gCamera);
-    const hit = ray.intersectObject(gltf.scene, true)[0];
-    if (!hit) return;
-    // Up to the member's own node (a bust's parts are child meshes of it, named after it).
-    let node: THREE.Object3D | null = hit.object;
-    while (node && !busts.includes(node)) node = node.parent;
-    if (!node) return;
-    const name = node.userData.members ? node.userData.members[hit.instanceId ?? 0] : node.name;
-    showTab("browser");
-    await openMember(name);
-  };
+// ------------------------------------------------------------------ overview
+// One measurement across the crowd: every member a dot against its norm; click one to open it.
+async function showOverview() {
+  const host = $("#overview-plot");
+  if (!currentCrowd || !member) { host.innerHTML = '<p class="hint">Open or generate a crowd first.</p>'; return; }
+  const sel = $<HTMLSelectElement>("#overview-measure");
+  const choices = [...member.measurements.map((r) => [r.id, `${r.name} (mm)`]), ...(member.body?.measures ?? []).map((r) => [r.id, `body: ${r.name} (${r.unit})`])];
+  const kept = sel.value;
+  sel.innerHTML = choices.map(([id, label]) => `<option value="${id}">${label}</option>`).join("");
+  sel.value = choices.some(([id]) => id === kept) ? kept : choices[0][0];
+  const data = await api<Overview>(`/api/crowds/${currentCrowd}/overview?measure=${encodeURIComponent(sel.value)}`);
+  renderOverview(host, data, (id) => { showTab("browser"); void openMember(id); });
+  const beyond = data.members.filter((m) => Math.abs(m.z) > 2).length;
+  status(`${data.measure.name}: ${data.members.length} members, ${beyond} beyond ±2 SD of their norm`);
 }
+$<HTMLSelectElement>("#overview-measure").addEventListener("change", () => { void showOverview(); });
+
+// ------------------------------------------------------------------ gallery (the thesis's museum of busts)
+let gallery: Gallery | null = null;
+async function showGallery() {
+  if (!currentCrowd || !crowd) return;
+  gallery ??= new Gallery($("#gallery-view"), (id) => { showTab("browser"); void openMember(id); });
+  const popSel = $<HTMLSelectElement>("#gallery-population");
+  const pops = [...new Set(crowd.members.map((m) => m.population))].sort();
+  const keptPop = popSel.value;
+  popSel.innerHTML = '<option value="">all</option>' + pops.map((p) => `<option>${p}</option>`).join("");
+  popSel.value = pops.includes(keptPop) ? keptPop : "";
+  status(`loading ${currentCrowd}'s gallery…`, "busy");
+  try {
+    await gallery.show(currentCrowd, crowd.members, { population: popSel.value, sex: $<HTMLSelectElement>("#gallery-sex").value });
+  } catch (err) {
+    status(String((err as Error).message), "error");
+    return;
+  }
+  hooks.galleryMembers = gallery.visible();
+  hooks.galleryLoads = gallery.loads;
+  hooks.galleryPoint = (id: string) => gallery!.pointOf(id);
+  $("#gallery-count").textContent = `${hooks.galleryMembers.length} of ${crowd.members.length} members`;
+  status(`${currentCrowd}'s gallery: ${hooks.galleryMembers.length} members`);
+}
+for (const id of ["#gallery-population", "#gallery-sex"]) $(id).addEventListener("change", () => { void showGallery(); });
+window.addEventListener("resize", () => gallery?.resize());
 
 // ------------------------------------------------------------------ start
 (async () => {
