@@ -134,6 +134,11 @@ def generate(
                                                       "the records have them; each population must cover them "
                                                       "(`crowdface populations` lists its ages). Default: each "
                                                       "population's own adults."),
+        mean_faces: bool = typer.Option(False, "--mean-faces", help="Every member's facial measurements at its "
+                                                                    "population's mean for its sex and age (the "
+                                                                    "thesis's \"Randomize facial measures: Off\"); "
+                                                                    "sexes, populations, ages and bodies are drawn "
+                                                                    "as ever."),
         solver: str = typer.Option("joint", help="Landmark solver: joint (default) or thesis."),
         no_meshes: bool = typer.Option(False, "--no-meshes", help="Only crowd.json and measurements.csv."),
         formats: str = typer.Option("obj,glb", help="Mesh formats to write, comma-separated: obj, glb, usd "
@@ -201,7 +206,8 @@ def generate(
         raise CrowdfaceError("--base-mesh and --landmarks go together (a mesh OBJ and its landmark file)")
     spec = CrowdSpec(name=name or out.resolve().name, size=size, female_percent=female, mix=parse_mix(mix),
                      seed=seed, sampler=sampler, truncate_sd=truncate, asymmetry=asymmetry, nuance=nuance,
-                     palette=read_palette(palette), ages=None if ages is None else parse_ages(ages))
+                     palette=read_palette(palette), ages=None if ages is None else parse_ages(ages),
+                     randomize_faces=not mean_faces)
     morph_groups = None if morphs is None else [m.strip().lower() for m in morphs.split(",") if m.strip()]
     with reporter("none" if quiet else progress) as show:
         _crowd, summary = generate_crowd(spec, out, force=force, meshes=not no_meshes, formats=fmt, solver=solver,

@@ -12,7 +12,9 @@ each taken as its norm's source defines it). Its arrays are read-only: a read ne
 crowd.json, format `crowdface-crowd/4` (format 3 loads as a crowd without bodies; formats 1
 and 2 through a migration: their faces are solved from their requested values, under today's
 definitions and norms):
-- `spec`: name, size, female_percent, mix (percent), seed, sampler, truncate_sd;
+- `spec`: name, size, female_percent, mix (percent), seed, sampler, truncate_sd, asymmetry,
+  palette, nuance, ages and randomize_faces (false: every face is its group's mean at its
+  age; files from before it have none and load as true);
 - `faces`: solver, head_only and region, and once meshes are exported: mesh_dir, formats,
   per format its unit, landmark file and vertical offset (mm), and the accuracy (mm);
 - `base_mesh`: `default: true` (MakeHuman's mesh in the installed anny wheel and the landmark
@@ -175,6 +177,9 @@ class CrowdSpec:
     # Whole years, inclusive (anthropometry.ages); None: each population's own adults, at the
     # ages its records have them.
     ages: tuple[int, int] | None = None
+    # False: every member's face is its population's mean for its sex and age (the thesis's
+    # "Randomize facial measures: Off"); sexes, populations, ages and bodies are drawn as ever.
+    randomize_faces: bool = True
 
     def __post_init__(self):
         """What a request is on its own; what it asks of the populations is `request_errors`'s."""
@@ -196,6 +201,8 @@ class CrowdSpec:
             object.__setattr__(self, "ages", valid_ages(self.ages))
         if not (isinstance(self.female_percent, (int, float)) and np.isfinite(self.female_percent)):
             raise CrowdfaceError(f"the share of women must be a finite percentage, got {self.female_percent}")
+        if not isinstance(self.randomize_faces, bool):
+            raise CrowdfaceError(f"randomize_faces must be true or false, got {self.randomize_faces!r}")
 
     def as_json(self) -> dict:
         return {**asdict(self), "palette": self.palette.as_json()}
@@ -207,7 +214,9 @@ class CrowdSpec:
                    sampler=str(doc.get("sampler", "gaussian")), truncate_sd=float(doc.get("truncate_sd", 3.0)),
                    asymmetry=float(doc.get("asymmetry", 1.0)), palette=Palette.from_json(doc.get("palette")),
                    nuance=float(doc.get("nuance", 1.0)),
-                   ages=None if doc.get("ages") is None else tuple(int(v) for v in doc["ages"]))
+                   ages=None if doc.get("ages") is None else tuple(int(v) for v in doc["ages"]),
+                   # As written (a non-bool is refused by name); crowds from before it were randomized.
+                   randomize_faces=doc.get("randomize_faces", True))
 
 
 @dataclass(frozen=True)

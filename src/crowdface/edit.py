@@ -194,7 +194,8 @@ def _as_drawn(crowd: Crowd, i: int, landmarks: np.ndarray, values: np.ndarray, *
 
 
 def _sampler(crowd: Crowd, sampler: str | None = None) -> CrowdSampler:
-    """The crowd's own sampler (or `sampler`, with the crowd's seed, truncation and asymmetry)."""
+    """The crowd's own sampler (or `sampler`, with the crowd's seed, truncation, asymmetry and
+    randomize_faces)."""
     pops = load_populations()
     missing = sorted(pid for pid in crowd.populations if pid not in pops)
     if missing:
@@ -210,7 +211,7 @@ def _sampler(crowd: Crowd, sampler: str | None = None) -> CrowdSampler:
     sampler = sampler or spec.sampler
     return CrowdSampler(spec.size, spec.female_percent, spec.mix, spec.seed, sampler, crowd.base_values, pops,
                         spec.truncate_sd, structure=crowd.engine.landmark_structure if sampler == "gaussian" else None,
-                        asymmetry=spec.asymmetry, ages=spec.ages)
+                        asymmetry=spec.asymmetry, ages=spec.ages, randomize_faces=spec.randomize_faces)
 
 
 def _landmark_model(crowd: Crowd, i: int):
@@ -247,12 +248,16 @@ def reroll_member(crowd: Crowd, member_id: str, locked: list[str]) -> Crowd:
     """Draw the member anew (a fresh, reproducible stream per re-roll). Locked measurements
     keep their values: in landmark space the fresh draw is conditioned on them (what they
     imply for the rest follows, as in the population: a locked long face brings its
-    correlated measures along), then the joint solver meets them exactly."""
+    correlated measures along), then the joint solver meets them exactly.
+
+    In a crowd whose faces are not randomized (CrowdSpec.randomize_faces false) the face comes
+    back as its population's mean for its sex and age, edits and locks notwithstanding: there
+    is no draw to keep a value against. Its body and nuance are drawn anew, as in any re-roll."""
     i = crowd.index_of(member_id)
     for mid in locked:
         crowd.mset.get(mid)
     rerolls = int(crowd.rerolls[i]) + 1
-    keep = np.isin(crowd.measurement_ids, locked)
+    keep = np.isin(crowd.measurement_ids, locked) & crowd.spec.randomize_faces
     if crowd.spec.sampler == "gaussian" and keep.any():
         model = _landmark_model(crowd, i)
         age = crowd.ages[i:i + 1]

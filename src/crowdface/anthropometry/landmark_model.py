@@ -421,6 +421,17 @@ class LandmarkModel:
                 X[..., idx, :] = centre + (X[..., idx, :] - centre) * (1 + sign * a[..., r, None, None] / 2)
         return X
 
+    def mean_faces(self, ages: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The mean face at each age (N,) years (NaN: the reference age): landmarks (N, L, 3) mm
+        and their measurements (N, M) mm, with every factor and every region's asymmetry at
+        zero (each side keeps the population's own side mean). Its values are a configuration's,
+        so they agree with one another as a draw's do; on the measured norms they are within
+        0.04 SD of the norms' means (3DFN's sto-sl: 0.03 SD), where the model's sample meets them
+        to about 0.01 SD: the rest is the chords' curvature over the spread."""
+        ages = np.asarray(ages, dtype=float)
+        K, R = self.G.shape[1], len(self.regions[0])
+        return self.configurations(np.zeros((len(ages), K)), np.zeros((len(ages), R)), self.age_shift(ages))
+
     def draw(self, streams: MemberStreams, block: int = 0) -> tuple[np.ndarray, np.ndarray]:
         """Members' factor draws z (N, K) and region asymmetries a (N, R): block `block` of
         each member's own stream (draw t of a member is its block t)."""

@@ -9,6 +9,10 @@ Samplers (values in mm):
 - `gaussian` (default): a multivariate normal per population and sex in *landmark space*
   (see anthropometry.landmark_model): a member is a landmark configuration, and its values
   are that configuration's measurements, taken as each norm's source defined them.
+
+With `randomize_faces` off (the thesis's "Randomize facial measures: Off", Fig. E.1) every
+member's face is its sampler's mean for its population, sex and age instead of a draw; its
+sex, population and age are drawn as ever, so they are those of the randomized crowd.
 """
 
 from __future__ import annotations
@@ -183,12 +187,22 @@ class ThesisModel:
                 high.append(base_values[m.id] * float(np.mean([pim[i] for i in ids])))
         return cls(mset, np.array(low), np.array(high))
 
+    def _at_age(self, values: np.ndarray, age: float) -> np.ndarray:
+        """Values at the records' own age moved to a member aged `age` (NaN: unchanged)."""
+        if self.age_response is not None and np.isfinite(age) and np.isfinite(self.reference_age):
+            return values + self.age_response * (age - self.reference_age)
+        return values
+
+    def mean(self, age: float = float("nan")) -> np.ndarray:
+        """The thesis's average member at `age`: the middle of every range, which is the norm's
+        mean where it has data and the base value elsewhere (a region's mean RPDM and RPIM
+        average to 1); each side of a pair at its own middle, with no asymmetry drawn."""
+        return self._at_age((self.low + self.high) / 2, age)
+
     def sample(self, rng: np.random.Generator, age: float = float("nan")) -> np.ndarray:
         # Thesis 3.1.4.3.1: split each range in three, pick one (2/9, 5/9, 2/9), uniform inside.
         band = rng.choice(3, size=len(self.low), p=THESIS_RANGE_P)
-        values = self.low + (self.high - self.low) / 3 * (band + rng.random(len(self.low)))
-        if self.age_response is not None and np.isfinite(age) and np.isfinite(self.reference_age):
-            values = values + self.age_response * (age - self.reference_age)
+        values = self._at_age(self.low + (self.high - self.low) / 3 * (band + rng.random(len(self.low))), age)
         # Thesis 3.1.4.4: per region a percentage-of-asymmetry range [lo, hi], lo < 0 < hi,
         # inside +/- 5 %; per pair a draw from it; its sign picks the larger side, and the
         # other side is set to the larger one reduced by that percentage.
@@ -259,13 +273,15 @@ class MemberDraw:
 class CrowdSampler:
     """Samples members of one crowd request; models are built once per population and sex.
 
-    The gaussian sampler needs the base mesh's `structure` (its landmarks, symmetry and eyes)."""
+    The gaussian sampler needs the base mesh's `structure` (its landmarks, symmetry and eyes).
+    Without `randomize_faces` every member's face is its model's mean at its age (see the
+    module's docstring); so is every re-roll's."""
 
     def __init__(self, size: int, female_percent: float, mix: dict[str, float], seed: int,
                  sampler: str, base_values: dict[str, float], pops: dict[str, Population],
                  truncate_sd: float = 3.0, mset: MeasurementSet | None = None,
                  structure: LandmarkStructure | None = None, asymmetry: float = 1.0,
-                 ages: tuple[int, int] | None = None):
+                 ages: tuple[int, int] | None = None, randomize_faces: bool = True):
         if sampler not in SAMPLERS:
             raise CrowdfaceError(f"unknown sampler '{sampler}' (use {' or '.join(SAMPLERS)})")
         if not (np.isfinite(truncate_sd) and truncate_sd > 0):
@@ -282,6 +298,7 @@ class CrowdSampler:
         self.table = demographics(size, female_percent, mix, self.seed)
         self.base_values, self.pops, self.structure = base_values, pops, structure
         self.asymmetry = float(asymmetry)  # 1: the thesis's +/- 5 % per region; 0: none
+        self.randomize_faces = bool(randomize_faces)
         self._models: dict[tuple[str, str], object] = {}
 
     def model(self, pop_id: str, sex: str):
@@ -308,7 +325,8 @@ class CrowdSampler:
         return ages.draw(self.seed, indices, self.ages).astype(float)
 
     def member(self, index: int, stream: int = MEASURE_STREAM) -> MemberDraw:
-        """Member `index`; another `stream` re-rolls it reproducibly (the studio's re-roll)."""
+        """Member `index`; another `stream` re-rolls it reproducibly (the studio's re-roll; without
+        `randomize_faces`, the same mean face again)."""
         return self.members([index], stream)[0]
 
     def members(self, indices=None, stream: int = MEASURE_STREAM) -> list[MemberDraw]:
@@ -325,9 +343,14 @@ class CrowdSampler:
             ages = self.member_ages(pop_id, sex, members)
             if isinstance(model, ThesisModel):
                 for i, age in zip(members, ages):
-                    out[i] = MemberDraw(i, sex, pop_id, model.sample(member_rng(self.seed, i, stream), age), age=age)
+                    values = model.sample(member_rng(self.seed, i, stream), age) if self.randomize_faces \
+                        else model.mean(age)
+                    out[i] = MemberDraw(i, sex, pop_id, values, age=age)
                 continue
-            X, values = model.sample_batch(MemberStreams(self.seed, members, stream), ages)
+            if self.randomize_faces:
+                X, values = model.sample_batch(MemberStreams(self.seed, members, stream), ages)
+            else:
+                X, values = model.mean_faces(ages)
             for k, i in enumerate(members):
                 out[i] = MemberDraw(i, sex, pop_id, values[k], X[k], ages[k])
         return [out[i] for i in indices]

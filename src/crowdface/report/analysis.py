@@ -7,6 +7,11 @@ correlations against the population's; plausibility (measures within +/- 3 SD, p
 indices against the ranges their norms imply, folds, eyeball-lid penetration, smoothness);
 diversity (nearest neighbours in measurement z-space and in mm over the head, the closest
 pair, and the thesis sampler against the gaussian one on the same request).
+
+A crowd of mean faces (CrowdSpec.randomize_faces false) has no spread of facial measures:
+its fidelity is each group's mean face against its norms' means, and the statistics of a
+spread (SD ratios, Kolmogorov-Smirnov, correlations with or of facial measures, their
+trends with age) are left out rather than divided by a zero SD.
 """
 
 from __future__ import annotations
@@ -84,6 +89,8 @@ def accuracy(data: CrowdData) -> list[dict]:
 
 
 def fidelity(data: CrowdData) -> list[dict]:
+    """Per group and measure, the crowd against its norm; for mean faces, their mean alone."""
+    randomized = data.crowd.spec.randomize_faces
     rows = []
     for group, norms in data.norms.items():
         idx = [i for i, g in enumerate(data.groups) if g == group]
@@ -93,15 +100,19 @@ def fidelity(data: CrowdData) -> list[dict]:
         for k, mid in enumerate(data.mset.ids):
             mean, sd = float(norms.mean[k]), float(norms.sd[k])
             x = X[:, k]
-            rows.append({"population": group[0], "sex": group[1], "measure": mid, "n": len(idx),
-                         "derived": bool(norms.derived[k]), "norm_mean_mm": mean, "norm_sd_mm": sd,
-                         "crowd_mean_mm": float(x.mean()), "crowd_sd_mm": float(x.std(ddof=1)),
-                         "mean_diff_sd": float((x.mean() - mean) / sd), "sd_ratio": float(x.std(ddof=1) / sd),
-                         "ks": float(stats.kstest(x, "norm", args=(mean, sd)).statistic)})
+            row = {"population": group[0], "sex": group[1], "measure": mid, "n": len(idx),
+                   "derived": bool(norms.derived[k]), "norm_mean_mm": mean, "norm_sd_mm": sd,
+                   "crowd_mean_mm": float(x.mean()), "mean_diff_sd": float((x.mean() - mean) / sd)}
+            if randomized:
+                row.update(crowd_sd_mm=float(x.std(ddof=1)), sd_ratio=float(x.std(ddof=1) / sd),
+                           ks=float(stats.kstest(x, "norm", args=(mean, sd)).statistic))
+            rows.append(row)
     return rows
 
 
 def correlation_fidelity(data: CrowdData) -> list[dict]:
+    if not data.crowd.spec.randomize_faces:  # mean faces: constant columns have no correlation
+        return []
     pops = load_populations()
     rows = []
     for group in data.norms:
@@ -192,15 +203,19 @@ def body_fidelity(crowd: Crowd, meshes: np.ndarray) -> dict:
         if len(idx) < CORRELATION_MIN_MEMBERS or population not in pops:
             continue
         head_ids, R, source = body_correlation(pops[population], sex, crowd.measurement_ids, pops)
+        nb = len(BODY_IDS)
+        # Mean faces are one head per age: only the bodies' own correlations can be compared.
+        head_ids = head_ids if crowd.spec.randomize_faces else []
         values = np.c_[X, crowd.requested[idx][:, [column[h] for h in head_ids]]]
         crowd_R = np.corrcoef(values, rowvar=False)
-        nb = len(BODY_IDS)
-        head_body = np.abs(crowd_R[:nb, nb:] - R[:nb, nb:])
+        head_body = np.abs(crowd_R[:nb, nb:] - R[:nb, nb:nb + len(head_ids)])
         body_body = np.abs(crowd_R[:nb, :nb] - R[:nb, :nb])[np.triu_indices(nb, 1)]
-        corr_rows.append({"population": population, "sex": sex, "n": len(idx), "source": source,
-                          "head_body_mean_abs_diff": float(head_body.mean()) if head_body.size else 0.0,
-                          "body_body_mean_abs_diff": float(body_body.mean()),
-                          "stature_weight_r": float(crowd_R[0, 1]), "records_stature_weight_r": float(R[0, 1])})
+        row = {"population": population, "sex": sex, "n": len(idx), "source": source,
+               "body_body_mean_abs_diff": float(body_body.mean()),
+               "stature_weight_r": float(crowd_R[0, 1]), "records_stature_weight_r": float(R[0, 1])}
+        if crowd.spec.randomize_faces:
+            row["head_body_mean_abs_diff"] = float(head_body.mean()) if head_body.size else 0.0
+        corr_rows.append(row)
     return {"accuracy": accuracy_rows, "fidelity": rows, "correlations": corr_rows,
             "members_within_all_tolerances": float((miss <= tol).all(axis=1).mean())}
 
@@ -229,8 +244,9 @@ def age_fidelity(crowd: Crowd) -> list[dict]:
         if len(idx) >= AGE_TREND_MIN_MEMBERS and np.ptp(ages) >= AGE_TREND_MIN_SPAN_YEARS:
             table = crowd.norms[key]
             measured = [k for k, mid in enumerate(crowd.measurement_ids) if not table.derived[k]]
+            # Mean faces follow their slope with no spread: no standard error to judge them by.
             series = [(crowd.measurement_ids[k], "mm", crowd.requested[idx, k], table.age_slope[k], table.sd[k])
-                      for k in measured if table.age_slope is not None]
+                      for k in measured if table.age_slope is not None and crowd.spec.randomize_faces]
             body = crowd.body_norms.get(key)
             if body is not None and body.age_slope is not None:
                 series += [(b, m.unit, crowd.body_requested[idx, BODY_IDS.index(b)], body.age_slope[BODY_IDS.index(b)],
@@ -284,7 +300,7 @@ def other_sampler_requests(crowd: Crowd, sampler: str) -> tuple[np.ndarray, list
     spec = crowd.spec
     cs = CrowdSampler(spec.size, spec.female_percent, spec.mix, spec.seed, sampler, crowd.base_values,
                       load_populations(), spec.truncate_sd, structure=crowd.engine.landmark_structure,
-                      asymmetry=spec.asymmetry, ages=spec.ages)
+                      asymmetry=spec.asymmetry, ages=spec.ages, randomize_faces=spec.randomize_faces)
     draws = cs.members()
     return np.array([d.values for d in draws]), [(d.population, d.sex) for d in draws]
 
@@ -377,7 +393,7 @@ def build_report(crowd: Crowd, progress=None) -> dict:
                                             <= FLAG_SD, axis=1).mean())}
     return {
         "crowd": {"name": crowd.name, "members": len(crowd), "sampler": current, "solver": solver,
-                  "base_mesh": crowd.base_mesh.name},
+                  "base_mesh": crowd.base_mesh.name, "randomize_faces": crowd.spec.randomize_faces},
         "accuracy": accuracy(data), "fidelity": fidelity(data), "correlations": correlation_fidelity(data),
         "plausibility": {"share_within_3sd": float(within.mean()),
                          "index_ranges": [{"population": g[0], "sex": g[1], "index": name, "low": lo, "high": hi}

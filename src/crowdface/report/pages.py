@@ -20,6 +20,12 @@ from crowdface.pipeline import CONTACT_SHEET_MEMBERS
 from crowdface.report.analysis import CORRELATION_MIN_MEMBERS, MAIN_MEASURES, CrowdData, build_report
 
 PLOT_DPI = 90  # plots stay legible at 100 % zoom and the whole report under ~2 MB
+MEAN_FACES_NOTE = ("**Facial measures are not randomized** (the thesis's \"Randomize facial measures: Off\"): "
+                   "every member's face is its population's mean for its sex and age. The faces have no spread, "
+                   "so this report compares each group's mean face with its norms' means and leaves out the SD "
+                   "ratios, distributions, correlations and age trends of facial measures. Bodies are drawn given "
+                   "the head as ever; with every head at its mean, their spread is only what the head leaves free "
+                   "(body SD ratios below 1).")
 
 
 def write_report(crowd_dir: Path, progress=None) -> Path:
@@ -62,30 +68,33 @@ def write_report(crowd_dir: Path, progress=None) -> Path:
     savefig(fig, "accuracy.png")
 
     groups = sorted(data.norms)
-    fig, axes = plt.subplots(len(groups), len(MAIN_MEASURES), figsize=(2.2 * len(MAIN_MEASURES), 2.3 * len(groups)),
-                             squeeze=False)
-    for r, g in enumerate(groups):
-        idx = [i for i, gg in enumerate(data.groups) if gg == g]
-        for c, mid in enumerate(MAIN_MEASURES):
-            ax = axes[r][c]
-            k = data.mset.ids.index(mid)
-            mean, sd, derived = data.norms[g].mean[k], data.norms[g].sd[k], data.norms[g].derived[k]
-            ax.hist(data.requested[idx, k] - data.age_shift[idx, k], bins=20, density=True, alpha=0.6)
-            xs = np.linspace(mean - 4 * sd, mean + 4 * sd, 200)
-            ax.plot(xs, stats.norm.pdf(xs, mean, sd), "k-", lw=1)
-            ax.set_title(f"{mid} {'(derived)' if derived else ''}", fontsize=7)
-            ax.tick_params(labelsize=6)
-            if c == 0:
-                ax.set_ylabel(f"{g[0]}\n{g[1]}", fontsize=7)
-    fig.suptitle("Crowd histograms (mm), each member taken to the records' own age, with the norm's density")
-    fig.tight_layout(rect=(0, 0, 1, 0.97))
-    savefig(fig, "histograms.png")
+    # Mean faces have no distribution to draw against the norms' (MEAN_FACES_NOTE).
+    randomized = crowd.spec.randomize_faces
+    if randomized:
+        fig, axes = plt.subplots(len(groups), len(MAIN_MEASURES), squeeze=False,
+                                 figsize=(2.2 * len(MAIN_MEASURES), 2.3 * len(groups)))
+        for r, g in enumerate(groups):
+            idx = [i for i, gg in enumerate(data.groups) if gg == g]
+            for c, mid in enumerate(MAIN_MEASURES):
+                ax = axes[r][c]
+                k = data.mset.ids.index(mid)
+                mean, sd, derived = data.norms[g].mean[k], data.norms[g].sd[k], data.norms[g].derived[k]
+                ax.hist(data.requested[idx, k] - data.age_shift[idx, k], bins=20, density=True, alpha=0.6)
+                xs = np.linspace(mean - 4 * sd, mean + 4 * sd, 200)
+                ax.plot(xs, stats.norm.pdf(xs, mean, sd), "k-", lw=1)
+                ax.set_title(f"{mid} {'(derived)' if derived else ''}", fontsize=7)
+                ax.tick_params(labelsize=6)
+                if c == 0:
+                    ax.set_ylabel(f"{g[0]}\n{g[1]}", fontsize=7)
+        fig.suptitle("Crowd histograms (mm), each member taken to the records' own age, with the norm's density")
+        fig.tight_layout(rect=(0, 0, 1, 0.97))
+        savefig(fig, "histograms.png")
 
     # Correlation matrices: the crowd's against the population's, for the largest group
-    # whose population has them (individual records, or borrowed).
+    # whose population has them (individual records, or borrowed); mean faces have none.
     pops = load_populations()
     sizes = sorted(((sum(g == gg for gg in data.groups), g) for g in groups), reverse=True)
-    for count, g in sizes:
+    for count, g in sizes if randomized else []:
         pairs, source = correlation_pairs(pops[g[0]], g[1], pops)
         if count < CORRELATION_MIN_MEMBERS or not pairs:
             continue
@@ -173,21 +182,37 @@ def render_markdown(report: dict, images: list[str], sheet: str) -> str:
     c, p, d = report["crowd"], report["plausibility"], report["diversity"]
     acc = report["accuracy"]
     lines = [f"# crowdface report: {c['name']}", "",
-             f"{c['members']} members, sampler `{c['sampler']}`, solver `{c['solver']}`. Values in mm.", "",
-             "## Measurement accuracy (requested vs achieved on the mesh)", "",
+             f"{c['members']} members, sampler `{c['sampler']}`, solver `{c['solver']}`. Values in mm.", ""]
+    if not c["randomize_faces"]:
+        lines += [MEAN_FACES_NOTE, ""]
+    lines += ["## Measurement accuracy (requested vs achieved on the mesh)", "",
              f"Mean |error| over all measures {np.mean([a['mean_abs_mm'] for a in acc]):.3f} mm; "
              f"worst max {max(a['max_abs_mm'] for a in acc):.2f} mm.", "",
              "| measure | mean abs mm | max abs mm |", "|---|---|---|"]
     lines += [f"| {a['measure']} | {a['mean_abs_mm']:.3f} | {a['max_abs_mm']:.2f} |" for a in _worst(acc, "mean_abs_mm")]
-    lines += ["", "## Population fidelity (worst mean differences)", "",
-              "| population | sex | measure | derived | n | mean diff (SD) | SD ratio | KS |", "|---|---|---|---|---|---|---|---|"]
-    lines += [f"| {r['population']} | {r['sex']} | {r['measure']} | {r['derived']} | {r['n']} | {r['mean_diff_sd']:+.2f} | "
-              f"{r['sd_ratio']:.2f} | {r['ks']:.3f} |" for r in _worst(report["fidelity"], "mean_diff_sd")]
+    if c["randomize_faces"]:
+        lines += ["", "## Population fidelity (worst mean differences)", "",
+                  "| population | sex | measure | derived | n | mean diff (SD) | SD ratio | KS |",
+                  "|---|---|---|---|---|---|---|---|"]
+        lines += [f"| {r['population']} | {r['sex']} | {r['measure']} | {r['derived']} | {r['n']} | "
+                  f"{r['mean_diff_sd']:+.2f} | {r['sd_ratio']:.2f} | {r['ks']:.3f} |"
+                  for r in _worst(report["fidelity"], "mean_diff_sd")]
+    else:
+        lines += ["", "## Mean faces against the norms (worst mean differences)", "",
+                  "Each group's mean face, taken to the records' own age, against its norms' means.", "",
+                  "| population | sex | measure | derived | n | norm (mm) | mean face (mm) | mean diff (SD) |",
+                  "|---|---|---|---|---|---|---|---|"]
+        lines += [f"| {r['population']} | {r['sex']} | {r['measure']} | {r['derived']} | {r['n']} | "
+                  f"{r['norm_mean_mm']:.1f} ± {r['norm_sd_mm']:.1f} | {r['crowd_mean_mm']:.1f} | {r['mean_diff_sd']:+.2f} |"
+                  for r in _worst(report["fidelity"], "mean_diff_sd")]
     if report["correlations"]:
         lines += ["", "| population | sex | n | correlation source | pairs | mean abs diff | max abs diff |",
                   "|---|---|---|---|---|---|---|"]
         lines += [f"| {r['population']} | {r['sex']} | {r['n']} | {r['source']} | {r['pairs']} | "
                   f"{r['mean_abs_diff']:.3f} | {r['max_abs_diff']:.3f} |" for r in report["correlations"]]
+    elif not c["randomize_faces"]:
+        lines += ["", "The facial measures are not randomized: they have no correlations to compare with the "
+                      "population's."]
     else:
         lines += ["", f"Correlations are compared for groups of at least {CORRELATION_MIN_MEMBERS} members with "
                       "known correlations; this crowd has none."]
@@ -234,9 +259,12 @@ def _body_lines(bodies: dict) -> list[str]:
     if bodies["correlations"]:
         lines += ["", "| population | sex | n | records | head-body mean abs diff | body-body mean abs diff | "
                       "stature-weight r (crowd / records) |", "|---|---|---|---|---|---|---|"]
-        lines += [f"| {r['population']} | {r['sex']} | {r['n']} | {r['source']} | {r['head_body_mean_abs_diff']:.3f} | "
-                  f"{r['body_body_mean_abs_diff']:.3f} | {r['stature_weight_r']:.2f} / {r['records_stature_weight_r']:.2f} |"
-                  for r in bodies["correlations"]]
+        for r in bodies["correlations"]:
+            # Absent for mean faces: one head per age has no correlation with the bodies.
+            head_body = f"{r['head_body_mean_abs_diff']:.3f}" if "head_body_mean_abs_diff" in r else "none (mean faces)"
+            lines.append(f"| {r['population']} | {r['sex']} | {r['n']} | {r['source']} | {head_body} | "
+                         f"{r['body_body_mean_abs_diff']:.3f} | {r['stature_weight_r']:.2f} / "
+                         f"{r['records_stature_weight_r']:.2f} |")
     return lines
 
 
