@@ -12,8 +12,13 @@ export interface GalleryFilter { population: string; sex: string; }
 // Cells a little larger than a bust (0.27 m across): room between faces, and for a label below.
 const CELL_WIDTH_FACTOR = 1.2;
 const CELL_HEIGHT_FACTOR = 1.35;
-// Labels are drawn only where a cell is at least this wide on screen: smaller, they would overlap.
-const LABEL_MIN_CELL_PX = 46;
+// Labels are drawn only where a cell is at least this wide on screen: "crowd_0001 · F 24" at
+// the smallest legible size (LABEL_MIN_PX) takes about 70 px; narrower, labels would overlap
+// (zoom in to read them).
+const LABEL_MIN_CELL_PX = 72;
+const LABEL_MAX_PX = 13;
+const LABEL_MIN_PX = 8; // smaller text is not read; the cell-width rule above hides it first
+const LABEL_FILL = 0.95; // of a cell's width, so neighbouring labels keep a gap
 const CLICK_SLOP_PX = 4; // a pointer that moved further between press and release panned
 
 interface Placed { id: string; home: THREE.Vector3; }
@@ -228,18 +233,24 @@ export class Gallery {
     const cellPx = Math.abs(b.x - a.x) * w / 2;
     if (cellPx < LABEL_MIN_CELL_PX) return;
     const byId = new Map(this.members.map((m) => [m.id, m]));
-    ctx.font = `${Math.min(13, Math.max(9, cellPx / 9))}px system-ui, sans-serif`;
+    const label = (m: GalleryMember) => [`${m.id} · ${m.sex[0].toUpperCase()}${m.age_years === null ? "" : ` ${m.age_years}`}`, m.population];
+    // One font size for every label, the largest at which the longest fits its cell.
+    const longest = this.shown.flatMap(({ id }) => label(byId.get(id)!)).reduce((a, b) => (b.length > a.length ? b : a), "");
+    let size = LABEL_MAX_PX;
+    for (; size > LABEL_MIN_PX; size -= 0.5) {
+      ctx.font = `${size}px system-ui, sans-serif`;
+      if (ctx.measureText(longest).width <= cellPx * LABEL_FILL) break;
+    }
     ctx.textAlign = "center";
     ctx.fillStyle = "#222";
     for (const { id } of this.shown) {
-      const m = byId.get(id)!;
       const cell = this.cells.get(id)!;
       const p = new THREE.Vector3(cell.x, cell.y - this.cellHeight * 0.43, 0).project(this.camera);
       const sx = ((p.x + 1) / 2) * w, sy = ((1 - p.y) / 2) * h;
-      if (sx < -cellPx || sx > w + cellPx || sy < 0 || sy > h + 20) continue;
-      const age = m.age_years === null ? "" : ` ${m.age_years}`;
-      ctx.fillText(`${m.id} · ${m.sex[0].toUpperCase()}${age}`, sx, sy);
-      if (cellPx > 2 * LABEL_MIN_CELL_PX) ctx.fillText(m.population, sx, sy + 13);
+      if (sx < -cellPx || sx > w + cellPx || sy < 0 || sy > h + 2 * size) continue;
+      const [first, second] = label(byId.get(id)!);
+      ctx.fillText(first, sx, sy);
+      ctx.fillText(second, sx, sy + size * 1.15);
     }
   }
 
