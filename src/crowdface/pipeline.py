@@ -247,11 +247,58 @@ class MemberWriter:
     mesh_dir: Path
     gallery: bool
     contact_sheet: bool
+    rig: str = "none"  # the skeleton's name (resolve_rig); "none" where the formats carry no rig
 
     @classmethod
     def shaping_only(cls, crowd: Crowd) -> "MemberWriter":
         """A writer that only solves the members' bodies (`generate --no-meshes`)."""
         return cls(crowd, (), None, (), None, None, (), (), 0.0, Path(), False, False)
+
+    @classmethod
+    def for_export(cls, crowd: Crowd, out_dir: Path, formats: list[str], *, rig: str | None = None,
+                   morphs: list[str] | None = None, lods: int = len(LOD_RATIOS), gallery: bool = False,
+                   contact_sheet: bool = False, absolute: bool = False) -> "MemberWriter":
+        """The writer of `formats` (FBX is export_meshes's: converted from the GLB) into out_dir/meshes,
+        with the crowd's own region and base mesh, `rig` and `morphs` resolved (resolve_rig,
+        resolve_morphs) and `lods` levels of detail: export_meshes's, and a one-member
+        download's, so both write a member's files alike. `absolute`: the folder's absolute
+        path, for a cluster's workers, which run elsewhere."""
+        engine = crowd.engine
+        rig = resolve_rig(crowd.base_mesh, rig)
+        rigged = any(f in formats for f in RIGGED_FORMATS)
+        morphs = resolve_morphs(crowd.base_mesh, morphs) if rigged else ()
+        skeleton = load_skeleton(engine, rig) if rig != "none" and rigged else None
+        bust = bust_topology(engine)
+        topology = bust if crowd.faces.head_only else full_topology(engine)
+        levels = [lod_topology(engine, crowd.faces.head_only, level) for level in range(lods)] if "glb" in formats else []
+        looks = tuple(crowd.look(i) for i in range(len(crowd)))
+        return cls(crowd, tuple(formats), topology, tuple(levels), bust, skeleton, tuple(morphs), looks,
+                   engine.globe_radius_mm, (Path(out_dir).resolve() if absolute else Path(out_dir)) / MESH_DIR,
+                   gallery, contact_sheet, rig if rigged else "none")
+
+    def write_shared_files(self, looks) -> dict[str, ExportedFiles]:
+        """What the members' files need beside them in the mesh folder: the MTL of `looks`
+        (OBJ), their eye textures (OBJ and USD name them) and each format's landmark file (FBX
+        has none: Blender's importer orders the vertices its own way); the landmark files'
+        records for crowd.json's exports."""
+        engine = self.crowd.engine
+        if "obj" in self.formats:
+            atomic_write_text(self.mesh_dir / MTL_NAME, mtl_text(self.topology, looks))
+        if ("obj" in self.formats or "usd" in self.formats) and "eye" in engine.base.part_names:
+            for look in {look.iris: look for look in looks}.values():
+                atomic_write_bytes(self.mesh_dir / eye_texture_name(look), eye_texture_png(look.iris,
+                                                                                          self.globe_radius_mm))
+        files = {}
+        for fmt in ("obj", "glb", "usd"):
+            if fmt in self.formats:
+                name = f"landmarks_{fmt}.json"
+                extension = {"usd": "usdc"}.get(fmt, fmt)
+                doc = landmark_file_for(engine.base, self.topology, UNIT_MM[fmt], f"{MESH_DIR}/<member>.{extension}",
+                                        gltf=fmt == "glb")
+                atomic_write_text(self.mesh_dir / name, json.dumps(doc, indent=1) + "\n")
+                files[fmt] = ExportedFiles("millimetres" if fmt == "obj" else "metres", UNIT_MM[fmt],
+                                           f"{MESH_DIR}/{name}", -engine.ground_mm)
+        return files
 
     def prepare(self) -> None:
         """Build here what every batch reads (the body targets and their Jacobians), so that
@@ -315,43 +362,20 @@ class MemberWriter:
         or the crowd's, are known), deform and measure them and (with `files`) write their files."""
         crowd, engine = self.crowd, self.crowd.engine
         rows = np.arange(start, stop)
-        if controls is None:
-            controls = crowd.body_controls[rows]
-            if not np.isfinite(controls).all():  # rounded as crowd.json keeps them, before any mesh is made
-                controls = stored_array(crowd.solve_bodies(rows, crowd.body_requested[rows]))
+        controls = self._controls(rows) if controls is None else controls
         if self.topology is None:
             return WrittenBatch(start, np.full((len(rows), len(crowd.measurement_ids)), np.nan),
                                 np.full(crowd.body_requested[rows].shape, np.nan), [], [], [], [], controls)
-        bodies = crowd.meshes(start, stop, controls=controls if crowd.has_bodies else None)
-        heads = crowd.head_frame(bodies, start)
+        bodies, heads = self._deformed(start, stop, controls)
         achieved = crowd.measure(engine.landmarks_on(bodies), rows)
         body_achieved = crowd.measure_bodies(bodies)
         # Head-only files, like the gallery's busts, keep the head where the face put it.
         positions = heads if crowd.faces.head_only else bodies
         written, busts, sheet, lineup = [], [], [], []
-        rigged = any(f in self.formats for f in RIGGED_FORMATS)
         for k, pos in enumerate(positions):
             i = start + k
-            member, look = crowd.member(i), self.looks[i]
-            if "obj" in self.formats:
-                path = self.mesh_dir / f"{member.id}.obj"
-                if files:
-                    atomic_write_text(path, obj_text(self.topology, pos, member.id, engine.ground_mm, look))
-                written.append(path)
-            shapes = member_morphs(crowd, i, pos, self.morphs) if rigged and files else []
-            if "usd" in self.formats:
-                path = self.mesh_dir / f"{member.id}.usdc"
-                if files:
-                    write_member_usd(path, self.topology, pos, member.id, engine.ground_mm, self.skeleton, shapes,
-                                     look, eye_texture_name(look))
-                written.append(path)
-            if "glb" in self.formats:
-                for level, lod in enumerate(self.levels):
-                    path = self.mesh_dir / (f"{member.id}.glb" if level == 0 else f"{member.id}_lod{level}.glb")
-                    if files:
-                        atomic_write_bytes(path, member_glb(lod, pos, member.id, engine.ground_mm, self.skeleton,
-                                                            shapes, look, globe_radius_mm=self.globe_radius_mm))
-                    written.append(path)
+            member = crowd.member(i)
+            written += self.write_member(i, pos, files)
             if self.gallery:  # only the bust, in float32, for the gallery writer
                 busts.append((member.id, heads[k][self.bust.vertices].astype(np.float32)))
             if self.contact_sheet and i < CONTACT_SHEET_MEMBERS:
@@ -363,6 +387,57 @@ class MemberWriter:
                 lineup.append((f"{member.id} {member.sex[0].upper()} {member.population}\n"
                                f"{age}{stature:.0f} mm, {weight:.1f} kg", bodies[k]))
         return WrittenBatch(start, achieved, body_achieved, written, busts, sheet, lineup, controls)
+
+    def write_member(self, i: int, positions_mm: np.ndarray, files: bool = True) -> list[Path]:
+        """Member i's files of the writer's formats for its mesh `positions_mm` (written with
+        `files`; named either way)."""
+        crowd, ground_mm = self.crowd, self.crowd.engine.ground_mm
+        member_id, look = crowd.ids[i], self.looks[i]
+        written = []
+        if "obj" in self.formats:
+            path = self.mesh_dir / f"{member_id}.obj"
+            if files:
+                atomic_write_text(path, obj_text(self.topology, positions_mm, member_id, ground_mm, look))
+            written.append(path)
+        rigged = any(f in self.formats for f in RIGGED_FORMATS)
+        shapes = member_morphs(crowd, i, positions_mm, self.morphs) if rigged and files else []
+        if "usd" in self.formats:
+            path = self.mesh_dir / f"{member_id}.usdc"
+            if files:
+                write_member_usd(path, self.topology, positions_mm, member_id, ground_mm, self.skeleton, shapes,
+                                 look, eye_texture_name(look))
+            written.append(path)
+        if "glb" in self.formats:
+            for level, lod in enumerate(self.levels):
+                path = self.mesh_dir / (f"{member_id}.glb" if level == 0 else f"{member_id}_lod{level}.glb")
+                if files:
+                    atomic_write_bytes(path, member_glb(lod, positions_mm, member_id, ground_mm, self.skeleton,
+                                                        shapes, look, globe_radius_mm=self.globe_radius_mm))
+                written.append(path)
+        return written
+
+    def exported_positions(self, i: int) -> np.ndarray:
+        """Member i's mesh (V, 3) mm deformed in its export batch, as write() makes it: numpy's
+        batched products round by the batch's size, so a member deformed alone would differ
+        from its exported file in the last bits."""
+        start = i - i % BATCH
+        stop = min(start + BATCH, len(self.crowd))
+        bodies, heads = self._deformed(start, stop, self._controls(np.arange(start, stop)))
+        return (heads if self.crowd.faces.head_only else bodies)[i - start]
+
+    def _controls(self, rows: np.ndarray) -> np.ndarray:
+        """The body target weights of members `rows`: the crowd's, or solved where it has none yet."""
+        crowd = self.crowd
+        controls = crowd.body_controls[rows]
+        if not np.isfinite(controls).all():  # rounded as crowd.json keeps them, before any mesh is made
+            controls = stored_array(crowd.solve_bodies(rows, crowd.body_requested[rows]))
+        return controls
+
+    def _deformed(self, start: int, stop: int, controls: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Members start..stop-1's meshes on their bodies and in the head frame (N, V, 3) mm."""
+        crowd = self.crowd
+        bodies = crowd.meshes(start, stop, controls=controls if crowd.has_bodies else None)
+        return bodies, crowd.head_frame(bodies, start)
 
 
 _WORKER_WRITER: MemberWriter | None = None
@@ -414,27 +489,18 @@ def export_meshes(crowd: Crowd, out_dir: Path, *, formats: list[str], gallery: b
     formats = list(dict.fromkeys(formats))
     started = time.perf_counter()
     engine = crowd.engine
-    rig = resolve_rig(crowd.base_mesh, rig)
     if "fbx" in formats:
         blender = blender_python()  # refused before anything is written when Blender is missing
         formats = list(dict.fromkeys([*formats, "glb"]))  # FBX is converted from the GLB
-    rigged = any(f in formats for f in RIGGED_FORMATS)
-    morphs = resolve_morphs(crowd.base_mesh, morphs) if rigged else ()
     check_export_options(gallery_encoding, lods, gallery_lod, gallery_clusters)
     check_parallel_options(workers, scheduler)
-    skeleton = load_skeleton(engine, rig) if rig != "none" and rigged else None
+    writer = MemberWriter.for_export(crowd, out_dir, formats, rig=rig, morphs=morphs,
+                                     lods=lods, gallery=gallery, contact_sheet=contact_sheet,
+                                     absolute=scheduler is not None)
     n = len(crowd)
     progress(Step("rig", n, n, f"base mesh and rig ready in {time.perf_counter() - started:.2f} s"))
-    bust = bust_topology(engine)
-    topology = bust if crowd.faces.head_only else full_topology(engine)
-    levels = [lod_topology(engine, crowd.faces.head_only, level) for level in range(lods)] if "glb" in formats else []
-    # A cluster's workers run elsewhere: they get the folder's absolute path.
-    mesh_dir = (out_dir.resolve() if scheduler else out_dir) / MESH_DIR
-    looks = tuple(crowd.look(i) for i in range(len(crowd)))
-    globe = engine.globe_radius_mm
+    mesh_dir, looks, globe = writer.mesh_dir, writer.looks, writer.globe_radius_mm
     clusters = gallery_clusters_for(crowd, looks, gallery_clusters) if gallery else None
-    writer = MemberWriter(crowd, tuple(formats), topology, tuple(levels), bust, skeleton, tuple(morphs), looks, globe,
-                          mesh_dir, gallery, contact_sheet)
     written: list[Path] = []
     # The gallery is written as its busts come (its vertex data spilled to disk): memory stays
     # bounded by a batch whatever the crowd's size.
@@ -458,28 +524,13 @@ def export_meshes(crowd: Crowd, out_dir: Path, *, formats: list[str], gallery: b
         sheet_members += batch.sheet
         lineup_members += batch.lineup
     crowd = replace(crowd, body_controls=body_controls)
-    if "obj" in formats:
-        atomic_write_text(mesh_dir / MTL_NAME, mtl_text(topology, looks))
-    if ("obj" in formats or "usd" in formats) and "eye" in engine.base.part_names:  # both name the eye textures
-        for look in {look.iris: look for look in looks}.values():
-            atomic_write_bytes(mesh_dir / eye_texture_name(look), eye_texture_png(look.iris, globe))
+    files = writer.write_shared_files(looks)
     if "usd" in formats:
         path = out_dir / USD_CROWD_FILE
         write_crowd_usd(path, [(member_id, f"./{MESH_DIR}/{member_id}.usdc") for member_id in crowd.ids])
         written.append(path)
     if "fbx" in formats:
         written += convert_to_fbx(blender, [mesh_dir / f"{member_id}.glb" for member_id in crowd.ids], progress)
-    files = {}
-    # FBX has none: Blender's importer orders the vertices its own way.
-    for fmt in ("obj", "glb", "usd"):
-        if fmt in formats:
-            path = mesh_dir / f"landmarks_{fmt}.json"
-            extension = {"usd": "usdc"}.get(fmt, fmt)
-            doc = landmark_file_for(engine.base, topology, UNIT_MM[fmt], f"{MESH_DIR}/<member>.{extension}",
-                                    gltf=fmt == "glb")
-            atomic_write_text(path, json.dumps(doc, indent=1) + "\n")
-            files[fmt] = ExportedFiles("millimetres" if fmt == "obj" else "metres", UNIT_MM[fmt],
-                                       str(path.relative_to(out_dir)), -engine.ground_mm)
     if gallery:
         path = out_dir / GALLERY_FILE
         gallery_writer.finish(path)
@@ -508,12 +559,30 @@ def export_meshes(crowd: Crowd, out_dir: Path, *, formats: list[str], gallery: b
         progress(Step("lineup", n, n, f"lineup of {len(lineup_members)} bodies rendered"))
     residual = np.abs(achieved - crowd.requested)
     exports = ExportRecord(tuple(formats), MESH_DIR, files, round(float(residual.mean()), 4),
-                           round(float(residual.max()), 4), rig if rigged else "none", morphs,
+                           round(float(residual.max()), 4), writer.rig, writer.morphs,
                            gallery_encoding, lods if "glb" in formats else 0, gallery_lod,
                            GALLERY_CLUSTERS if gallery_clusters is None else gallery_clusters)
     progress(Step("meshes", n, n, f"meshes done in {time.perf_counter() - started:.1f} s; |achieved - requested| mean "
                                   f"{residual.mean():.3f} mm, max {residual.max():.2f} mm"))
     return crowd.with_achieved(achieved, exports, body_achieved), written
+
+
+# One member's download: the formats that are files of their own (FBX needs Blender, per crowd).
+MEMBER_FORMATS = ("glb", "obj", "usd")
+
+
+def export_member(crowd: Crowd, i: int, out_dir: Path, fmt: str, *, rig: str | None = None,
+                  morphs: list[str] | None = None) -> list[Path]:
+    """Member i's file in `fmt` (MEMBER_FORMATS) into out_dir/meshes, byte for byte as
+    export_meshes writes it with the same rig and morphs (a GLB at its full level of detail
+    alone), and beside it what it needs (MemberWriter.write_shared_files: the MTL and eye
+    texture of its own look, the format's landmark file). Returns the files in that folder."""
+    if fmt not in MEMBER_FORMATS:
+        raise CrowdfaceError(f"a member is exported as {', '.join(MEMBER_FORMATS)}, not {fmt!r}")
+    writer = MemberWriter.for_export(crowd, out_dir, [fmt], rig=rig, morphs=morphs, lods=1)
+    writer.write_member(i, writer.exported_positions(i))
+    writer.write_shared_files([writer.looks[i]])
+    return sorted(writer.mesh_dir.iterdir())
 
 
 def _run_batches(writer: MemberWriter, workers: int, scheduler: str | None, batch_log: "BatchLog | None",
