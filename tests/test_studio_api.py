@@ -6,7 +6,9 @@ import pytest
 from fastapi.testclient import TestClient
 
 from crowdface.crowd import Crowd
-from crowdface.studio.app import create_app
+from crowdface.studio.app import STUDIO_JOB_TIMEOUT_S, create_app
+
+POLL_S = 0.1  # between two looks at a job's state
 
 
 @pytest.fixture(scope="module")
@@ -16,14 +18,21 @@ def studio(tmp_path_factory):
     r = client.post("/api/crowds", json={"name": "plaza", "size": 6, "female": 50, "sampler": "gaussian", "seed": 4,
                                          "mix": {"3dfn-eur": 50, "niosh2003-white": 50}})
     assert r.status_code == 200, r.text
-    job = r.json()["job"]
-    for _ in range(600):
-        state = client.get(f"/api/jobs/{job}").json()
-        if state["state"] != "running":
-            break
-        time.sleep(0.1)
+    state = wait_for(client, r.json()["job"])
     assert state["state"] == "done", state
     return root, client
+
+
+def wait_for(client, job: str) -> dict:
+    """The job's state once it stops running. The studio stops a job past its timeout, so
+    this polls a little longer than that (by steps: a cold model cache on a busy machine
+    takes minutes before a generation's first batch)."""
+    for _step in range(int(STUDIO_JOB_TIMEOUT_S / POLL_S) + 100):
+        state = client.get(f"/api/jobs/{job}").json()
+        if state["state"] != "running":
+            return state
+        time.sleep(POLL_S)
+    raise AssertionError(f"job {job} still running: {state}")
 
 
 def test_form_errors_name_their_field(studio):
@@ -50,10 +59,7 @@ def test_a_new_crowd_takes_its_truncation_asymmetry_and_solver(studio):
     r = client.post("/api/crowds", json={"name": "tuned", "size": 2, "mix": {"3dfn-eur": 100}, "truncate": 2,
                                          "asymmetry": 0.25, "solver": "thesis", "sampler": "thesis"})
     assert r.status_code == 200, r.text
-    for _ in range(600):
-        if client.get(f"/api/jobs/{r.json()['job']}").json()["state"] != "running":
-            break
-        time.sleep(0.1)
+    wait_for(client, r.json()["job"])
     crowd = Crowd.load(root / "tuned")
     assert (crowd.spec.truncate_sd, crowd.spec.asymmetry, crowd.faces.solver) == (2.0, 0.25, "thesis")
 
@@ -351,3 +357,223 @@ def test_a_typed_extreme_is_limited_to_the_plausible_range_unless_asked_for(stud
     assert {r["id"]: r for r in view["measurements"]}["n-gn"]["requested"] == 300.0 and not view["limited"]
     client.post(f"/api/crowds/plaza/members/{member_id}/reset", json={"ids": ["n-gn"]})
 
+
+
+def folder_listing(folder):
+    """Every file of a folder with its size and modification time: what 'unchanged' means here."""
+    return sorted((str(p.relative_to(folder)), p.stat().st_size, p.stat().st_mtime_ns)
+                  for p in folder.rglob("*") if p.is_file())
+
+
+def test_a_member_downloads_as_its_export_writes_it_and_its_crowd_folder_stays(studio, tmp_path):
+    import io
+    import zipfile
+
+    from crowdface.pipeline import export_meshes
+
+    root, client = studio
+    folder = root / "plaza"
+    listing, doc = folder_listing(folder), (folder / "crowd.json").read_bytes()
+    member_id = client.get("/api/crowds/plaza").json()["members"][3]["id"]
+    url = f"/api/crowds/plaza/members/{member_id}/download"
+    glb = client.get(url)
+    assert glb.status_code == 200 and glb.headers["content-type"] == "model/gltf-binary"
+    assert glb.headers["content-disposition"] == f'attachment; filename="plaza-{member_id}.glb"'
+    assert glb.headers["x-units"] == "m" and client.get(url, params={"format": "glb"}).content == glb.content
+    zips = {}
+    for fmt, units in (("obj", "mm"), ("usd", "m")):
+        r = client.get(url, params={"format": fmt})
+        assert r.status_code == 200 and r.headers["content-type"] == "application/zip" and r.headers["x-units"] == units
+        assert r.headers["content-disposition"] == f'attachment; filename="plaza-{member_id}-{fmt}.zip"'
+        zips[fmt] = zipfile.ZipFile(io.BytesIO(r.content))
+    assert sorted(zips["usd"].namelist())[0::2] == [f"meshes/{member_id}.usdc", "meshes/landmarks_usd.json"]
+    obj_names = sorted(zips["obj"].namelist())
+    assert obj_names[:2] == ["meshes/crowd.mtl", f"meshes/{member_id}.obj"] and obj_names[3] == "meshes/landmarks_obj.json"
+    texture = obj_names[2]
+    assert f"map_Kd {texture.removeprefix('meshes/')}" in zips["obj"].read("meshes/crowd.mtl").decode()
+    r = client.get(url, params={"format": "fbx"})
+    assert r.status_code == 422 and "format" in r.json()["errors"]
+    assert client.get("/api/crowds/plaza/members/crowd_9999/download").status_code == 404
+    assert folder_listing(folder) == listing and (folder / "crowd.json").read_bytes() == doc
+    # Byte for byte what the crowd's export writes for this member, with the options it records.
+    crowd = Crowd.load(folder)
+    export_meshes(crowd, tmp_path, formats=["glb", "obj"], gallery=False, contact_sheet=False,
+                  **(crowd.exports.options() if crowd.exports else {}))
+    meshes = tmp_path / "meshes"
+    assert glb.content == (meshes / f"{member_id}.glb").read_bytes()
+    for name in (f"meshes/{member_id}.obj", texture, "meshes/landmarks_obj.json"):
+        assert zips["obj"].read(name) == (tmp_path / name).read_bytes(), name
+
+
+def test_a_downloaded_member_glb_passes_the_khronos_validator(studio, tmp_path):
+    from conftest import validator_reports
+
+    _root, client = studio
+    member_id = client.get("/api/crowds/plaza").json()["members"][0]["id"]
+    path = tmp_path / "member.glb"
+    path.write_bytes(client.get(f"/api/crowds/plaza/members/{member_id}/download").content)
+    [report] = validator_reports(path)
+    assert (report["errors"], report["warnings"]) == (0, 0), report
+
+
+def test_a_crowd_downloads_as_one_zip_with_progress_served_once(studio, tmp_path):
+    import zipfile
+
+    root, client = studio
+    folder = root / "plaza"
+    listing, doc = folder_listing(folder), (folder / "crowd.json").read_bytes()
+    work = client.app.state.studio.work_dir
+    job = client.post("/api/crowds/plaza/download", json={"formats": ["obj"]}).json()["job"]
+    state = wait_for(client, job)
+    assert state["state"] == "done", state
+    assert any("deformed and written" in m for m in state["messages"]) and "zipped" in state["messages"][-1]
+    assert (state["download"], state["filename"]) == (f"/api/jobs/{job}/download", "plaza.zip")
+    r = client.get(state["download"])
+    assert r.status_code == 200 and r.headers["content-disposition"] == 'attachment; filename="plaza.zip"'
+    assert len(r.content) == state["bytes"]
+    (tmp_path / "plaza.zip").write_bytes(r.content)
+    with zipfile.ZipFile(tmp_path / "plaza.zip") as archive:
+        names = archive.namelist()
+        archive.extractall(tmp_path / "out")
+    assert all(name.startswith("plaza/") for name in names)
+    unzipped = Crowd.load(tmp_path / "out" / "plaza")  # a whole crowd folder: crowd.json with its exports record
+    assert unzipped.exports.formats == ("obj",) and unzipped.ids == Crowd.load(folder).ids
+    assert {f"plaza/meshes/{mid}.obj" for mid in unzipped.ids} | {"plaza/measurements.csv", "plaza/gallery.glb",
+                                                                   "plaza/meshes/crowd.mtl"} <= set(names)
+    # Served once: then gone, from the disk too.
+    again = client.get(state["download"])
+    assert again.status_code == 404 and "served once" in again.json()["error"]
+    assert "download" not in client.get(f"/api/jobs/{job}").json() and not (work / job).exists()
+    assert folder_listing(folder) == listing and (folder / "crowd.json").read_bytes() == doc
+    for url in ("/api/jobs/nope/download", "/api/crowds/nope/download"):
+        r = client.get(url) if "jobs" in url else client.post(url, json={"formats": ["obj"]})
+        assert r.status_code == 404 and r.json()["error"], url
+    r = client.post("/api/crowds/plaza/download", json={"formats": ["fbx"]})
+    assert r.status_code == 422 and "formats" in r.json()["errors"]
+
+
+def test_a_newer_download_replaces_the_zip_and_a_cancelled_one_leaves_nothing(studio):
+    root, client = studio
+    work = client.app.state.studio.work_dir
+    first = client.post("/api/crowds/plaza/download", json={"formats": ["obj"]}).json()["job"]
+    assert wait_for(client, first)["state"] == "done" and any((work / first).iterdir())
+    second = client.post("/api/crowds/plaza/download", json={"formats": ["obj"]}).json()["job"]
+    assert wait_for(client, second)["state"] == "done"
+    r = client.get(f"/api/jobs/{first}/download")
+    assert r.status_code == 404 and "newer download" in r.json()["error"] and not (work / first).exists()
+    cancelled = client.post("/api/crowds/plaza/download", json={"formats": ["obj"]}).json()["job"]
+    assert client.delete(f"/api/jobs/{cancelled}").status_code == 200
+    assert wait_for(client, cancelled)["state"] == "cancelled" and not (work / cancelled).exists()
+    r = client.get(f"/api/jobs/{cancelled}/download")
+    assert r.status_code == 404 and "cancelled" in r.json()["error"]
+    assert (work / second).is_dir()  # not fetched yet: kept
+    # A studio starting removes what studios that are no longer running left, not a running one's.
+    leftover = root / ".crowdface-studio" / "a-dead-studio"
+    (leftover / "job").mkdir(parents=True)
+    (leftover / "job" / "plaza.zip").write_bytes(b"PK")
+    assert "plaza" in TestClient(create_app(root), base_url="http://127.0.0.1").get("/api/state").json()["crowds"]
+    assert not leftover.exists() and (work / second).is_dir()
+    assert ".crowdface-studio" not in client.get("/api/state").json()["crowds"]
+
+
+def test_the_sampled_face_is_the_member_as_drawn(studio):
+    root, client = studio
+    path = root / "plaza" / "crowd.json"
+    member_id = client.get("/api/crowds/plaza").json()["members"][4]["id"]
+    url = f"/api/crowds/plaza/members/{member_id}"
+
+    def mesh(**params):
+        return np.frombuffer(client.get(f"{url}/mesh", params=params).content, np.float32)
+
+    client.post(f"{url}/reset", json={})  # the whole member as drawn
+    assert np.array_equal(mesh(sampled="true"), mesh())
+    sampled = {r["id"]: r["sampled"] for r in client.get(url).json()["measurements"]}
+    client.put(url, json={"values": {"n-gn": sampled["n-gn"] + 6.0}})
+    before = path.read_bytes()
+    edited, drawn = mesh(), mesh(sampled="true")
+    assert len(drawn) == len(edited) and np.abs(drawn - edited).max() > 1.0  # the edit moved the chin
+    assert path.read_bytes() == before  # a read
+    assert client.get(f"{url}/mesh", params={"sampled": "maybe"}).status_code == 422
+    client.post(f"{url}/reset", json={})
+
+
+def tiled(crowd: Crowd, size: int) -> Crowd:
+    """A crowd of `size` members repeating `crowd`'s, ids made unique: a large crowd without its solves."""
+    from dataclasses import replace
+
+    rows = np.arange(size) % len(crowd)
+    arrays = {name: getattr(crowd, name)[rows] for name in ("rerolls", "landmarks", "sampled", "requested", "achieved",
+                                                            "body_requested", "body_achieved", "body_controls",
+                                                            "nuance", "ages")}
+    return replace(crowd, ids=tuple(f"crowd_{k + 1:05d}" for k in range(size)),
+                   sexes=tuple(crowd.sexes[k] for k in rows),
+                   member_populations=tuple(crowd.member_populations[k] for k in rows), **arrays)
+
+
+def test_the_overview_gives_every_members_value_and_norm(studio):
+    root, client = studio
+    members = client.get("/api/crowds/plaza").json()["members"]
+    face = client.get("/api/crowds/plaza/overview", params={"measure": "n-gn"}).json()
+    body = client.get("/api/crowds/plaza/overview", params={"measure": "weight"}).json()
+    assert face["measure"] == {"id": "n-gn", "name": "morphological facial height", "unit": "mm"}
+    assert body["measure"]["unit"] == "kg" and [m["id"] for m in face["members"]] == [m["id"] for m in members]
+    for k in (1, 4):
+        view = client.get(f"/api/crowds/plaza/members/{members[k]['id']}").json()
+        expected = [({r["id"]: r for r in view["measurements"]}["n-gn"], face["members"][k]),
+                    ({r["id"]: r for r in view["body"]["measures"]}["weight"], body["members"][k])]
+        for row, shown in expected:
+            assert (shown["value"], shown["norm_mean"], shown["norm_sd"]) == (row["requested"], row["norm"]["mean"],
+                                                                             row["norm"]["sd"])
+            assert shown["achieved"] == pytest.approx(row["achieved"], abs=1e-3)
+            assert shown["z"] == pytest.approx((row["requested"] - row["norm"]["mean"]) / row["norm"]["sd"])
+            assert (shown["sex"], shown["population"], shown["age_years"]) == (view["sex"], view["population"],
+                                                                               view["age_years"])
+    r = client.get("/api/crowds/plaza/overview", params={"measure": "nose"})
+    assert r.status_code == 404 and "'nose'" in r.json()["error"]
+    r = client.get("/api/crowds/plaza/overview")
+    assert r.status_code == 422 and "measure" in r.json()["errors"]
+    # A crowd of 5,000 answers well inside a second (the studio's largest; once in the cache).
+    studio_state = client.app.state.studio
+    crowd = studio_state.load("plaza")
+    studio_state.remember("plaza", tiled(crowd, 5000))
+    try:
+        started = time.perf_counter()
+        large = client.get("/api/crowds/plaza/overview", params={"measure": "stature"})
+        elapsed = time.perf_counter() - started
+    finally:
+        studio_state.remember("plaza", crowd)
+    assert large.status_code == 200 and len(large.json()["members"]) == 5000 and elapsed < 0.5, elapsed
+
+
+def test_the_gallery_is_revalidated_by_its_etag(studio):
+    _root, client = studio
+    first = client.get("/api/crowds/plaza/gallery.glb")
+    assert first.status_code == 200 and first.headers["cache-control"] == "no-cache"
+    etag = first.headers["etag"]
+    assert first.headers["last-modified"]
+    unchanged = client.get("/api/crowds/plaza/gallery.glb", headers={"If-None-Match": etag})
+    assert unchanged.status_code == 304 and unchanged.content == b"" and unchanged.headers["etag"] == etag
+    member_id = client.get("/api/crowds/plaza").json()["members"][5]["id"]
+    view = client.put(f"/api/crowds/plaza/members/{member_id}", json={"values": {"al-al": 38.0}}).json()
+    changed = client.get("/api/crowds/plaza/gallery.glb", headers={"If-None-Match": etag})
+    assert changed.status_code == 200 and changed.headers["etag"] != etag and changed.content != first.content
+    client.post(f"/api/crowds/plaza/members/{member_id}/reset", json={"ids": ["al-al"]})
+    assert view["id"] == member_id
+
+
+def test_a_rebuilt_gallery_is_the_exports_clustered_as_the_crowd_was(studio, tmp_path):
+    from crowdface.crowd import CrowdSpec
+    from crowdface.exchange.gltf import read_glb
+    from crowdface.pipeline import export_meshes, generate_crowd
+
+    root, client = studio
+    generate_crowd(CrowdSpec(name="clustered", size=4, female_percent=50, mix={"3dfn-eur": 100}, seed=3),
+                   root / "clustered", formats=[], contact_sheet=False, gallery_clusters=2)
+    member_id = client.get("/api/crowds/clustered").json()["members"][0]["id"]
+    client.put(f"/api/crowds/clustered/members/{member_id}", json={"values": {"al-al": 40.0}})
+    rebuilt = client.get("/api/crowds/clustered/gallery.glb").content
+    gltf, _blob = read_glb(rebuilt)
+    assert "EXT_mesh_gpu_instancing" in gltf["extensionsRequired"] and gltf["extras"]["clustered"]["members"] == 4
+    crowd = Crowd.load(root / "clustered")
+    export_meshes(crowd, tmp_path, formats=[], gallery=True, contact_sheet=False, **crowd.exports.options())
+    assert rebuilt == (tmp_path / "gallery.glb").read_bytes()

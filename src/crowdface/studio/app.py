@@ -10,27 +10,36 @@ crowd.json atomically. Reads never change a crowd. Geometry crosses the wire in 
 
 from __future__ import annotations
 
+import fcntl
 import io
+import math
 import re
+import shutil
 import threading
 import time
-from dataclasses import asdict
+import zipfile
+from dataclasses import asdict, dataclass, field as dataclass_field
 import uuid
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
-from crowdface.atomic import folder_lock
-from crowdface.crowd import (CROWD_FILE, GALLERY_FILE, Crowd, CrowdSpec, FaceSettings, check_output_dir,
+from crowdface.anthropometry.body import BODY_IDS, BODY_MEASURES
+from crowdface.atomic import LOCK_FILE, folder_lock
+from crowdface.crowd import (CROWD_FILE, GALLERY_FILE, Crowd, CrowdSpec, FaceSettings, check_output_dir, group_key,
                              recover_interrupted_runs, valid_asymmetry, valid_truncation)
 from crowdface.errors import CrowdfaceError, NotFound
+from crowdface.progress import Progress, Step
 from crowdface.exchange.render import lineup_image
 from crowdface.anthropometry.ages import parse_ages
 from crowdface.geometry.nuance import valid_strength
 # At module level: FastAPI reads the (postponed) annotations of the routes from these globals.
+from starlette.requests import Request
+
 from crowdface.studio.guard import LOOPBACK_NAMES, StudioGuard
 from crowdface.studio.models import (CrowdRequest, DirectionRequest, ExportRequest, ImportRequest, LandmarkRequest,
-                                     RerollRequest, ResetRequest, ValuesRequest, field_errors)
+                                     MemberFormat, RerollRequest, ResetRequest, ValuesRequest, field_errors)
 
 STATIC_DIR = Path(__file__).parent / "static"
 STUDIO_MAX_SIZE = 5000  # members per crowd generated from the page: about 25 s on 2 cores (README: 10,000 in 48 s)
@@ -43,14 +52,60 @@ DIRECTION_STEP_MM = 0.5
 # The member panel's body picture: 360 px high, enough to judge build beside the sliders.
 BODY_PICTURE_SIZE = 360
 CROWD_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]{0,63}")
+# Downloads are staged and zipped, and stale galleries rebuilt, in this folder of the studio's
+# root (not the system's temporary folder): on the crowds' own file system, a crowd-sized zip
+# cannot fill a RAM-backed /tmp and a rebuilt gallery is renamed into place atomically. No
+# crowd can be named so (CROWD_NAME), and no crowd.json lies one level below the root in it,
+# so Studio.crowds() never lists it. Each studio holds a subfolder of its own, locked while it
+# runs: two studios may serve one root, and each removes only dead studios' leftovers.
+WORK_DIR = ".crowdface-studio"
+# A zip's text (OBJ, JSON, CSV, USDA, MTL) deflates to about a third at zlib's fastest level,
+# 90 MB/s here; GLB, USDC, PNG and NPZ shrink by a fifth at most at under half that speed,
+# so they are stored as they are.
+ZIP_DEFLATED_SUFFIXES = (".obj", ".mtl", ".json", ".csv", ".usda")
+ZIP_DEFLATE_LEVEL = 1
+# A zip's progress lines: enough for a bar, few enough that a crowd of 15,000 files does not
+# flood the job's messages; the job can be cancelled at each.
+ZIP_PROGRESS_LINES = 50
+JOB_KINDS = {"generate": "generated", "download": "zipped for download"}  # kind -> what is done to its crowd
 
 
 class JobStopped(Exception):
-    """A generation job was cancelled or ran out of time."""
+    """A job was cancelled or ran out of time."""
+
+
+@dataclass
+class Job:
+    """A background job of one crowd (JOB_KINDS) and, for a download, its zip once done."""
+
+    kind: str
+    crowd: str
+    folder: Path  # its temporary files (a download's staging folder and zip), removed with the job's end
+    state: str = "running"  # running, done, error or cancelled
+    messages: list[str] = dataclass_field(default_factory=list)
+    error: str | None = None
+    cancel: bool = False
+    zip_path: Path | None = None  # a done download's zip until it is fetched or replaced
+    zip_bytes: int = 0
+    expired: str | None = None  # why a done download's zip is gone
+
+    def as_json(self, job_id: str) -> dict:
+        out = {"kind": self.kind, "crowd": self.crowd, "state": self.state, "messages": self.messages}
+        if self.error is not None:
+            out["error"] = self.error
+        if self.cancel:
+            out["cancel"] = True
+        if self.kind == "download" and self.state == "done":
+            out.update(filename=f"{self.crowd}.zip", bytes=self.zip_bytes)
+            if self.zip_path is not None:
+                out["download"] = f"/api/jobs/{job_id}/download"
+            else:
+                out["expired"] = self.expired
+        return out
 
 
 class Studio:
-    """State of one studio: its root directory, generation jobs and one lock for crowd files."""
+    """State of one studio: its root directory, background jobs and one lock for crowd files."""
 
     def __init__(self, root: Path):
         self.root = Path(root)
@@ -58,13 +113,34 @@ class Studio:
             self.root.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
             raise CrowdfaceError(f"the studio's crowds folder {self.root} cannot be used: {exc.strerror or exc}") from None
-        self.jobs: dict[str, dict] = {}
+        self.jobs: dict[str, Job] = {}
         self.lock = threading.Lock()
         for folder in self.root.iterdir():  # a generation killed while swapping its crowd in is finished
             if folder.is_dir() and any(folder.glob(".crowdface-staging-*")):
                 with folder_lock(folder):
                     recover_interrupted_runs(folder)
         self._crowds: dict[str, tuple[tuple[int, int] | None, Crowd]] = {}
+        self.work_dir = self._claim_work_dir()
+
+    def _claim_work_dir(self) -> Path:
+        """This studio's folder for temporary files (WORK_DIR), locked for as long as the
+        studio lives; first the folders of studios that no longer run (their lock is free:
+        a process's locks end with it, however it died) are removed with all they hold."""
+        base = self.root / WORK_DIR
+        with folder_lock(base):  # two studios starting at once: neither removes the other's new folder
+            for folder in base.iterdir():
+                if folder.is_dir():
+                    with open(folder / LOCK_FILE, "a") as probe:
+                        try:
+                            fcntl.flock(probe.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+                        except BlockingIOError:
+                            continue  # a running studio's
+                    shutil.rmtree(folder, ignore_errors=True)
+            mine = base / uuid.uuid4().hex[:12]
+            mine.mkdir()
+            self._work_lock = open(mine / LOCK_FILE, "a")  # held open: closed (released) with this studio
+            fcntl.flock(self._work_lock.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        return mine
 
     def crowd_dir(self, name: str) -> Path:
         if not CROWD_NAME.fullmatch(name or ""):
@@ -101,6 +177,54 @@ class Studio:
         """The crowd just written to crowd.json, kept so the next read need not parse it."""
         self._crowds[name] = (self._stamp(name), crowd)
 
+    def start_job(self, kind: str, crowd: str, work: Callable[[Job, Progress], None],
+                  admit: Callable[[], None] = lambda: None) -> str:
+        """Run `work(job, progress)` in a background thread as a job of `kind` (JOB_KINDS) on
+        crowd `crowd`; its id. `progress(step)` adds a progress line, and stops the work there
+        (JobStopped) once the job is cancelled or has run STUDIO_JOB_TIMEOUT_S. `admit` may
+        refuse the job (under the studio's lock, so two requests cannot both pass it); one
+        job of a kind runs per crowd. A job that fails or stops leaves no temporary file."""
+        job_id = uuid.uuid4().hex[:12]
+        with self.lock:  # two requests for one crowd: the second is refused, not silently lost
+            admit()
+            if any(j.state == "running" and j.crowd == crowd and j.kind == kind for j in self.jobs.values()):
+                raise CrowdfaceError(f"crowd '{crowd}' is already being {JOB_KINDS[kind]}")
+            job = self.jobs[job_id] = Job(kind, crowd, self.work_dir / job_id)
+
+        started = time.monotonic()
+
+        def progress(step: Step) -> None:
+            # The work reports between steps (a generation between batches); a cancel or a timeout stops it there.
+            if job.cancel:
+                raise JobStopped("cancelled")
+            if time.monotonic() - started > STUDIO_JOB_TIMEOUT_S:
+                raise JobStopped(f"stopped after {STUDIO_JOB_TIMEOUT_S} s")
+            job.messages.append(str(step))
+
+        def run() -> None:
+            try:
+                work(job, progress)
+                with self.lock:
+                    job.state = "done"
+                    if job.zip_path is not None:
+                        self._expire_older_downloads(job)
+                return
+            except JobStopped as stop:
+                job.state, job.error = "cancelled", str(stop)
+            except Exception as exc:  # reported to the page, which shows it next to the form
+                job.state, job.error = "error", str(exc)
+            shutil.rmtree(job.folder, ignore_errors=True)
+
+        threading.Thread(target=run, daemon=True).start()
+        return job_id
+
+    def _expire_older_downloads(self, newest: Job) -> None:
+        """Only the newest zip of a crowd is kept: the earlier ones are removed (studio lock held)."""
+        for job in self.jobs.values():
+            if job is not newest and job.kind == "download" and job.crowd == newest.crowd and job.zip_path:
+                shutil.rmtree(job.folder, ignore_errors=True)
+                job.zip_path, job.expired = None, "a newer download of this crowd replaced it"
+
     def start_generation(self, spec: CrowdSpec, faces: FaceSettings = FaceSettings()) -> str:
         from crowdface.anthropometry.populations import load_populations
         from crowdface.anthropometry.sampling import validate_request
@@ -108,54 +232,117 @@ class Studio:
 
         out = self.crowd_dir(spec.name)
         validate_request(spec.size, spec.female_percent, spec.mix, load_populations(), max_size=STUDIO_MAX_SIZE)
-        job = uuid.uuid4().hex[:12]
-        with self.lock:  # two requests for one name: the second is refused, not silently lost
-            check_output_dir(out, force=False)
-            if any(j["state"] == "running" and j["crowd"] == spec.name for j in self.jobs.values()):
-                raise CrowdfaceError(f"crowd '{spec.name}' is already being generated")
-            self.jobs[job] = {"state": "running", "messages": [], "crowd": spec.name}
 
-        started = time.monotonic()
+        def generate(_job: Job, progress: Progress) -> None:
+            generate_crowd(spec, out, formats=[], solver=faces.solver, gallery=True, contact_sheet=False,
+                           progress=progress)
 
-        def progress(step) -> None:
-            # The generation reports between batches; a cancel or a timeout stops it there.
-            if self.jobs[job].get("cancel"):
-                raise JobStopped("cancelled")
-            if time.monotonic() - started > STUDIO_JOB_TIMEOUT_S:
-                raise JobStopped(f"stopped after {STUDIO_JOB_TIMEOUT_S} s")
-            self.jobs[job]["messages"].append(str(step))
+        return self.start_job("generate", spec.name, generate, admit=lambda: check_output_dir(out, force=False))
 
-        def work() -> None:
-            try:
-                generate_crowd(spec, out, formats=[], solver=faces.solver, gallery=True, contact_sheet=False,
-                               progress=progress)
-                self.jobs[job]["state"] = "done"
-            except JobStopped as stop:
-                self.jobs[job].update(state="cancelled", error=str(stop))
-            except Exception as exc:  # reported to the page, which shows it next to the form
-                self.jobs[job].update(state="error", error=str(exc))
+    def start_download(self, name: str, formats: list[str]) -> str:
+        """A job that exports crowd `name` as it is now (its folder untouched) in `formats`, with
+        crowd.json and measurements.csv, into its own folder and zips it: <name>.zip, whose
+        top folder is <name>/."""
+        from crowdface.pipeline import export_meshes, save_with_exports
 
-        threading.Thread(target=work, daemon=True).start()
-        return job
+        crowd = self.load(name)
+
+        def download(job: Job, progress: Progress) -> None:
+            staging = job.folder / name
+            # As the crowd was last exported (rig, morphs, levels, gallery), else the defaults.
+            options = crowd.exports.options() if crowd.exports else {}
+            exported, _written = export_meshes(crowd, staging, formats=formats, gallery=True, contact_sheet=True,
+                                               progress=progress, **options)
+            save_with_exports(exported, staging)
+            path = job.folder / f"{name}.zip"
+            with zipfile.ZipFile(path, "w") as archive:
+                files = sorted(p for p in staging.rglob("*") if p.is_file())
+                every = max(1, len(files) // ZIP_PROGRESS_LINES)
+                for k, file in enumerate(files, 1):
+                    add_to_zip(archive, file, f"{name}/{file.relative_to(staging).as_posix()}")
+                    if k % every == 0 or k == len(files):
+                        progress(Step("zip", k, len(files), f"zipped {k}/{len(files)} files"))
+            shutil.rmtree(staging)
+            job.zip_path, job.zip_bytes = path, path.stat().st_size
+
+        return self.start_job("download", name, download)
+
+    def take_download(self, job_id: str) -> tuple[Job, Path]:
+        """A done download's job and zip, handed out once: the zip is the caller's to remove."""
+        with self.lock:
+            job = self.jobs.get(job_id)
+            if job is None or job.kind != "download":
+                raise NotFound(f"no download job '{job_id}'")
+            if job.state != "done":
+                raise NotFound(f"download job '{job_id}' is {job.state}: its zip is not there")
+            if job.zip_path is None:
+                raise NotFound(f"the zip of download job '{job_id}' is gone: {job.expired}")
+            path, job.zip_path, job.expired = job.zip_path, None, "downloaded already (a zip is served once)"
+        return job, path
+
+
+def add_to_zip(archive: zipfile.ZipFile, path: Path, name: str) -> None:
+    """`path` into `archive` as `name`: text deflated, the rest stored (ZIP_DEFLATED_SUFFIXES)."""
+    if path.suffix in ZIP_DEFLATED_SUFFIXES:
+        archive.write(path, name, compress_type=zipfile.ZIP_DEFLATED, compresslevel=ZIP_DEFLATE_LEVEL)
+    else:
+        archive.write(path, name, compress_type=zipfile.ZIP_STORED)
+
+
+def crowd_overview(crowd: Crowd, measure_id: str) -> dict:
+    """One measure across the crowd (a face measurement, mm, or a body measure, mm or kg): per
+    member its requested value, the value on its mesh (None where none was measured) and its
+    own norm at its age, with the z-score; each (population, sex) group at once."""
+    if measure_id in crowd.measurement_ids:
+        k = crowd.column(measure_id)
+        measure = {"id": measure_id, "name": crowd.mset.get(measure_id).name, "unit": "mm"}
+        values, achieved, tables = crowd.requested[:, k], crowd.achieved[:, k], crowd.norms
+    elif measure_id in BODY_IDS:
+        if not crowd.has_bodies:
+            raise NotFound(f"crowd '{crowd.name}' has no bodies (an older crowd file or a custom base mesh): "
+                           f"no '{measure_id}'")
+        k = BODY_IDS.index(measure_id)
+        measure = {"id": measure_id, "name": BODY_MEASURES[k].name, "unit": BODY_MEASURES[k].unit}
+        values, achieved, tables = crowd.body_requested[:, k], crowd.body_achieved[:, k], crowd.body_norms
+    else:
+        raise NotFound(f"no measure '{measure_id}': give a face measurement id (see /api/measurements) or a body "
+                       f"measure ({', '.join(BODY_IDS)})")
+    groups = np.array([group_key(p, s) for p, s in crowd.groups])
+    mean, sd = np.zeros(len(crowd)), np.zeros(len(crowd))
+    for key in np.unique(groups):
+        rows = np.flatnonzero(groups == key)
+        mean[rows] = tables[key].means_at(crowd.ages[rows])[:, k]  # as Crowd.norms_of(i).mean, for all at once
+        sd[rows] = tables[key].sd[k]
+    columns = zip(crowd.ids, crowd.sexes, crowd.member_populations, *(finite_or_none(a) for a in
+                  (crowd.ages, values, achieved, (values - mean) / sd, mean, sd)))
+    keys = ("id", "sex", "population", "age_years", "value", "achieved", "z", "norm_mean", "norm_sd")
+    return {"measure": measure, "members": [dict(zip(keys, row)) for row in columns]}
+
+
+def finite_or_none(values: np.ndarray) -> list[float | None]:
+    """Floats for JSON, None for NaN (nothing measured, an unknown age)."""
+    return [v if math.isfinite(v) else None for v in values.tolist()]
 
 
 def create_app(root: Path, host: str = "127.0.0.1", token: str | None = None):
     """The studio over `root`; it answers requests addressed to loopback names or to `host`,
     or, with a `token`, whoever presents it."""
-    from fastapi import FastAPI, HTTPException, Request
+    import tempfile
+
+    from fastapi import FastAPI, HTTPException
     from fastapi.exceptions import RequestValidationError
     from fastapi.responses import FileResponse, JSONResponse, Response
     from fastapi.staticfiles import StaticFiles
+    from starlette.background import BackgroundTask
     from starlette.exceptions import HTTPException as StarletteHTTPException
+    from starlette.staticfiles import NotModifiedResponse
 
     from crowdface import edit
     from crowdface.anthropometry.measurements import load_measurement_set
     from crowdface.anthropometry.populations import load_populations
     from crowdface.anthropometry.sampling import request_errors
-    from crowdface.atomic import atomic_write_bytes
-    from crowdface.exchange.gltf import DEFAULT_GALLERY_ENCODING, gallery_glb
-    from crowdface.exchange.topology import bust_topology, lod_topology
-    from crowdface.pipeline import export_meshes, save_with_exports
+    from crowdface.exchange.topology import bust_topology
+    from crowdface.pipeline import UNIT_MM, export_member, export_meshes, save_with_exports
 
     studio = Studio(root)
     app = FastAPI(title="crowdface studio")
@@ -243,15 +430,29 @@ def create_app(root: Path, host: str = "127.0.0.1", token: str | None = None):
     def job_state(job: str):
         if job not in studio.jobs:
             raise HTTPException(404, "no such job")
-        return studio.jobs[job]
+        return studio.jobs[job].as_json(job)
 
     @app.delete("/api/jobs/{job}")
     def cancel_job(job: str):
-        """Stop a generation at its next batch; nothing of it stays on disk."""
+        """Stop a job at its next step (a generation's batch, a download's batch or zip lines);
+        nothing of it stays on disk."""
         if job not in studio.jobs:
             raise HTTPException(404, "no such job")
-        studio.jobs[job]["cancel"] = True
-        return studio.jobs[job]
+        studio.jobs[job].cancel = True
+        return studio.jobs[job].as_json(job)
+
+    @app.get("/api/jobs/{job}/download")
+    def job_download(job: str):
+        """A done download's zip, once: it is removed when sent."""
+        done, path = studio.take_download(job)
+        return FileResponse(path, media_type="application/zip", filename=path.name,
+                            headers={"Cache-Control": "no-store"},
+                            background=BackgroundTask(shutil.rmtree, done.folder, ignore_errors=True))
+
+    @app.post("/api/crowds/{name}/download")
+    def download_crowd(name: str, body: ExportRequest = ExportRequest()):
+        """Start zipping the crowd in the chosen formats (GET /api/jobs/{job} shows its progress)."""
+        return {"job": studio.start_download(name, list(body.formats))}
 
     @app.get("/api/crowds/{name}")
     def crowd_summary(name: str):
@@ -278,9 +479,44 @@ def create_app(root: Path, host: str = "127.0.0.1", token: str | None = None):
         return edit.member_view(studio.load(name), member_id)
 
     @app.get("/api/crowds/{name}/members/{member_id}/mesh")
-    def member_mesh(name: str, member_id: str):
+    def member_mesh(name: str, member_id: str, sampled: bool = False):
+        """The member's bust (float32 mm); `sampled`: its face as it was drawn, before any edit
+        (on its body as it is now). Nothing is saved."""
         crowd = studio.load(name)
-        return mesh_response(bust(crowd, crowd.geometry(crowd.index_of(member_id)).positions))
+        i = crowd.index_of(member_id)
+        if sampled:
+            # The face reset_member draws again, not a solve from the edited face toward the sampled
+            # values: that keeps what no measure fixes where the edits left it (mm off, here).
+            crowd = crowd.with_member(i, landmarks=edit.reset_member(crowd, member_id).landmarks[i])
+        return mesh_response(bust(crowd, crowd.geometry(i).positions))
+
+    @app.get("/api/crowds/{name}/members/{member_id}/download")
+    def member_download(name: str, member_id: str, format: MemberFormat = "glb"):
+        """The member's files as the crowd's export writes them (the GLB alone; OBJ and USD
+        zipped with their textures and landmark file), the crowd's folder untouched."""
+        crowd = studio.load(name)
+        i = crowd.index_of(member_id)
+        # The rig and morphs the crowd was last exported with, else the export's defaults.
+        options = crowd.exports.options() if crowd.exports else {}
+        headers = {"X-Units": "mm" if UNIT_MM[format] == 1.0 else "m", "Cache-Control": "no-store"}
+        with tempfile.TemporaryDirectory(dir=studio.work_dir) as folder:
+            files = export_member(crowd, i, Path(folder), format, rig=options.get("rig"), morphs=options.get("morphs"))
+            if format == "glb":
+                [glb] = [f for f in files if f.suffix == ".glb"]
+                return Response(glb.read_bytes(), media_type="model/gltf-binary", headers={
+                    **headers, "Content-Disposition": f'attachment; filename="{name}-{member_id}.glb"'})
+            buffer = io.BytesIO()
+            with zipfile.ZipFile(buffer, "w") as archive:
+                for file in files:  # as they lie in the crowd's folder, so the landmark file's paths hold
+                    add_to_zip(archive, file, file.relative_to(folder).as_posix())
+        return Response(buffer.getvalue(), media_type="application/zip", headers={
+            **headers, "Content-Disposition": f'attachment; filename="{name}-{member_id}-{format}.zip"'})
+
+    @app.get("/api/crowds/{name}/overview")
+    def overview(name: str, measure: str):
+        """One measure across the crowd (crowd_overview): values in the measure's unit."""
+        # JSONResponse at once: FastAPI's generic encoder would take longer than the numbers for thousands.
+        return JSONResponse(crowd_overview(studio.load(name), measure))
 
     @app.post("/api/crowds/{name}/members/{member_id}/preview")
     def preview(name: str, member_id: str, body: ValuesRequest):
@@ -369,21 +605,31 @@ def create_app(root: Path, host: str = "127.0.0.1", token: str | None = None):
         return saved(name, member_id, lambda crowd: edit.move_landmark(crowd, member_id, body.landmark, body.position))
 
     @app.get("/api/crowds/{name}/gallery.glb")
-    def gallery(name: str):
-        """The crowd's gallery; rebuilt (a derived file, never the crowd's data) when crowd.json is newer."""
-        path = studio.crowd_dir(name) / GALLERY_FILE
-        with studio.lock, folder_lock(studio.crowd_dir(name)):  # one rebuild at a time, never beside an edit
+    def gallery(name: str, request: Request):
+        """The crowd's gallery; rebuilt (a derived file, never the crowd's data) when crowd.json is
+        newer, as the export writes it. Revalidated on every visit (ETag): 304 while unchanged."""
+        folder = studio.crowd_dir(name)
+        path = folder / GALLERY_FILE
+        with studio.lock, folder_lock(folder):  # one rebuild at a time, never beside an edit
             crowd = studio.load(name)
-            if not path.exists() or path.stat().st_mtime < (studio.crowd_dir(name) / CROWD_FILE).stat().st_mtime:
-                members = [(crowd.ids[start + k], bust(crowd, positions))
-                           for start, batch in crowd.mesh_batches() for k, positions in enumerate(batch)]
-                encoding = crowd.exports.gallery_encoding if crowd.exports else DEFAULT_GALLERY_ENCODING
-                level = crowd.exports.gallery_lod if crowd.exports else 0
-                atomic_write_bytes(path, gallery_glb(lod_topology(crowd.engine, True, level), members,
-                                                     crowd.engine.ground_mm,
-                                                     looks=[crowd.look(i) for i in range(len(crowd))],
-                                                     globe_radius_mm=crowd.engine.globe_radius_mm, encoding=encoding))
-        return FileResponse(path, media_type="model/gltf-binary")
+            if not path.exists() or path.stat().st_mtime < (folder / CROWD_FILE).stat().st_mtime:
+                rebuild_gallery(crowd, path)
+            response = FileResponse(path, media_type="model/gltf-binary", stat_result=path.stat(),
+                                    headers={"Cache-Control": "no-cache"})
+        # The ETag alone decides: Last-Modified counts whole seconds, and a gallery rebuilt
+        # after an edit in the same second would pass If-Modified-Since.
+        offered = [tag.strip().removeprefix("W/") for tag in request.headers.get("if-none-match", "").split(",")]
+        if response.headers["etag"] in offered:
+            return NotModifiedResponse(response.headers)
+        return response
+
+    def rebuild_gallery(crowd: Crowd, path: Path) -> None:
+        """The gallery export_meshes writes (clustered as the crowd was last exported), staged
+        in the studio's own folder and renamed over `path`."""
+        options = crowd.exports.options() if crowd.exports else {}
+        with tempfile.TemporaryDirectory(dir=studio.work_dir) as staging:
+            export_meshes(crowd, Path(staging), formats=[], gallery=True, contact_sheet=False, **options)
+            (Path(staging) / GALLERY_FILE).replace(path)
 
     @app.post("/api/crowds/{name}/export")
     def export(name: str, body: ExportRequest = ExportRequest()):

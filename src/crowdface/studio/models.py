@@ -76,8 +76,11 @@ class ImportRequest(Body):
         return self
 
 
+MemberFormat = Literal["obj", "glb", "usd"]  # the formats of files per member (pipeline.MEMBER_FORMATS)
+
+
 class ExportRequest(Body):
-    formats: Annotated[list[Literal["obj", "glb", "usd"]], Field(min_length=1)] = ["obj", "glb"]
+    formats: Annotated[list[MemberFormat], Field(min_length=1)] = ["obj", "glb"]
 
 
 FIELD_MESSAGES = {
@@ -93,6 +96,9 @@ FIELD_MESSAGES = {
     "solver": "the solver is joint or thesis",
     "seed": "the seed must be a whole number, 0 or more",
     "formats": "choose at least one format: obj, glb, usd",
+    "format": "the format is glb, obj or usd",
+    "measure": "name a measure: a face measurement id (such as n-gn) or a body measure id (such as stature)",
+    "sampled": "sampled is true or false",
     "values": "each value must be a number in mm",
     "position": "the position must be three numbers in mm",
     "measurements_mm": "each measurement must be a number in mm",
@@ -104,10 +110,11 @@ KEYED_FIELDS = ("values", "mix", "measurements_mm", "landmarks_mm")
 
 
 def field_errors(errors: list[dict]) -> dict[str, str]:
-    """pydantic's errors as one message per top-level field, in the studio's words."""
+    """pydantic's errors as one message per top-level field (of the body or the query), in the
+    studio's words."""
     out: dict[str, str] = {}
     for error in errors:
-        loc = [str(part) for part in error.get("loc", ()) if part != "body"]
+        loc = [str(part) for part in error.get("loc", ()) if part not in ("body", "query")]
         field = loc[0] if loc else "body"
         # The key inside a mapping names the culprit; what follows it is pydantic's own
         # (the union member it tried, an index into a position).
