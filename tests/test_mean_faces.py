@@ -150,8 +150,6 @@ def test_the_cli_flag_is_saved_and_an_older_file_loads_as_randomized(crowds):
         Crowd.load(older)
 
 
-@pytest.mark.xfail(strict=True, reason="pipeline.sample_crowd does not yet pass randomize_faces=spec.randomize_faces "
-                                       "to CrowdSampler; remove this mark once it does")
 def test_generated_mean_faces_are_their_groups_and_the_rest_is_drawn_as_ever(crowds):
     randomized, mean = Crowd.load(crowds / "randomized"), Crowd.load(crowds / "mean_any_age")
     assert (mean.sexes, mean.member_populations) == (randomized.sexes, randomized.member_populations)

@@ -80,7 +80,7 @@ def sample_crowd(spec: CrowdSpec, faces: FaceSettings = FaceSettings(),
     engine = base_mesh.engine()
     sampler = CrowdSampler(spec.size, spec.female_percent, spec.mix, spec.seed, spec.sampler, base_values, pops,
                            spec.truncate_sd, structure=engine.landmark_structure if spec.sampler == "gaussian" else None,
-                           asymmetry=spec.asymmetry, ages=spec.ages)
+                           asymmetry=spec.asymmetry, ages=spec.ages, randomize_faces=spec.randomize_faces)
     draws = sampler.members()
     groups = [(d.population, d.sex) for d in draws]
     norms = norm_tables(groups, base_values, mset, pops)

@@ -416,7 +416,7 @@ def create_app(root: Path, host: str = "127.0.0.1", token: str | None = None):
                                                           "errors": errors})
         spec = CrowdSpec(name=name, size=size, female_percent=float(body.female), mix=mix, seed=body.seed,
                          sampler=body.sampler, truncate_sd=float(body.truncate), asymmetry=float(body.asymmetry),
-                         nuance=float(body.nuance), ages=ages)
+                         nuance=float(body.nuance), ages=ages, randomize_faces=body.randomize_faces)
         try:
             job = studio.start_generation(spec, FaceSettings(solver=body.solver))
         except CrowdfaceError as exc:

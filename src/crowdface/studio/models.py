@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from typing import Annotated, Literal, Optional, Union
 
-from pydantic import BaseModel, ConfigDict, Field, StrictFloat, StrictInt, model_validator
+from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictFloat, StrictInt, model_validator
 
 # Numbers JSON can carry but a float cannot (a 400-digit integer) are refused here.
 Length = Annotated[Union[StrictInt, StrictFloat], Field(ge=-1e300, le=1e300)]  # mm
@@ -28,6 +28,8 @@ class CrowdRequest(Body):
     truncate: Length = 3.0  # SD: the gaussian sampler's truncation
     asymmetry: Length = 1.0  # 0 (none) to 1 (the thesis's +/- 5 % per region)
     nuance: Length = 1.0  # the shape between landmarks: 0 (none) to 1 (the default)
+    # Off: every member's face at its population's mean for its sex and age (thesis Fig. E.1).
+    randomize_faces: StrictBool = True
     ages: str = ""  # whole years FROM-TO (anthropometry.ages.parse_ages); empty: each population's own adults
     solver: Literal["joint", "thesis"] = "joint"
     seed: Annotated[StrictInt, Field(ge=0, lt=2**63)] = 0  # numpy's SeedSequence takes non-negative seeds
@@ -92,6 +94,7 @@ FIELD_MESSAGES = {
     "truncate": "the truncation must be a number of SDs",
     "asymmetry": "the asymmetry must be a number from 0 to 1",
     "nuance": "the nuance must be a number from 0 to 1",
+    "randomize_faces": "randomize facial measures is on (true) or off (false)",
     "ages": "the ages must be whole years FROM-TO, such as 30-50",
     "solver": "the solver is joint or thesis",
     "seed": "the seed must be a whole number, 0 or more",

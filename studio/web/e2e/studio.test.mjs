@@ -123,9 +123,14 @@ test("create a crowd, edit a member, export, restart and find the edit", { timeo
     // Search across all measurements: only the rows that match stay.
     const allRows = await page.locator("#measure-panel .mrow").count();
     await page.fill("#measure-search", "nose");
-    const noseRows = await page.locator("#measure-panel .mrow .name").allTextContents();
+    // Each row shown names the nose or stands in the Nose group.
+    const noseRows = await page.locator("#measure-panel .mrow").evaluateAll((rows) => rows.map((r) => {
+      let h = r.previousElementSibling;
+      while (h && h.tagName !== "H3") h = h.previousElementSibling;
+      return `${h?.textContent}: ${r.querySelector(".name").textContent}`;
+    }));
     assert.ok(noseRows.length > 0 && noseRows.length < allRows, `search "nose": ${noseRows.length} of ${allRows} rows`);
-    assert.ok(noseRows.every((t) => /nose|nasal/i.test(t)), `search "nose" shows ${noseRows}`);
+    assert.ok(noseRows.every((t) => /^Nose:|nose|nasal/i.test(t)), `search "nose" shows ${noseRows}`);
     await page.fill("#measure-search", "ch-ch");
     assert.equal(await page.locator("#measure-panel .mrow").count(), 1);
     await page.fill("#measure-search", "zzz");
@@ -339,7 +344,8 @@ test("create a crowd, edit a member, export, restart and find the edit", { timeo
     await page.fill('input[name="size"]', "4");
     await page.uncheck('input[name="randomize_faces"]');
     await page.click("#generate");
-    await page.waitForFunction(() => document.querySelector("#generate-message").textContent === "generated average", null, { timeout: 120_000 });
+    await page.waitForFunction(() => document.querySelector("#generate-message").textContent === "generated average"
+      && !document.querySelector("#tab-browser").hidden && document.querySelector("#status").textContent.includes(":"), null, { timeout: 120_000 });
     assert.equal(JSON.parse(readFileSync(join(root, "average", "crowd.json"), "utf8")).spec.randomize_faces, false);
     // A long generation can be cancelled from the page, and leaves no crowd behind.
     await page.click('button[data-tab="new"]');

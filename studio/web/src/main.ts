@@ -212,8 +212,10 @@ function render() {
   hooks.lastRenderMs = performance.now() - t;
 }
 controls.addEventListener("change", render);
+const VIEW_DISTANCE_MM = 650; // a head fills the view at the viewer's 30 degree field
+const COMPARE_ZOOM_OUT = 1.9; // two heads side by side, a bust width apart, fill it too
 function viewFrom(yawDeg: number) {
-  const r = 650, a = (yawDeg * Math.PI) / 180;
+  const r = VIEW_DISTANCE_MM * (compareMesh.visible ? COMPARE_ZOOM_OUT : 1), a = (yawDeg * Math.PI) / 180;
   camera.position.set(target.x + r * Math.sin(a), target.y, target.z + r * Math.cos(a));
   controls.target.copy(target);
   controls.update();

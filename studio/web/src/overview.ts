@@ -6,7 +6,7 @@ export interface Overview { measure: { id: string; name: string; unit: string };
 const SVG = "http://www.w3.org/2000/svg";
 const PANEL_HEIGHT = 130; // px per group: room for a density curve and a few stacked dots
 const MARGIN = { left: 190, right: 20, top: 10, bottom: 22 };
-const DOT_MAX = 8; // px: dots shrink (to DOT_MIN) when a group's stacks would leave the panel
+const DOT_MAX = 10; // px: dots shrink (to DOT_MIN) when a group's stacks would leave the panel
 const DOT_MIN = 2;
 const CURVE_POINTS = 160;
 // The plot spans the norms to this many SD either side, so a member beyond 3 SD is inside it.
@@ -39,7 +39,7 @@ export function renderOverview(host: HTMLElement, data: Overview, open: (id: str
   const x = (v: number) => MARGIN.left + ((v - lo) / (hi - lo)) * plotW;
   const height = groups.size * PANEL_HEIGHT + MARGIN.bottom + MARGIN.top;
   const svg = el("svg", { width, height, role: "img", "aria-label": `${measure.name} of every member against its norm` });
-  [...groups.entries()].forEach(([label, group], g) => {
+  [...groups.entries()].sort(([a], [b]) => a.localeCompare(b)).forEach(([label, group], g) => {
     const top = MARGIN.top + g * PANEL_HEIGHT, base = top + PANEL_HEIGHT - 8;
     // The norm of this group: the mean of its members' own densities (each at its age).
     const xs = Array.from({ length: CURVE_POINTS }, (_, k) => lo + ((hi - lo) * k) / (CURVE_POINTS - 1));
@@ -57,7 +57,7 @@ export function renderOverview(host: HTMLElement, data: Overview, open: (id: str
     const title = el("text", { x: 8, y: top + 18, class: "group" });
     title.textContent = label;
     const sub = el("text", { x: 8, y: top + 34, class: "sub" });
-    sub.textContent = `${group.length} members · norm ${mean.toFixed(1)} ± ${sd.toFixed(1)} ${measure.unit}`;
+    sub.textContent = `${group.length} member${group.length === 1 ? "" : "s"} · norm ${mean.toFixed(1)} ± ${sd.toFixed(1)} ${measure.unit}`;
     svg.append(title, sub);
     // Dots stacked in columns one dot wide, smaller where a column would leave the panel.
     const stacks = new Map<number, number>();
