@@ -19,11 +19,16 @@ try {
   const page = await browser.newPage({ viewport: { width: 1400, height: 860 } });
   await page.goto(url);
   await page.waitForFunction(() => window.__crowdface.ready, null, { timeout: 120_000 });
-  await page.selectOption("#crowd-select", crowdName);
-  await page.waitForFunction((c) => document.querySelector("#status").textContent.includes(":"), crowdName);
+  if ((await page.inputValue("#crowd-select")) !== crowdName) {
+    const version = await page.evaluate(() => window.__crowdface.meshVersion);
+    await page.selectOption("#crowd-select", crowdName);
+    await page.waitForFunction((v) => window.__crowdface.meshVersion > v, version);
+  }
+  await page.waitForLoadState("networkidle");
   const ids = await page.locator("#member-list li").evaluateAll((lis) => lis.map((li) => li.dataset.id));
   await page.selectOption("#compare-with", ids[1]);
   await page.waitForFunction(() => document.querySelectorAll("#compare-panel tbody tr").length > 0);
+  await page.waitForLoadState("networkidle");
   await page.screenshot({ path: join(out, "studio.png") });
   await page.click('button[data-tab="overview"]');
   await page.waitForSelector("#overview-plot circle.dot");

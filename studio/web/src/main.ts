@@ -213,7 +213,7 @@ function render() {
 }
 controls.addEventListener("change", render);
 const VIEW_DISTANCE_MM = 650; // a head fills the view at the viewer's 30 degree field
-const COMPARE_ZOOM_OUT = 1.9; // two heads side by side, a bust width apart, fill it too
+const COMPARE_ZOOM_OUT = 1.5; // two heads side by side, a bust width apart, fill it too
 function viewFrom(yawDeg: number) {
   const r = VIEW_DISTANCE_MM * (compareMesh.visible ? COMPARE_ZOOM_OUT : 1), a = (yawDeg * Math.PI) / 180;
   camera.position.set(target.x + r * Math.sin(a), target.y, target.z + r * Math.cos(a));
@@ -758,8 +758,10 @@ async function refreshCompare(announce = false) {
   compareGeometry.setIndex(geometry.getIndex());
   compareGeometry.setAttribute("position", new THREE.BufferAttribute(positions, 3));
   compareGeometry.computeVertexNormals();
-  geometry.computeBoundingBox();
-  const width = geometry.boundingBox!.max.x - geometry.boundingBox!.min.x;
+  // The other bust's own width: this one's geometry may be between crowds (zeros) just now.
+  compareGeometry.computeBoundingBox();
+  compareGeometry.computeBoundingSphere();
+  const width = compareGeometry.boundingBox!.max.x - compareGeometry.boundingBox!.min.x;
   compareMesh.position.x = width * COMPARE_GAP;
   compareMesh.visible = true;
   target.x = compareMesh.position.x / 2;

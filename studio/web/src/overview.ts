@@ -4,8 +4,9 @@ export interface OverviewMember { id: string; sex: string; population: string; a
 export interface Overview { measure: { id: string; name: string; unit: string }; members: OverviewMember[]; }
 
 const SVG = "http://www.w3.org/2000/svg";
-const PANEL_HEIGHT = 130; // px per group: room for a density curve and a few stacked dots
-const MARGIN = { left: 190, right: 20, top: 10, bottom: 22 };
+const PANEL_HEIGHT = 120; // px per group: room for a density curve, a few stacked dots and the scale
+const AXIS_LABEL_PX = 14; // each panel's scale, under its baseline
+const MARGIN = { left: 190, right: 20, top: 10, bottom: 4 };
 const DOT_MAX = 10; // px: dots shrink (to DOT_MIN) when a group's stacks would leave the panel
 const DOT_MIN = 2;
 const CURVE_POINTS = 160;
@@ -40,12 +41,12 @@ export function renderOverview(host: HTMLElement, data: Overview, open: (id: str
   const height = groups.size * PANEL_HEIGHT + MARGIN.bottom + MARGIN.top;
   const svg = el("svg", { width, height, role: "img", "aria-label": `${measure.name} of every member against its norm` });
   [...groups.entries()].sort(([a], [b]) => a.localeCompare(b)).forEach(([label, group], g) => {
-    const top = MARGIN.top + g * PANEL_HEIGHT, base = top + PANEL_HEIGHT - 8;
+    const top = MARGIN.top + g * PANEL_HEIGHT, base = top + PANEL_HEIGHT - AXIS_LABEL_PX - 4;
     // The norm of this group: the mean of its members' own densities (each at its age).
     const xs = Array.from({ length: CURVE_POINTS }, (_, k) => lo + ((hi - lo) * k) / (CURVE_POINTS - 1));
     const pdf = xs.map((v) => group.reduce((s, m) => s + Math.exp(-0.5 * ((v - m.norm_mean) / m.norm_sd) ** 2) / m.norm_sd, 0) / group.length);
     const peak = Math.max(...pdf);
-    const curveH = PANEL_HEIGHT * 0.7;
+    const curveH = PANEL_HEIGHT * 0.62;
     const path = xs.map((v, k) => `${k ? "L" : "M"}${x(v).toFixed(1)},${(base - (pdf[k] / peak) * curveH).toFixed(1)}`).join("");
     svg.append(el("path", { d: `${path}L${x(hi)},${base}L${x(lo)},${base}Z`, class: "norm" }));
     svg.append(el("line", { x1: x(lo), x2: x(hi), y1: base, y2: base, class: "axis" }));
@@ -54,6 +55,16 @@ export function renderOverview(host: HTMLElement, data: Overview, open: (id: str
     for (const k of [-3, -2, -1, 0, 1, 2, 3]) {
       svg.append(el("line", { x1: x(mean + k * sd), x2: x(mean + k * sd), y1: base, y2: base - (k ? 6 : curveH), class: k ? "sd" : "mean" }));
     }
+    // The scale, in the measurement's unit, under every panel: no scrolling to read a value.
+    const step = niceStep((hi - lo) / 8);
+    for (let v = Math.ceil(lo / step) * step; v <= hi; v += step) {
+      const t = el("text", { x: x(v), y: base + AXIS_LABEL_PX, class: "tick" });
+      t.textContent = `${+v.toFixed(6)}`;
+      svg.append(t);
+    }
+    const unit = el("text", { x: MARGIN.left - 8, y: base + AXIS_LABEL_PX, class: "unit" });
+    unit.textContent = measure.unit;
+    svg.append(unit);
     const title = el("text", { x: 8, y: top + 18, class: "group" });
     title.textContent = label;
     const sub = el("text", { x: 8, y: top + 34, class: "sub" });
@@ -66,7 +77,7 @@ export function renderOverview(host: HTMLElement, data: Overview, open: (id: str
     for (;;) {
       stacks.clear();
       for (const m of group) { const c = Math.floor(x(m.value) / dot); stacks.set(c, (stacks.get(c) ?? 0) + 1); }
-      if (tallest() * dot <= PANEL_HEIGHT - 16 || dot <= DOT_MIN) break;
+      if (tallest() * dot <= PANEL_HEIGHT - AXIS_LABEL_PX - 16 || dot <= DOT_MIN) break;
       dot = Math.max(DOT_MIN, dot * 0.8);
     }
     stacks.clear();
@@ -83,17 +94,6 @@ export function renderOverview(host: HTMLElement, data: Overview, open: (id: str
       svg.append(circle);
     }
   });
-  // The scale, in the measurement's unit, under the last panel.
-  const axisY = height - MARGIN.bottom + 14;
-  const step = niceStep((hi - lo) / 8);
-  for (let v = Math.ceil(lo / step) * step; v <= hi; v += step) {
-    const t = el("text", { x: x(v), y: axisY, class: "tick" });
-    t.textContent = `${+v.toFixed(6)}`;
-    svg.append(t);
-  }
-  const unit = el("text", { x: MARGIN.left - 8, y: axisY, class: "unit" });
-  unit.textContent = measure.unit;
-  svg.append(unit);
   host.append(svg);
 }
 
