@@ -427,9 +427,9 @@ def test_a_crowd_downloads_as_one_zip_with_progress_served_once(studio, tmp_path
     state = wait_for(client, job)
     assert state["state"] == "done", state
     assert any("deformed and written" in m for m in state["messages"]) and "zipped" in state["messages"][-1]
-    assert (state["download"], state["filename"]) == (f"/api/jobs/{job}/download", "plaza.zip")
+    assert (state["download"], state["filename"]) == (f"/api/jobs/{job}/download", "plaza-obj.zip")
     r = client.get(state["download"])
-    assert r.status_code == 200 and r.headers["content-disposition"] == 'attachment; filename="plaza.zip"'
+    assert r.status_code == 200 and r.headers["content-disposition"] == 'attachment; filename="plaza-obj.zip"'
     assert len(r.content) == state["bytes"]
     (tmp_path / "plaza.zip").write_bytes(r.content)
     with zipfile.ZipFile(tmp_path / "plaza.zip") as archive:
@@ -577,3 +577,28 @@ def test_a_rebuilt_gallery_is_the_exports_clustered_as_the_crowd_was(studio, tmp
     crowd = Crowd.load(root / "clustered")
     export_meshes(crowd, tmp_path, formats=[], gallery=True, contact_sheet=False, **crowd.exports.options())
     assert rebuilt == (tmp_path / "gallery.glb").read_bytes()
+
+
+def test_a_coarser_gallery_is_served_beside_the_crowds_own(studio):
+    """The page asks large crowds for level 2 (10 % of the triangles): it comes from the
+    studio's own folder, with the same busts in fewer triangles; the crowd's file is untouched."""
+    from crowdface.exchange.topology import LOD_RATIOS
+
+    root, client = studio
+    own = client.get("/api/crowds/plaza/gallery.glb").content
+    kept = (root / "plaza" / "gallery.glb").read_bytes()
+    coarse = client.get("/api/crowds/plaza/gallery.glb?lod=2")
+    assert coarse.status_code == 200 and coarse.content[:4] == b"glTF"
+
+    def triangles(glb: bytes) -> int:
+        doc = json.loads(glb[20:20 + int.from_bytes(glb[12:16], "little")])
+        return sum(doc["accessors"][p["indices"]]["count"] // 3 for m in doc["meshes"] for p in m["primitives"])
+
+    ratio = triangles(coarse.content) / triangles(own)
+    assert abs(ratio - LOD_RATIOS[2]) < 0.02, ratio
+    assert (root / "plaza" / "gallery.glb").read_bytes() == kept
+    assert not list((root / "plaza").glob("*lod*"))
+    again = client.get("/api/crowds/plaza/gallery.glb?lod=2", headers={"If-None-Match": coarse.headers["etag"]})
+    assert again.status_code == 304
+    bad = client.get("/api/crowds/plaza/gallery.glb?lod=7")
+    assert bad.status_code == 422 and "lod" in bad.json()["errors"]

@@ -15,7 +15,7 @@ import numpy as np
 from crowdface.anthropometry.populations import complete_norms, load_populations
 from crowdface.anthropometry.sampling import CrowdSampler
 from crowdface.anthropometry.streams import MEASURE_STREAM, MemberStreams
-from crowdface.anthropometry.body import BODY_IDS, BODY_MEASURES, draw_bodies
+from crowdface.anthropometry.body import BODY_IDS, BODY_MEASURES, draw_bodies, tolerance
 from crowdface.crowd import STORED_DECIMALS, Crowd, NormTable, group_key, stored, stored_array
 from crowdface.errors import CrowdfaceError
 from crowdface.geometry.body import AGE_STAGES, CONTROLS, age_weights
@@ -427,11 +427,13 @@ def member_view(crowd: Crowd, member_id: str) -> dict:
     body = None
     if crowd.has_bodies:
         norms = member.body_norms
+        allowed = tolerance(member.body_requested)  # what the solve may miss by (its goal)
         body = {"units": "mm, weight kg",
                 "measures": [{"id": m.id, "name": m.name, "unit": m.unit, "how": m.how,
                               "requested": float(member.body_requested[k]),
                               "achieved": None if not np.isfinite(member.body_achieved[k]) else
                               float(member.body_achieved[k]),
+                              "tolerance": float(allowed[k]),
                               "derived": bool(norms.derived[k]),
                               "norm": {"mean": float(norms.mean[k]), "sd": float(norms.sd[k]), "source": norms.source[k]}}
                              for k, m in enumerate(BODY_MEASURES)],

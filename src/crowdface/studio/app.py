@@ -39,7 +39,7 @@ from starlette.requests import Request
 
 from crowdface.studio.guard import LOOPBACK_NAMES, StudioGuard
 from crowdface.studio.models import (CrowdRequest, DirectionRequest, ExportRequest, ImportRequest, LandmarkRequest,
-                                     MemberFormat, RerollRequest, ResetRequest, ValuesRequest, field_errors)
+                                     GalleryLevel, MemberFormat, RerollRequest, ResetRequest, ValuesRequest, field_errors)
 
 STATIC_DIR = Path(__file__).parent / "static"
 STUDIO_MAX_SIZE = 5000  # members per crowd generated from the page: about 25 s on 2 cores (README: 10,000 in 48 s)
@@ -87,6 +87,7 @@ class Job:
     cancel: bool = False
     zip_path: Path | None = None  # a done download's zip until it is fetched or replaced
     zip_bytes: int = 0
+    zip_name: str | None = None  # the zip's file name, kept once the zip itself is gone
     expired: str | None = None  # why a done download's zip is gone
 
     def as_json(self, job_id: str) -> dict:
@@ -96,7 +97,7 @@ class Job:
         if self.cancel:
             out["cancel"] = True
         if self.kind == "download" and self.state == "done":
-            out.update(filename=f"{self.crowd}.zip", bytes=self.zip_bytes)
+            out.update(filename=self.zip_name, bytes=self.zip_bytes)
             if self.zip_path is not None:
                 out["download"] = f"/api/jobs/{job_id}/download"
             else:
@@ -242,7 +243,7 @@ class Studio:
     def start_download(self, name: str, formats: list[str]) -> str:
         """A job that exports crowd `name` as it is now (its folder untouched) in `formats`, with
         crowd.json and measurements.csv, into its own folder and zips it: <name>.zip, whose
-        top folder is <name>/."""
+        top folder is <name>/, the zip <name>-<formats>.zip."""
         from crowdface.pipeline import export_meshes, save_with_exports
 
         crowd = self.load(name)
@@ -254,7 +255,9 @@ class Studio:
             exported, _written = export_meshes(crowd, staging, formats=formats, gallery=True, contact_sheet=True,
                                                progress=progress, **options)
             save_with_exports(exported, staging)
-            path = job.folder / f"{name}.zip"
+            # Named for its formats too: a GLB zip and an OBJ zip of one crowd do not overwrite
+            # each other in a downloads folder.
+            path = job.folder / f"{name}-{'-'.join(formats)}.zip"
             with zipfile.ZipFile(path, "w") as archive:
                 files = sorted(p for p in staging.rglob("*") if p.is_file())
                 every = max(1, len(files) // ZIP_PROGRESS_LINES)
@@ -263,7 +266,7 @@ class Studio:
                     if k % every == 0 or k == len(files):
                         progress(Step("zip", k, len(files), f"zipped {k}/{len(files)} files"))
             shutil.rmtree(staging)
-            job.zip_path, job.zip_bytes = path, path.stat().st_size
+            job.zip_path, job.zip_bytes, job.zip_name = path, path.stat().st_size, path.name
 
         return self.start_job("download", name, download)
 
@@ -317,6 +320,18 @@ def crowd_overview(crowd: Crowd, measure_id: str) -> dict:
                   (crowd.ages, values, achieved, (values - mean) / sd, mean, sd)))
     keys = ("id", "sex", "population", "age_years", "value", "achieved", "z", "norm_mean", "norm_sd")
     return {"measure": measure, "members": [dict(zip(keys, row)) for row in columns]}
+
+
+def face_z_scores(crowd: Crowd) -> np.ndarray:
+    """(N, M) each member's requested face measurements against its own norm at its age, in
+    SD; each (population, sex) group at once."""
+    groups = np.array([group_key(p, s) for p, s in crowd.groups])
+    z = np.zeros(crowd.requested.shape)
+    for key in np.unique(groups):
+        rows = np.flatnonzero(groups == key)
+        table = crowd.norms[key]
+        z[rows] = (crowd.requested[rows] - table.means_at(crowd.ages[rows])) / table.sd
+    return z
 
 
 def finite_or_none(values: np.ndarray) -> list[float | None]:
@@ -379,6 +394,11 @@ def create_app(root: Path, host: str = "127.0.0.1", token: str | None = None):
     @app.get("/api/measurements")
     def measurements():
         return load_measurement_set().as_json()
+
+    @app.get("/api/landmarks")
+    def landmarks():
+        """Each landmark's id and name (Farkas's), for the page's labels."""
+        return [{"id": lm.id, "name": lm.name, "region": lm.region} for lm in load_measurement_set().landmarks]
 
     @app.post("/api/crowds")
     def new_crowd(body: CrowdRequest):
@@ -457,13 +477,18 @@ def create_app(root: Path, host: str = "127.0.0.1", token: str | None = None):
     @app.get("/api/crowds/{name}")
     def crowd_summary(name: str):
         crowd = studio.load(name)
+        # How implausible each member is at a glance: its face measurements beyond 2 and 3 SD.
+        z = np.abs(face_z_scores(crowd))
+        beyond_2, beyond_3 = (z > 2).sum(axis=1).tolist(), (z > 3).sum(axis=1).tolist()
         return {"name": crowd.name, "spec": crowd.spec.as_json(),
                 "populations": {pid: asdict(record) for pid, record in crowd.populations.items()},
                 "faces": crowd.faces_json(),
                 "base_mesh": crowd.base_mesh.name,
                 "members": [{"id": mid, "sex": sex, "population": pop,
-                             "age_years": float(age) if np.isfinite(age) else None}
-                            for mid, sex, pop, age in zip(crowd.ids, crowd.sexes, crowd.member_populations, crowd.ages)]}
+                             "age_years": float(age) if np.isfinite(age) else None,
+                             "beyond_2sd": two, "beyond_3sd": three}
+                            for mid, sex, pop, age, two, three in zip(crowd.ids, crowd.sexes, crowd.member_populations,
+                                                                      crowd.ages, beyond_2, beyond_3)]}
 
     @app.get("/api/crowds/{name}/topology")
     def topology(name: str):
@@ -605,15 +630,20 @@ def create_app(root: Path, host: str = "127.0.0.1", token: str | None = None):
         return saved(name, member_id, lambda crowd: edit.move_landmark(crowd, member_id, body.landmark, body.position))
 
     @app.get("/api/crowds/{name}/gallery.glb")
-    def gallery(name: str, request: Request):
+    def gallery(name: str, request: Request, lod: GalleryLevel | None = None):
         """The crowd's gallery; rebuilt (a derived file, never the crowd's data) when crowd.json is
-        newer, as the export writes it. Revalidated on every visit (ETag): 304 while unchanged."""
+        newer, as the export writes it. Revalidated on every visit (ETag): 304 while unchanged.
+        At another level of detail `lod` than the crowd's own, the same gallery with coarser
+        busts, kept in the studio's own folder (the crowd's file stays as exported): the page
+        asks for it in large crowds, whose full-detail busts a software renderer draws in seconds."""
         folder = studio.crowd_dir(name)
-        path = folder / GALLERY_FILE
         with studio.lock, folder_lock(folder):  # one rebuild at a time, never beside an edit
             crowd = studio.load(name)
+            level = crowd.exports.gallery_lod if crowd.exports else 0
+            own = lod is None or lod == level
+            path = folder / GALLERY_FILE if own else studio.work_dir / f"{name}-{GALLERY_FILE}-lod{lod}"
             if not path.exists() or path.stat().st_mtime < (folder / CROWD_FILE).stat().st_mtime:
-                rebuild_gallery(crowd, path)
+                rebuild_gallery(crowd, path, level if own else lod)
             response = FileResponse(path, media_type="model/gltf-binary", stat_result=path.stat(),
                                     headers={"Cache-Control": "no-cache"})
         # The ETag alone decides: Last-Modified counts whole seconds, and a gallery rebuilt
@@ -623,10 +653,10 @@ def create_app(root: Path, host: str = "127.0.0.1", token: str | None = None):
             return NotModifiedResponse(response.headers)
         return response
 
-    def rebuild_gallery(crowd: Crowd, path: Path) -> None:
-        """The gallery export_meshes writes (clustered as the crowd was last exported), staged
-        in the studio's own folder and renamed over `path`."""
-        options = crowd.exports.options() if crowd.exports else {}
+    def rebuild_gallery(crowd: Crowd, path: Path, level: int) -> None:
+        """The gallery export_meshes writes (clustered as the crowd was last exported) at level
+        of detail `level`, staged in the studio's own folder and renamed over `path`."""
+        options = {**(crowd.exports.options() if crowd.exports else {}), "gallery_lod": level}
         with tempfile.TemporaryDirectory(dir=studio.work_dir) as staging:
             export_meshes(crowd, Path(staging), formats=[], gallery=True, contact_sheet=False, **options)
             (Path(staging) / GALLERY_FILE).replace(path)

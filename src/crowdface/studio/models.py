@@ -78,6 +78,7 @@ class ImportRequest(Body):
         return self
 
 
+GalleryLevel = Annotated[int, Field(ge=0, le=2)]  # a gallery's level of detail (exchange.topology.LOD_RATIOS)
 MemberFormat = Literal["obj", "glb", "usd"]  # the formats of files per member (pipeline.MEMBER_FORMATS)
 
 
@@ -99,6 +100,7 @@ FIELD_MESSAGES = {
     "solver": "the solver is joint or thesis",
     "seed": "the seed must be a whole number, 0 or more",
     "formats": "choose at least one format: obj, glb, usd",
+    "lod": "the gallery's level of detail is 0 (full), 1 (30 %) or 2 (10 % of the triangles)",
     "format": "the format is glb, obj or usd",
     "measure": "name a measure: a face measurement id (such as n-gn) or a body measure id (such as stature)",
     "sampled": "sampled is true or false",

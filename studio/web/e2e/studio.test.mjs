@@ -99,6 +99,7 @@ test("create a crowd, edit a member, export, restart and find the edit", { timeo
     await page.click("#generate");
     await page.waitForFunction(() => window.__crowdface.ready && !document.querySelector("#tab-browser").hidden, null, { timeout: 120_000 });
     assert.equal(await page.locator("#member-list li").count(), 6);
+    assert.equal(await page.inputValue('input[name="name"]'), "e2e-2", "the form offers a name not taken");
     const ages = (await page.locator("#member-list li").allTextContents()).map((t) => Number(/· (\d+) y ·/.exec(t)?.[1]));
     assert.ok(ages.every((a) => a >= 20 && a <= 40), `members aged 20-40, got ${ages}`);
     // The filter matches words: "male" finds the men only, not every "female" too.
@@ -164,6 +165,11 @@ test("create a crowd, edit a member, export, restart and find the edit", { timeo
     console.log(`slider input to redrawn mesh: ${updateMs.toFixed(1)} ms (of which the WebGL render call: ${renderMs.toFixed(1)} ms)`);
     await page.waitForFunction(() => document.querySelector("#status").textContent.startsWith("saved"));
     await page.check("#toggle-landmarks");
+    // A landmark names itself under the pointer.
+    const tip = await page.evaluate(() => window.__crowdface.landmarkPoint("prn"));
+    await page.mouse.move(tip.x, tip.y);
+    await page.waitForFunction(() => !document.querySelector(".landmark-tip").hidden);
+    assert.match(await page.textContent(".landmark-tip"), /pronasale \(prn\)/);
     await page.screenshot({ path: join(artifacts, "studio-browser.png") });
     const memberId = await page.locator("#member-list li.selected").getAttribute("data-id");
 
@@ -199,7 +205,7 @@ test("create a crowd, edit a member, export, restart and find the edit", { timeo
     await page.waitForFunction(() => document.querySelector("#status").textContent.startsWith("downloaded"));
     await page.selectOption("#crowd-formats", "glb");
     const [crowdFile] = await Promise.all([page.waitForEvent("download", { timeout: 120_000 }), page.click("#download-crowd")]);
-    assert.equal(crowdFile.suggestedFilename(), "e2e.zip");
+    assert.equal(crowdFile.suggestedFilename(), "e2e-glb.zip");
     const listing = execFileSync("unzip", ["-Z1", await crowdFile.path()], { encoding: "utf8" }).split("\n");
     for (const entry of ["e2e/crowd.json", "e2e/measurements.csv", "e2e/gallery.glb", `e2e/meshes/${memberId}.glb`]) {
       assert.ok(listing.includes(entry), `${entry} in the crowd's zip: ${listing.slice(0, 12)}`);
@@ -293,6 +299,9 @@ test("create a crowd, edit a member, export, restart and find the edit", { timeo
     assert.equal(await page.evaluate(() => window.__crowdface.unsaved()), true);
     await page.waitForFunction(() => !window.__crowdface.unsaved() && document.querySelector("#status").textContent.startsWith("saved"));
     const keptWidth = await width.inputValue();
+    // The row tells what the saved mesh measures, not what the one before it did.
+    const onTheMesh = Number(/on the mesh ([\d.]+) mm/.exec(await page.textContent('.mrow[data-id="ch-ch"] .stats'))[1]);
+    assert.ok(Math.abs(onTheMesh - Number(keptWidth)) < 0.5, `ch-ch asked ${keptWidth}, the row says on the mesh ${onTheMesh}`);
     // Ctrl+Z undoes that edit and Ctrl+Shift+Z redoes it; the buttons say when there is nothing to do.
     assert.equal(await page.locator("#undo").isDisabled(), false);
     await page.evaluate(() => document.activeElement.blur());
@@ -308,6 +317,7 @@ test("create a crowd, edit a member, export, restart and find the edit", { timeo
     const editedMember = await page.locator("#member-list li.selected").getAttribute("data-id");
     await page.reload();
     await page.waitForFunction(() => window.__crowdface.ready, null, { timeout: 60_000 });
+    assert.equal(await page.locator("#member-list li.selected").getAttribute("data-id"), editedMember, "a reload reopens the member");
     await page.click(`#member-list li[data-id="${editedMember}"]`);
     await page.waitForFunction((id) => document.querySelector("#status").textContent.startsWith(id), editedMember);
     assert.equal(await page.locator("#undo").isDisabled(), false, "undo history survives a reload");
@@ -317,11 +327,21 @@ test("create a crowd, edit a member, export, restart and find the edit", { timeo
     await page.click("#redo");
     await page.waitForFunction((v) => document.querySelector('.mrow[data-id="ch-ch"] input[type="number"]').value === v
       && document.querySelector("#status").textContent.startsWith("saved"), keptWidth);
+    // A value the server refuses goes back to the saved one, and the next edit still saves.
+    await width.fill("1e9");
+    await width.press("Enter");
+    await page.waitForFunction(() => document.querySelector("#status").className === "error"
+      && document.querySelector("#status").textContent.startsWith("not saved"));
+    await page.waitForFunction((v) => document.querySelector('.mrow[data-id="ch-ch"] input[type="number"]').value === v, keptWidth);
+    const retried = (Number(keptWidth) + 0.2).toFixed(1);
+    await width.fill(retried);
+    await width.press("Enter");
+    await page.waitForFunction(() => document.querySelector("#status").textContent.startsWith("saved"));
     await width.fill("-5");
     await width.press("Enter");
     await page.waitForFunction(() => document.querySelector("#status").className === "error"
       && document.querySelector("#status").textContent.includes("positive number"));
-    assert.equal(await width.inputValue(), keptWidth);
+    assert.equal(await width.inputValue(), retried);
 
     // The member's body: a typed stature is met on the mesh (the server solves MakeHuman's
     // body targets), and the body's picture shows it.

@@ -19,7 +19,9 @@ const LABEL_MIN_CELL_PX = 72;
 const LABEL_MAX_PX = 13;
 const LABEL_MIN_PX = 8; // smaller text is not read; the cell-width rule above hides it first
 const LABEL_FILL = 0.95; // of a cell's width, so neighbouring labels keep a gap
-const CLICK_SLOP_PX = 4; // a pointer that moved further between press and release panned
+const CLICK_SLOP_PX = 4;
+const GALLERY_FULL_DETAIL_MEMBERS = 200; // about two million triangles: a frame under a second on a software renderer
+const GALLERY_COARSE_LEVEL = 2; // 10 % of the triangles (exchange.topology.LOD_RATIOS) // a pointer that moved further between press and release panned
 
 interface Placed { id: string; home: THREE.Vector3; }
 
@@ -62,6 +64,8 @@ export class Gallery {
     this.controls.mouseButtons.LEFT = THREE.MOUSE.PAN;
     this.controls.screenSpacePanning = true;
     this.controls.addEventListener("change", () => this.draw());
+    // A large crowd's frame can take seconds on a software renderer: draws wait for the next
+    // animation frame and merge, so a drag does not queue one frame per pointer event.
     // A drag pans; only a press released where it began is a click on a face.
     this.renderer.domElement.addEventListener("pointerdown", (e) => { this.pressedAt = { x: e.clientX, y: e.clientY }; });
     this.renderer.domElement.addEventListener("click", (e) => {
@@ -72,7 +76,9 @@ export class Gallery {
 
   /** Show `crowdName`'s gallery with `filter`; the file is parsed again only when it changed. */
   async show(crowdName: string, members: GalleryMember[], filter: GalleryFilter): Promise<void> {
-    const url = `/api/crowds/${crowdName}/gallery.glb`;
+    // Past GALLERY_FULL_DETAIL_MEMBERS, the busts at the coarsest level: 1,000 full busts are
+    // ten million triangles, a frame of about 9 s on a software renderer (0.9 s at 10 %).
+    const url = `/api/crowds/${crowdName}/gallery.glb${members.length > GALLERY_FULL_DETAIL_MEMBERS ? `?lod=${GALLERY_COARSE_LEVEL}` : ""}`;
     // The server answers 304 when the file is unchanged (ETag), so this costs no download.
     const res = await fetch(url, { cache: "no-cache" });
     if (!res.ok) {
@@ -223,7 +229,17 @@ export class Gallery {
     this.draw();
   }
 
+  private drawPending = false;
   private draw(): void {
+    if (this.drawPending) return;
+    this.drawPending = true;
+    requestAnimationFrame(() => {
+      this.drawPending = false;
+      this.drawNow();
+    });
+  }
+
+  private drawNow(): void {
     this.renderer.render(this.scene, this.camera);
     const ctx = this.labels.getContext("2d")!;
     ctx.setTransform(devicePixelRatio, 0, 0, devicePixelRatio, 0, 0);
@@ -233,14 +249,20 @@ export class Gallery {
     const cellPx = Math.abs(b.x - a.x) * w / 2;
     if (cellPx < LABEL_MIN_CELL_PX) return;
     const byId = new Map(this.members.map((m) => [m.id, m]));
-    const label = (m: GalleryMember) => [`${m.id} · ${m.sex[0].toUpperCase()}${m.age_years === null ? "" : ` ${m.age_years}`}`, m.population];
-    // One font size for every label, the largest at which the longest fits its cell.
-    const longest = this.shown.flatMap(({ id }) => label(byId.get(id)!)).reduce((a, b) => (b.length > a.length ? b : a), "");
-    let size = LABEL_MAX_PX;
-    for (; size > LABEL_MIN_PX; size -= 0.5) {
-      ctx.font = `${size}px system-ui, sans-serif`;
-      if (ctx.measureText(longest).width <= cellPx * LABEL_FILL) break;
-    }
+    const full = (m: GalleryMember) => [`${m.id} · ${m.sex[0].toUpperCase()}${m.age_years === null ? "" : ` ${m.age_years}`}`, m.population];
+    const idOnly = (m: GalleryMember) => [m.id, ""];
+    // One font size for every label, the largest at which the widest fits its cell (text
+    // widths scale with the font size); where even the smallest does not, the id alone, and
+    // where that does not fit either, no label.
+    ctx.font = `${LABEL_MAX_PX}px system-ui, sans-serif`;
+    const sizeFor = (of: (m: GalleryMember) => string[]) => {
+      const widest = Math.max(...this.shown.flatMap(({ id }) => of(byId.get(id)!)).map((t) => ctx.measureText(t).width));
+      return LABEL_MAX_PX * Math.min(1, (cellPx * LABEL_FILL) / widest);
+    };
+    let label = full, size = sizeFor(full);
+    if (size < LABEL_MIN_PX) [label, size] = [idOnly, sizeFor(idOnly)];
+    if (size < LABEL_MIN_PX) return;
+    ctx.font = `${size}px system-ui, sans-serif`;
     ctx.textAlign = "center";
     ctx.fillStyle = "#222";
     for (const { id } of this.shown) {
@@ -249,6 +271,7 @@ export class Gallery {
       const sx = ((p.x + 1) / 2) * w, sy = ((1 - p.y) / 2) * h;
       if (sx < -cellPx || sx > w + cellPx || sy < 0 || sy > h + 2 * size) continue;
       const [first, second] = label(byId.get(id)!);
+      if (!second) { ctx.fillText(first, sx, sy); continue; }
       ctx.fillText(first, sx, sy);
       ctx.fillText(second, sx, sy + size * 1.15);
     }

@@ -10,9 +10,12 @@ import { type Overview, renderOverview } from "./overview";
 interface Population { id: string; label: string; age_range: string; ages: Record<string, [number, number]>; citation: string; sexes: string[]; sample_sizes: Record<string, number | null>; }
 interface Norm { mean: number; sd: number; source: string; }
 interface Row { id: string; name: string; region: string; pair: string | null; landmarks: [string, string]; sampled: number; requested: number; achieved: number | null; derived: boolean; norm: Norm; }
-interface BodyRow { id: string; name: string; unit: string; how: string; requested: number; achieved: number | null; derived: boolean; norm: Norm; }
+interface BodyRow { id: string; name: string; unit: string; how: string; requested: number; achieved: number | null; tolerance: number; derived: boolean; norm: Norm; }
+// A body measure its MakeHuman targets could not bring within the solve's tolerance.
+const missedBy = (b: BodyRow) => b.achieved !== null && Math.abs(b.achieved - b.requested) > b.tolerance;
 interface MemberView { id: string; sex: string; population: string; age_years: number | null; measurements: Row[]; landmarks: Record<string, [number, number, number]>; body: { measures: BodyRow[] } | null; }
-interface CrowdSummary { name: string; members: { id: string; sex: string; population: string; age_years: number | null }[]; }
+interface CrowdMember { id: string; sex: string; population: string; age_years: number | null; beyond_2sd: number; beyond_3sd: number; }
+interface CrowdSummary { name: string; members: CrowdMember[]; }
 
 const $ = <T extends HTMLElement>(sel: string): T => document.querySelector(sel) as T;
 // The status line says what the studio is doing, and says it plainly when something failed.
@@ -33,6 +36,8 @@ const hooks = {
   unsaved: (): boolean => false,
   // Where a member's bust appears on the page (client pixels), so a test can click it.
   galleryPoint: (_name: string): { x: number; y: number } | null => null,
+  // Where a landmark's dot is on the page (client pixels), so a test can point at it.
+  landmarkPoint: (_id: string): { x: number; y: number } | null => null,
   // The app's own work per slider input event and per redrawn frame (ms): the page stays
   // responsive when both stay well under a frame (16 ms).
   inputMs: [] as number[], frameMs: [] as number[],
@@ -60,18 +65,29 @@ let currentCrowd = "";
 function showTab(name: string) {
   document.querySelectorAll<HTMLButtonElement>("nav .tab").forEach((b) => b.classList.toggle("active", b.dataset.tab === name));
   for (const t of ["new", "browser", "overview", "gallery"]) $(`#tab-${t}`).hidden = t !== name;
+  if (name !== "new" && !currentCrowd) status("there is no crowd yet: make one in New crowd");
   if (name === "browser") resizeViewer();
   if (name === "overview") void showOverview();
   if (name === "gallery") void showGallery();
 }
 document.querySelectorAll<HTMLButtonElement>("nav .tab").forEach((b) => b.addEventListener("click", () => showTab(b.dataset.tab!)));
 
+// The crowd and member last open come back after a reload (this browser's storage).
+const LAST_OPEN = "crowdface-last-open";
+const lastOpen = (): { crowd?: string; member?: string } => {
+  try { return JSON.parse(localStorage.getItem(LAST_OPEN) ?? "{}"); } catch { return {}; }
+};
+let crowdNames: string[] = [];
 async function refreshCrowds(select?: string) {
   const state = await api<{ crowds: string[] }>("/api/state");
+  crowdNames = state.crowds;
   const sel = $<HTMLSelectElement>("#crowd-select");
   sel.innerHTML = state.crowds.map((c) => `<option>${c}</option>`).join("");
   if (!state.crowds.length) sel.innerHTML = '<option value="">none yet</option>';
+  const last = lastOpen().crowd;
   if (select) sel.value = select;
+  else if (last && state.crowds.includes(last)) sel.value = last;
+  suggestName();
   if (sel.value) await openCrowd(sel.value);
 }
 $<HTMLSelectElement>("#crowd-select").addEventListener("change", (e) => openCrowd((e.target as HTMLSelectElement).value));
@@ -280,14 +296,31 @@ async function openCrowd(name: string) {
   crowd = await api<CrowdSummary>(`/api/crowds/${name}`);
   await loadTopology(name);
   renderMemberList();
-  if (crowd.members.length) await openMember(crowd.members[0].id);
+  const last = lastOpen();
+  const first = last.crowd === name && crowd.members.some((m) => m.id === last.member) ? last.member! : crowd.members[0]?.id;
+  if (first) await openMember(first);
+}
+// The form offers a name no crowd has yet (plaza, plaza-2, …), so Generate works twice running.
+function suggestName() {
+  const input = form.elements.namedItem("name") as HTMLInputElement;
+  if (!crowdNames.includes(input.value.trim())) return;
+  const stem = input.value.trim().replace(/-\d+$/, "") || "plaza";
+  let k = 2;
+  while (crowdNames.includes(`${stem}-${k}`)) k += 1;
+  input.value = `${stem}-${k}`;
 }
 function renderMemberList() {
   if (!crowd) return;
   // Words must match whole words: "male" finds the men, not every "female" too.
   const words = $<HTMLInputElement>("#member-filter").value.toLowerCase().split(/\s+/).filter(Boolean);
-  const matches = (m: { id: string; sex: string; population: string }) => {
-    const own = [m.id, m.sex, m.sex[0], m.population, ...m.population.split("-")];
+  // The open member's counts are its own, fresh from its last save.
+  const counts = (m: CrowdMember) => {
+    if (m.id !== member?.id) return [m.beyond_2sd, m.beyond_3sd];
+    const z = member.measurements.map((r) => Math.abs(zOf(r, r.requested)));
+    return [z.filter((v) => v > 2).length, z.filter((v) => v > 3).length];
+  };
+  const matches = (m: CrowdMember) => {
+    const own = [m.id, m.sex, m.sex[0], m.population, ...m.population.split("-"), ...(counts(m)[0] ? ["outlier"] : [])];
     return words.every((w) => own.some((t) => t === w || (w.length > 2 && t.startsWith(w) && !(w === "male" && t === "female"))));
   };
   const list = $("#member-list");
@@ -295,7 +328,13 @@ function renderMemberList() {
   // One tab stop for the list (the open member, else the first): arrows move within it.
   const focusId = shown.some((m) => m.id === member?.id) ? member!.id : shown[0]?.id;
   list.innerHTML = shown
-    .map((m) => `<li data-id="${m.id}" role="option" aria-selected="${member?.id === m.id}" tabindex="${m.id === focusId ? 0 : -1}" class="${member?.id === m.id ? "selected" : ""}">${m.id} · ${m.sex[0].toUpperCase()} ·${m.age_years === null ? "" : ` ${m.age_years} y ·`} ${m.population}</li>`)
+    .map((m) => {
+      // How far out a member is, before opening it: its measurements beyond 3 SD (red) or 2 SD.
+      const [two, three] = counts(m);
+      const flag = three ? `<span class="flag z3" title="${three} measurements beyond ±3 SD of the norm (${two} beyond ±2 SD)">${three} &gt; 3 SD</span>`
+        : two ? `<span class="flag z2" title="${two} measurements beyond ±2 SD of the norm">${two} &gt; 2 SD</span>` : "";
+      return `<li data-id="${m.id}" role="option" aria-selected="${member?.id === m.id}" tabindex="${m.id === focusId ? 0 : -1}" class="${member?.id === m.id ? "selected" : ""}">${m.id} · ${m.sex[0].toUpperCase()} ·${m.age_years === null ? "" : ` ${m.age_years} y ·`} ${m.population} ${flag}</li>`;
+    })
     .join("");
   // A click on the member already open keeps it as it is (and what was typed into it).
   const choose = (li: HTMLLIElement) => { if (li.dataset.id !== member?.id || opening) void openMember(li.dataset.id!); };
@@ -342,6 +381,7 @@ async function openMemberNow(id: string) {
   if (mine !== openRequest) return;
   member = view;
   edited = {};
+  try { localStorage.setItem(LAST_OPEN, JSON.stringify({ crowd: currentCrowd, member: view.id })); } catch { /* not kept: fine */ }
   restoreHistory();
   refreshUndo();
   $<HTMLInputElement>("#show-sampled").checked = false;
@@ -375,15 +415,28 @@ function statsText(r: Row, value: number): string {
   return `${value.toFixed(1)} mm · norm ${r.norm.mean.toFixed(1)} ± ${r.norm.sd.toFixed(1)} mm · z ${z >= 0 ? "+" : ""}${z.toFixed(1)}${achieved}`;
 }
 const zClass = (z: number) => (Math.abs(z) > 3 ? "z3" : Math.abs(z) > 2 ? "z2" : "");
-$<HTMLInputElement>("#out-of-range").addEventListener("change", () => renderMeasurements());
-$<HTMLInputElement>("#measure-search").addEventListener("input", () => renderMeasurements());
+$<HTMLInputElement>("#out-of-range").addEventListener("change", () => { renderMeasurements(); renderBody(); });
+$<HTMLInputElement>("#measure-search").addEventListener("input", () => { renderMeasurements(); renderBody(); });
 // Search: every word must be found in the measurement's name, id, landmarks or group.
+const searchWords = () => $<HTMLInputElement>("#measure-search").value.toLowerCase().split(/\s+/).filter(Boolean);
 function matchesSearch(r: Row): boolean {
-  const words = $<HTMLInputElement>("#measure-search").value.toLowerCase().split(/\s+/).filter(Boolean);
   const text = `${r.name} ${r.id} ${r.landmarks.join(" ")} ${groupOf(r)}`.toLowerCase();
-  return words.every((w) => text.includes(w));
+  return searchWords().every((w) => text.includes(w));
 }
 
+// The rows' numbers (value, z, on the mesh) from the member as saved, without rebuilding the
+// panel (a slider being dragged keeps its grip); a row with an unsaved value keeps it.
+function restateRows() {
+  if (!member) return;
+  for (const r of member.measurements) {
+    const row = document.querySelector<HTMLDivElement>(`#measure-panel .mrow[data-id="${r.id}"]`);
+    if (!row) continue;
+    const value = edited[r.id] ?? r.requested;
+    row.querySelector<HTMLSpanElement>(".stats")!.textContent = statsText(r, value);
+    row.classList.remove("z2", "z3");
+    if (zClass(zOf(r, value))) row.classList.add(zClass(zOf(r, value)));
+  }
+}
 function renderMeasurements() {
   if (!member) return;
   const panel = $("#measure-panel");
@@ -460,11 +513,14 @@ function renderBody() {
   const rows = member.body.measures;
   const text = (r: BodyRow, v: number) => {
     const z = (v - r.norm.mean) / r.norm.sd;
-    const on = r.achieved === null ? "" : ` · on the mesh ${r.achieved.toFixed(1)} ${r.unit}`;
+    const on = r.achieved === null ? "" : ` · on the mesh ${r.achieved.toFixed(1)} ${r.unit}${missedBy(r) ? ` (misses by more than ${r.tolerance.toFixed(1)} ${r.unit})` : ""}`;
     return `${v.toFixed(1)} ${r.unit} · norm ${r.norm.mean.toFixed(1)} ± ${r.norm.sd.toFixed(1)} ${r.unit} · z ${z >= 0 ? "+" : ""}${z.toFixed(1)}${on}`;
   };
   panel.innerHTML = `<h3>Body</h3><img id="body-picture" alt="${member.id}'s body, front and side" src="/api/crowds/${currentCrowd}/members/${member.id}/body.png?v=${encodeURIComponent(rows.map((r) => r.requested).join(","))}" />` +
-    rows.map((r) => {
+    // The search and the ±2 SD filter choose body rows as they choose the face's.
+    rows.filter((r) => searchWords().every((w) => `${r.name} ${r.id} body`.toLowerCase().includes(w))
+      && (!$<HTMLInputElement>("#out-of-range").checked || Math.abs((r.requested - r.norm.mean) / r.norm.sd) > 2 || missedBy(r)))
+    .map((r) => {
       const lo = Math.max(r.norm.mean - 4 * r.norm.sd, 0.1), hi = r.norm.mean + 4 * r.norm.sd;
       const z = (r.requested - r.norm.mean) / r.norm.sd;
       return `<div class="mrow ${zClass(z)}" data-body="${r.id}" title="${(r.how + " — " + r.norm.source).replace(/"/g, "'")}">
@@ -482,11 +538,21 @@ function renderBody() {
     const commit = async (value: number) => {
       if (!Number.isFinite(value) || value <= 0) { status(`${r.name} must be a positive number of ${r.unit}`, "error"); return; }
       status(`shaping ${member!.id}'s body…`, "busy");
-      const answer = await api<MemberView & { limited?: Record<string, string> }>(`/api/crowds/${currentCrowd}/members/${member!.id}/body`, { method: "PUT", body: JSON.stringify({ values: { [id]: value } }) });
+      let answer: MemberView & { limited?: Record<string, string> };
+      try {
+        answer = await api(`/api/crowds/${currentCrowd}/members/${member!.id}/body`, { method: "PUT", body: JSON.stringify({ values: { [id]: value } }) });
+      } catch (err) {
+        renderBody();
+        status(`not saved: ${(err as Error).message.replace(/ Nothing was saved\.$/, "")}; the values shown are the saved ones`, "error");
+        return;
+      }
       member = answer;
       renderBody();
       const limited = Object.values(answer.limited ?? {});
-      status(limited.length ? `saved ${member.id}; ${limited.join("; ")}` : `saved ${member.id}'s body to crowd.json`);
+      // A body the targets cannot reach is saved as near as they get, and the status says so.
+      const missed = (answer.body?.measures ?? []).filter(missedBy).map((b) => `${b.name} reached ${b.achieved!.toFixed(1)} ${b.unit} of ${b.requested.toFixed(1)} asked`);
+      const notes = [...limited, ...missed];
+      status(notes.length ? `saved ${member.id}'s body; ${notes.join("; ")}` : `saved ${member.id}'s body to crowd.json`, missed.length ? "error" : "info");
     };
     slider.addEventListener("input", () => { number.value = Number(slider.value).toFixed(1); stats.textContent = text(r, Number(slider.value)); });
     slider.addEventListener("change", () => { void commit(Number(slider.value)); });
@@ -533,10 +599,18 @@ async function change(id: string, value: number, commit: boolean) {
     if (commitTimer) clearTimeout(commitTimer);
     commitTimer = setTimeout(() => {
       commitTimer = null;
+      // A failed save must not end the chain (every later save would be skipped with it).
       saveChain = saveChain.then(async () => {
-        undoStack.push(currentValues());
+        const before = currentValues();
+        try {
+          await save({ ...before, ...edited }, false);
+        } catch (err) {
+          failedSave(err as Error);
+          return;
+        }
+        undoStack.push(before);
         redoStack.length = 0;
-        await save({ ...currentValues(), ...edited }, false);
+        refreshUndo();
       });
     }, 250);
   }
@@ -614,6 +688,14 @@ async function flushPreview() {
     previewInFlight = false;
   }
 }
+// What the server did not store goes back to what it has: the rows and the face show the
+// saved member again, and the status says why.
+function failedSave(err: Error) {
+  edited = {};
+  renderMeasurements();
+  if (committed.length) setPositions(committed);
+  status(`not saved: ${err.message.replace(/ Nothing was saved\.$/, "")}; the values shown are the saved ones`, "error");
+}
 async function save(values: Record<string, number>, rebuildPanel = true) {
   const sent = { ...edited };
   const answer = await api<MemberView & { limited?: Record<string, string> }>(`/api/crowds/${currentCrowd}/members/${member!.id}`, { method: "PUT", body: JSON.stringify({ values }) });
@@ -623,6 +705,8 @@ async function save(values: Record<string, number>, rebuildPanel = true) {
   for (const [k, v] of Object.entries(sent)) if (edited[k] === v) delete edited[k];
   for (const k of Object.keys(answer.limited ?? {})) delete edited[k];  // show what was stored
   await refreshMesh(rebuildPanel || limited.length > 0);
+  if (!(rebuildPanel || limited.length > 0)) restateRows();
+  renderMemberList();
   status(limited.length ? `saved ${member.id}; ${limited.join("; ")}` : `saved ${member.id} to crowd.json`);
 }
 async function refreshMesh(rebuildPanel = true) {
@@ -645,24 +729,30 @@ function refreshUndo() {
 document.addEventListener("keydown", (e) => {
   if (!(e.ctrlKey || e.metaKey)) return;
   const target = e.target as HTMLElement;
-  if (target instanceof HTMLInputElement && (target.type === "text" || target.type === "number")) return;
+  if (target instanceof HTMLInputElement && ["text", "number", "search"].includes(target.type)) return;
   const key = e.key.toLowerCase();
   if (key !== "z" && key !== "y") return;
   e.preventDefault();
   $<HTMLButtonElement>(key === "y" || e.shiftKey ? "#redo" : "#undo").click();
 });
-$("#undo").addEventListener("click", async () => {
-  const prev = undoStack.pop();
-  if (!prev || !member) return;
-  redoStack.push(currentValues());
-  await save(prev);
-});
-$("#redo").addEventListener("click", async () => {
-  const next = redoStack.pop();
-  if (!next || !member) return;
-  undoStack.push(currentValues());
-  await save(next);
-});
+// One step of the history: `from` gives it, `to` takes the current values; a failed save
+// puts both back as they were.
+async function step(from: Record<string, number>[], to: Record<string, number>[]) {
+  const values = from.pop();
+  if (!values || !member) return;
+  const now = currentValues();
+  to.push(now);
+  try {
+    await save(values);
+  } catch (err) {
+    to.pop();
+    from.push(values);
+    failedSave(err as Error);
+  }
+  refreshUndo();
+}
+$("#undo").addEventListener("click", () => step(undoStack, redoStack));
+$("#redo").addEventListener("click", () => step(redoStack, undoStack));
 $("#reset-member").addEventListener("click", async () => {
   if (!member) return;
   undoStack.push(currentValues());
@@ -722,7 +812,7 @@ $<HTMLInputElement>("#show-sampled").addEventListener("change", async (e) => {
   const res = await fetch(`/api/crowds/${currentCrowd}/members/${member.id}/mesh?sampled=true`);
   if (!res.ok) { status(`the sampled face could not be shown (${res.status})`, "error"); return; }
   setPositions(await res.arrayBuffer());
-  status(`${member.id} as sampled, before any edit: untick "before edits" to return`);
+  status(`the face of ${member.id} as sampled, before any edit (the rows keep the edited values): untick "before edits" to return`);
 });
 // Two members side by side: the other one to the right, the measures that differ listed.
 const compareGeometry = new THREE.BufferGeometry();
@@ -806,7 +896,33 @@ renderer.domElement.addEventListener("pointerdown", (e) => {
   const hit = raycaster.intersectObjects(landmarkGroup.children)[0];
   if (hit) { dragging = hit.object as THREE.Mesh; controls.enabled = false; }
 });
+// A landmark's name shows under the pointer (its Farkas name and id).
+const landmarkNames = new Map<string, string>();
+void api<{ id: string; name: string }[]>("/api/landmarks").then((all) => all.forEach((lm) => landmarkNames.set(lm.id, lm.name)));
+const landmarkTip = document.createElement("div");
+landmarkTip.className = "landmark-tip";
+landmarkTip.hidden = true;
+viewport.append(landmarkTip);
+renderer.domElement.addEventListener("pointerleave", () => { landmarkTip.hidden = true; });
+hooks.landmarkPoint = (id: string) => {
+  const dot = landmarkGroup.getObjectByName(id);
+  if (!dot) return null;
+  const p = dot.getWorldPosition(new THREE.Vector3()).project(camera);
+  const rect = renderer.domElement.getBoundingClientRect();
+  return { x: rect.left + ((p.x + 1) / 2) * rect.width, y: rect.top + ((1 - p.y) / 2) * rect.height };
+};
 renderer.domElement.addEventListener("pointermove", (e) => {
+  if (!dragging && landmarkGroup.visible) {
+    setPointer(e);
+    const hit = raycaster.intersectObjects(landmarkGroup.children)[0];
+    landmarkTip.hidden = !hit;
+    if (hit) {
+      const rect = viewport.getBoundingClientRect();
+      landmarkTip.textContent = `${landmarkNames.get(hit.object.name) ?? hit.object.name} (${hit.object.name}): drag to move`;
+      landmarkTip.style.left = `${e.clientX - rect.left + 12}px`;
+      landmarkTip.style.top = `${e.clientY - rect.top + 12}px`;
+    }
+  }
   if (!dragging) return;
   setPointer(e);
   const hit = raycaster.intersectObject(mesh)[0];
@@ -844,7 +960,7 @@ $<HTMLSelectElement>("#overview-measure").addEventListener("change", () => { voi
 // ------------------------------------------------------------------ gallery (the thesis's museum of busts)
 let gallery: Gallery | null = null;
 async function showGallery() {
-  if (!currentCrowd || !crowd) return;
+  if (!currentCrowd || !crowd) { $("#gallery-count").textContent = "no crowd yet: make one in New crowd"; return; }
   gallery ??= new Gallery($("#gallery-view"), (id) => { showTab("browser"); void openMember(id); });
   const popSel = $<HTMLSelectElement>("#gallery-population");
   const pops = [...new Set(crowd.members.map((m) => m.population))].sort();
