@@ -64,6 +64,25 @@ def test_a_new_crowd_takes_its_truncation_asymmetry_and_solver(studio):
     assert (crowd.spec.truncate_sd, crowd.spec.asymmetry, crowd.faces.solver) == (2.0, 0.25, "thesis")
 
 
+def test_a_new_crowd_takes_its_populations_skin_tones(studio):
+    """The form's skin-tone range per population arrives as the palette; a bad one names the field."""
+    from crowdface.appearance import MONK_SKIN_TONES
+
+    root, client = studio
+    assert client.get("/api/palette").json()["skin"] == list(MONK_SKIN_TONES)
+    light = list(MONK_SKIN_TONES[:3])
+    r = client.post("/api/crowds", json={"name": "toned", "size": 6, "mix": {"3dfn-eur": 100}, "seed": 3,
+                                         "palette": {"populations": {"3dfn-eur": {"skin": light}}}})
+    assert r.status_code == 200, r.text
+    wait_for(client, r.json()["job"])
+    crowd = Crowd.load(root / "toned")
+    assert {crowd.look(i).skin for i in range(len(crowd))} <= set(light)
+    bad = client.post("/api/crowds", json={"name": "toned-bad", "size": 2, "mix": {"3dfn-eur": 100},
+                                           "palette": {"populations": {"3dfn-eur": {"skin": []}}}})
+    assert bad.status_code == 422 and "palette" in bad.json()["errors"]
+    assert not (root / "toned-bad").exists()
+
+
 def test_a_member_imported_through_the_api(studio):
     root, client = studio
     member_id = client.get("/api/crowds/plaza").json()["members"][1]["id"]

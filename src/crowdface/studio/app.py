@@ -33,6 +33,7 @@ from crowdface.errors import CrowdfaceError, NotFound
 from crowdface.progress import Progress, Step
 from crowdface.exchange.render import lineup_image
 from crowdface.anthropometry.ages import parse_ages
+from crowdface.appearance import Palette
 from crowdface.geometry.nuance import valid_strength
 # At module level: FastAPI reads the (postponed) annotations of the routes from these globals.
 from starlette.requests import Request
@@ -395,6 +396,11 @@ def create_app(root: Path, host: str = "127.0.0.1", token: str | None = None):
     def measurements():
         return load_measurement_set().as_json()
 
+    @app.get("/api/palette")
+    def default_palette():
+        """The default skin and iris colours (sRGB hex) and where they come from."""
+        return Palette().as_json()
+
     @app.get("/api/landmarks")
     def landmarks():
         """Each landmark's id and name (Farkas's), for the page's labels."""
@@ -431,12 +437,18 @@ def create_app(root: Path, host: str = "127.0.0.1", token: str | None = None):
             errors["asymmetry"] = f"the asymmetry must be from 0 (none) to 1 (the thesis's +/- 5 %), got {body.asymmetry:g}"
         if not valid_strength(body.nuance):
             errors["nuance"] = f"the nuance must be from 0 (none) to 1 (the default), got {body.nuance:g}"
+        palette = Palette()
+        try:
+            palette = Palette.from_json(body.palette)
+            palette.check_populations(load_populations())
+        except CrowdfaceError as exc:
+            errors["palette"] = str(exc)
         if errors:
             return JSONResponse(status_code=422, content={"error": "; ".join(f"{k}: {v}" for k, v in errors.items()),
                                                           "errors": errors})
         spec = CrowdSpec(name=name, size=size, female_percent=float(body.female), mix=mix, seed=body.seed,
                          sampler=body.sampler, truncate_sd=float(body.truncate), asymmetry=float(body.asymmetry),
-                         nuance=float(body.nuance), ages=ages, randomize_faces=body.randomize_faces)
+                         nuance=float(body.nuance), ages=ages, randomize_faces=body.randomize_faces, palette=palette)
         try:
             job = studio.start_generation(spec, FaceSettings(solver=body.solver))
         except CrowdfaceError as exc:

@@ -30,6 +30,9 @@ class CrowdRequest(Body):
     nuance: Length = 1.0  # the shape between landmarks: 0 (none) to 1 (the default)
     # Off: every member's face at its population's mean for its sex and age (thesis Fig. E.1).
     randomize_faces: StrictBool = True
+    # Skin and iris colours (appearance.Palette's JSON, checked there), e.g. one population's
+    # own skin tones: {"populations": {"3dfn-eur": {"skin": ["#f6ede4", ...]}}}.
+    palette: Optional[dict] = None
     ages: str = ""  # whole years FROM-TO (anthropometry.ages.parse_ages); empty: each population's own adults
     solver: Literal["joint", "thesis"] = "joint"
     seed: Annotated[StrictInt, Field(ge=0, lt=2**63)] = 0  # numpy's SeedSequence takes non-negative seeds
@@ -96,6 +99,7 @@ FIELD_MESSAGES = {
     "asymmetry": "the asymmetry must be a number from 0 to 1",
     "nuance": "the nuance must be a number from 0 to 1",
     "randomize_faces": "randomize facial measures is on (true) or off (false)",
+    "palette": "the palette must be an object of skin and iris colour lists",
     "ages": "the ages must be whole years FROM-TO, such as 30-50",
     "solver": "the solver is joint or thesis",
     "seed": "the seed must be a whole number, 0 or more",

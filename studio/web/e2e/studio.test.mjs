@@ -74,7 +74,7 @@ test("create a crowd, edit a member, export, restart and find the edit", { timeo
     // New crowd (Fig. E.1): every bad field is explained next to it, all at once, in the studio's words.
     await page.fill('input[name="name"]', "e2e");
     await page.fill('input[name="size"]', "2.5");
-    const mixInputs = page.locator("#mix-table input");
+    const mixInputs = page.locator("#mix-table input[data-pop]");
     await mixInputs.nth(0).fill("60");
     await page.fill('input[name="asymmetry"]', "1.5");
     await page.fill('input[name="ages"]', "40-20");
@@ -363,12 +363,18 @@ test("create a crowd, edit a member, export, restart and find the edit", { timeo
     await page.fill('input[name="name"]', "average");
     await page.fill('input[name="size"]', "4");
     await page.uncheck('input[name="randomize_faces"]');
+    // The first population's members draw from the three lightest skin tones only.
+    const firstPop = await mixInputs.nth(0).getAttribute("data-pop");
+    await page.fill(`input[data-skin-to="${firstPop}"]`, "3");
     await page.click("#generate");
     await page.waitForFunction(() => document.querySelector("#generate-message").textContent === "generated average"
       && !document.querySelector("#tab-browser").hidden && document.querySelector("#status").textContent.includes(":"), null, { timeout: 120_000 });
-    assert.equal(JSON.parse(readFileSync(join(root, "average", "crowd.json"), "utf8")).spec.randomize_faces, false);
+    const averageSpec = JSON.parse(readFileSync(join(root, "average", "crowd.json"), "utf8")).spec;
+    assert.equal(averageSpec.randomize_faces, false);
+    assert.equal(averageSpec.palette.populations[firstPop].skin.length, 3, "the form's skin range reached the crowd");
     // A long generation can be cancelled from the page, and leaves no crowd behind.
     await page.click('button[data-tab="new"]');
+    await page.fill(`input[data-skin-to="${firstPop}"]`, "10");
     await page.check('input[name="randomize_faces"]');
     await page.fill('input[name="name"]', "cancelled");
     await page.fill('input[name="size"]', "3000");

@@ -97,7 +97,7 @@ const form = $<HTMLFormElement>("#new-form");
 let populations: Population[] = [];
 function mixTotal(): number {
   let total = 0;
-  form.querySelectorAll<HTMLInputElement>("#mix-table input").forEach((i) => { total += Number(i.value) || 0; });
+  form.querySelectorAll<HTMLInputElement>("#mix-table input[data-pop]").forEach((i) => { total += Number(i.value) || 0; });
   $("#mix-total").textContent = String(Math.round(total * 100) / 100);
   $("#mix-total").style.color = Math.abs(total - 100) < 1e-6 ? "green" : "#b3261e";
   return total;
@@ -106,14 +106,30 @@ function ageCoverage(p: Population): string {
   const span = (sex: string) => (p.ages[sex] ? `${p.ages[sex][0]}-${p.ages[sex][1]}` : "-");
   return Object.keys(p.ages).length ? `${span("female")} / ${span("male")}` : p.age_range;
 }
+// Skin tones per population: a range of the default palette's tones (the Monk scale, light to
+// dark). No source here gives their frequencies by population, so the artist chooses.
+let skinTones: string[] = [];
+function skinRange(pid: string): [number, number] {
+  const end = (which: string) => Number(form.querySelector<HTMLInputElement>(`input[data-skin-${which}="${pid}"]`)!.value);
+  return [end("from"), end("to")];
+}
+function showSwatches(pid: string) {
+  const [from, to] = skinRange(pid);
+  form.querySelector<HTMLElement>(`.swatches[data-pop="${pid}"]`)!.innerHTML = skinTones
+    .map((c, k) => `<span style="background:${c}" class="${k + 1 >= from && k + 1 <= to ? "on" : "off"}" title="Monk ${k + 1}: ${c}"></span>`).join("");
+}
 async function buildForm() {
-  populations = await api<Population[]>("/api/populations");
+  [populations, { skin: skinTones }] = await Promise.all([api<Population[]>("/api/populations"), api<{ skin: string[] }>("/api/palette")]);
   const body = form.querySelector("#mix-table tbody")!;
+  const tones = skinTones.length;
   body.innerHTML = populations.map((p, k) => `<tr><td title="${p.id}">${p.label}</td>
-      <td><input data-pop="${p.id}" type="number" min="0" max="100" step="1" value="${k === 0 ? 100 : 0}" /></td>
+      <td><input data-pop="${p.id}" type="number" min="0" max="100" step="1" value="${k === 0 ? 100 : 0}" aria-label="${p.id} share (%)" /></td>
+      <td class="skin"><input data-skin-from="${p.id}" type="number" min="1" max="${tones}" step="1" value="1" aria-label="${p.id} lightest skin tone" />–<input data-skin-to="${p.id}" type="number" min="1" max="${tones}" step="1" value="${tones}" aria-label="${p.id} darkest skin tone" /><span class="swatches" data-pop="${p.id}"></span></td>
       <td title="${p.citation}">${p.citation.split("(")[0].slice(0, 40)}</td><td class="ages" title="ages its records cover: women / men">${ageCoverage(p)}</td>
       <td>${p.sample_sizes.female ?? "-"} / ${p.sample_sizes.male ?? "-"}</td></tr>`).join("");
-  body.querySelectorAll("input").forEach((i) => i.addEventListener("input", mixTotal));
+  body.querySelectorAll("input[data-pop]").forEach((i) => i.addEventListener("input", mixTotal));
+  body.querySelectorAll<HTMLInputElement>("td.skin input").forEach((i) => i.addEventListener("input", () => showSwatches(i.dataset.skinFrom ?? i.dataset.skinTo!)));
+  populations.forEach((p) => showSwatches(p.id));
   mixTotal();
   const range = form.elements.namedItem("female-range") as HTMLInputElement;
   const number = form.elements.namedItem("female") as HTMLInputElement;
@@ -124,7 +140,7 @@ async function buildForm() {
 // beside the complaint about the old one until the next Generate.
 form.addEventListener("input", (e) => {
   const input = e.target as HTMLInputElement;
-  const field = input.dataset.pop ? "mix" : input.name === "female-range" ? "female" : input.name;
+  const field = input.dataset.pop ? "mix" : input.dataset.skinFrom || input.dataset.skinTo ? "palette" : input.name === "female-range" ? "female" : input.name;
   const el = form.querySelector<HTMLElement>(`.error[data-field="${field}"]`);
   if (el) el.textContent = "";
 });
@@ -133,11 +149,11 @@ form.addEventListener("submit", async (e) => {
   form.querySelectorAll<HTMLElement>(".error").forEach((el) => { el.textContent = ""; });
   const value = (n: string) => (form.elements.namedItem(n) as HTMLInputElement).value;
   const mix: Record<string, number> = {};
-  form.querySelectorAll<HTMLInputElement>("#mix-table input").forEach((i) => { if (Number(i.value)) mix[i.dataset.pop!] = Number(i.value); });
+  form.querySelectorAll<HTMLInputElement>("#mix-table input[data-pop]").forEach((i) => { if (Number(i.value)) mix[i.dataset.pop!] = Number(i.value); });
   // Every field is checked by the server, by the same rules as the command line, all at once.
   const request = { name: value("name").trim(), size: Number(value("size")), female: Number(value("female")), mix, sampler: value("sampler"),
     truncate: Number(value("truncate")), asymmetry: Number(value("asymmetry")), nuance: Number(value("nuance")), ages: value("ages"), solver: value("solver"), seed: Number(value("seed")),
-    randomize_faces: (form.elements.namedItem("randomize_faces") as HTMLInputElement).checked };
+    randomize_faces: (form.elements.namedItem("randomize_faces") as HTMLInputElement).checked, palette: paletteRequest(Object.keys(mix)) };
   const generate = $<HTMLButtonElement>("#generate");
   generate.disabled = true;
   try {
@@ -161,6 +177,17 @@ form.addEventListener("submit", async (e) => {
     generate.disabled = false;
   }
 });
+
+// The populations of the mix whose skin-tone range is not the whole scale, as the palette's
+// own lists (the server checks them: an empty range is refused there, by name).
+function paletteRequest(pids: string[]): { populations: Record<string, { skin: string[] }> } | null {
+  const own: Record<string, { skin: string[] }> = {};
+  for (const pid of pids) {
+    const [from, to] = skinRange(pid);
+    if (from !== 1 || to !== skinTones.length) own[pid] = { skin: skinTones.slice(Math.max(from, 1) - 1, Math.max(to, 0)) };
+  }
+  return Object.keys(own).length ? { populations: own } : null;
+}
 
 // A job on the server (a generation, a crowd's zip): its progress shown in `bar`, `cancel`
 // offered while it runs; resolves with its last state (done, error or cancelled).
