@@ -539,6 +539,11 @@ class Crowd:
     def members(self) -> list[Member]:
         return [self.member(i) for i in range(len(self))]
 
+    def export_options(self) -> dict:
+        """What pipeline.export_meshes needs to export the crowd again as it was last exported
+        (ExportRecord.options); {} (the defaults) for a crowd never exported."""
+        return self.exports.options() if self.exports else {}
+
     def look(self, i: int) -> Look:
         """Member i's skin and iris colours: a function of (seed, i, its population) and the palette."""
         return member_look(self.spec.palette, self.spec.seed, i, self.member_populations[i])

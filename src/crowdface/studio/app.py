@@ -13,6 +13,7 @@ from __future__ import annotations
 import fcntl
 import io
 import math
+import os
 import re
 import shutil
 import threading
@@ -252,7 +253,7 @@ class Studio:
         def download(job: Job, progress: Progress) -> None:
             staging = job.folder / name
             # As the crowd was last exported (rig, morphs, levels, gallery), else the defaults.
-            options = crowd.exports.options() if crowd.exports else {}
+            options = crowd.export_options()
             exported, _written = export_meshes(crowd, staging, formats=formats, gallery=True, contact_sheet=True,
                                                progress=progress, **options)
             save_with_exports(exported, staging)
@@ -311,28 +312,30 @@ def crowd_overview(crowd: Crowd, measure_id: str) -> dict:
     else:
         raise NotFound(f"no measure '{measure_id}': give a face measurement id (see /api/measurements) or a body "
                        f"measure ({', '.join(BODY_IDS)})")
-    groups = np.array([group_key(p, s) for p, s in crowd.groups])
-    mean, sd = np.zeros(len(crowd)), np.zeros(len(crowd))
-    for key in np.unique(groups):
-        rows = np.flatnonzero(groups == key)
-        mean[rows] = tables[key].means_at(crowd.ages[rows])[:, k]  # as Crowd.norms_of(i).mean, for all at once
-        sd[rows] = tables[key].sd[k]
+    means, sds = norms_at_ages(crowd, tables)
+    mean, sd = means[:, k], sds[:, k]
     columns = zip(crowd.ids, crowd.sexes, crowd.member_populations, *(finite_or_none(a) for a in
                   (crowd.ages, values, achieved, (values - mean) / sd, mean, sd)))
     keys = ("id", "sex", "population", "age_years", "value", "achieved", "z", "norm_mean", "norm_sd")
     return {"measure": measure, "members": [dict(zip(keys, row)) for row in columns]}
 
 
-def face_z_scores(crowd: Crowd) -> np.ndarray:
-    """(N, M) each member's requested face measurements against its own norm at its age, in
-    SD; each (population, sex) group at once."""
+def norms_at_ages(crowd: Crowd, tables) -> tuple[np.ndarray, np.ndarray]:
+    """(N, M) means and SDs of each member's own norm at its age, from `tables` (the crowd's
+    face norms or body norms, by group): as Crowd.norms_of(i), each (population, sex) at once."""
     groups = np.array([group_key(p, s) for p, s in crowd.groups])
-    z = np.zeros(crowd.requested.shape)
+    first = next(iter(tables.values()))
+    mean, sd = np.zeros((len(crowd), len(first.sd))), np.zeros((len(crowd), len(first.sd)))
     for key in np.unique(groups):
         rows = np.flatnonzero(groups == key)
-        table = crowd.norms[key]
-        z[rows] = (crowd.requested[rows] - table.means_at(crowd.ages[rows])) / table.sd
-    return z
+        mean[rows], sd[rows] = tables[key].means_at(crowd.ages[rows]), tables[key].sd
+    return mean, sd
+
+
+def face_z_scores(crowd: Crowd) -> np.ndarray:
+    """(N, M) each member's requested face measurements against its own norm at its age, in SD."""
+    mean, sd = norms_at_ages(crowd, crowd.norms)
+    return (crowd.requested - mean) / sd
 
 
 def finite_or_none(values: np.ndarray) -> list[float | None]:
@@ -534,7 +537,7 @@ def create_app(root: Path, host: str = "127.0.0.1", token: str | None = None):
         crowd = studio.load(name)
         i = crowd.index_of(member_id)
         # The rig and morphs the crowd was last exported with, else the export's defaults.
-        options = crowd.exports.options() if crowd.exports else {}
+        options = crowd.export_options()
         headers = {"X-Units": "mm" if UNIT_MM[format] == 1.0 else "m", "Cache-Control": "no-store"}
         with tempfile.TemporaryDirectory(dir=studio.work_dir) as folder:
             files = export_member(crowd, i, Path(folder), format, rig=options.get("rig"), morphs=options.get("morphs"))
@@ -656,19 +659,30 @@ def create_app(root: Path, host: str = "127.0.0.1", token: str | None = None):
             path = folder / GALLERY_FILE if own else studio.work_dir / f"{name}-{GALLERY_FILE}-lod{lod}"
             if not path.exists() or path.stat().st_mtime < (folder / CROWD_FILE).stat().st_mtime:
                 rebuild_gallery(crowd, path, level if own else lod)
-            response = FileResponse(path, media_type="model/gltf-binary", stat_result=path.stat(),
-                                    headers={"Cache-Control": "no-cache"})
+            # The file is sent after the lock is let go: a hard link made under it keeps these
+            # bytes, whatever rebuild renames a new gallery into place meanwhile (where the
+            # crowd's folder is on another file system than the studio's, the file itself).
+            served = studio.work_dir / f"sending-{uuid.uuid4().hex[:12]}.glb"
+            try:
+                os.link(path, served)
+            except OSError:
+                served = path
+        done = BackgroundTask(served.unlink, missing_ok=True) if served != path else None
+        response = FileResponse(served, media_type="model/gltf-binary", stat_result=served.stat(),
+                                headers={"Cache-Control": "no-cache"}, background=done)
         # The ETag alone decides: Last-Modified counts whole seconds, and a gallery rebuilt
         # after an edit in the same second would pass If-Modified-Since.
         offered = [tag.strip().removeprefix("W/") for tag in request.headers.get("if-none-match", "").split(",")]
         if response.headers["etag"] in offered:
+            if done:
+                served.unlink(missing_ok=True)
             return NotModifiedResponse(response.headers)
         return response
 
     def rebuild_gallery(crowd: Crowd, path: Path, level: int) -> None:
         """The gallery export_meshes writes (clustered as the crowd was last exported) at level
         of detail `level`, staged in the studio's own folder and renamed over `path`."""
-        options = {**(crowd.exports.options() if crowd.exports else {}), "gallery_lod": level}
+        options = {**crowd.export_options(), "gallery_lod": level}
         with tempfile.TemporaryDirectory(dir=studio.work_dir) as staging:
             export_meshes(crowd, Path(staging), formats=[], gallery=True, contact_sheet=False, **options)
             (Path(staging) / GALLERY_FILE).replace(path)
@@ -679,7 +693,7 @@ def create_app(root: Path, host: str = "127.0.0.1", token: str | None = None):
         with studio.lock, folder_lock(studio.crowd_dir(name)):
             crowd = studio.load(name)
             # As the crowd was last exported (rig, morphs, levels), else the defaults.
-            options = crowd.exports.options() if crowd.exports else {}
+            options = crowd.export_options()
             crowd, written = export_meshes(crowd, studio.crowd_dir(name), formats=list(body.formats),
                                            gallery=True, contact_sheet=True, **options)
             save_with_exports(crowd, studio.crowd_dir(name))

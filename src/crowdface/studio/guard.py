@@ -22,6 +22,7 @@ LOOPBACK_NAMES = ("127.0.0.1", "localhost", "::1")
 # future bulk edit and refuses a flood long before it costs memory.
 MAX_BODY_BYTES = 1 << 20
 UNSAFE_METHODS = {"POST", "PUT", "PATCH", "DELETE"}
+SAME_SITE_FETCHES = {"same-origin", "none"}  # Sec-Fetch-Site of the studio's own page, or a typed address
 TOKEN_COOKIE = "crowdface_token"
 SECURITY_HEADERS = [
     (b"x-content-type-options", b"nosniff"),
@@ -68,7 +69,7 @@ class StudioGuard:
                                                      "Path=/".encode()))
             elif held is None or not hmac.compare_digest(held, self.token):
                 return await _answer(send, 401, "open the studio with the URL it printed (it carries its token)")
-        refusal = self._refusal(scope["method"], headers)
+        refusal = self._refusal(scope["method"], headers, scope.get("path", ""))
         if refusal:
             return await _answer(send, *refusal)
         received = 0
@@ -92,10 +93,15 @@ class StudioGuard:
         except BodyTooLarge:
             await _answer(send, 413, f"the request body is over {MAX_BODY_BYTES} bytes")
 
-    def _refusal(self, method: str, headers: dict[str, str]) -> tuple[int, str] | None:
+    def _refusal(self, method: str, headers: dict[str, str], path: str = "") -> tuple[int, str] | None:
         if self.token is None and _host_name(headers.get("host", "")) not in self.allowed:
             return 400, "this studio answers only requests addressed to it (Host must be one of " \
                         f"{', '.join(sorted(self.allowed))})"
+        # Some reads cost minutes of work (a download deforms a batch, a coarse gallery is built):
+        # another site's page must not start them with an <img>. Browsers say where a request
+        # comes from (Sec-Fetch-Site); tools that do not (curl, scripts) are not refused.
+        if path.startswith("/api/") and headers.get("sec-fetch-site", "same-origin") not in SAME_SITE_FETCHES:
+            return 403, "requests from other sites are refused"
         if method in UNSAFE_METHODS:
             origin = headers.get("origin")
             if origin is not None and urlsplit(origin).netloc.lower() != headers.get("host", "").lower():

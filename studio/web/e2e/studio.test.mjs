@@ -121,6 +121,22 @@ test("create a crowd, edit a member, export, restart and find the edit", { timeo
     await page.keyboard.press("ArrowUp");
     await page.waitForFunction((id) => document.querySelector("#status").textContent.startsWith(id), firstId);
 
+    // A value typed on one member, then another member opened before the save starts: the
+    // value is saved on the first member, and the second keeps its own.
+    const savedDoc = () => JSON.parse(readFileSync(join(root, "e2e", "crowd.json"), "utf8"));
+    const enEn = (doc, id) => doc.members.find((m) => m.id === id).requested_mm[doc.measurement_set.ids.indexOf("en-en")];
+    const beforeSwitch = savedDoc();
+    const typedEnEn = (enEn(beforeSwitch, firstId) + 0.4).toFixed(1);
+    await page.fill('.mrow[data-id="en-en"] input[type="number"]', typedEnEn);
+    await page.press('.mrow[data-id="en-en"] input[type="number"]', "Enter");
+    await page.click(`#member-list li[data-id="${secondId}"]`);
+    await page.waitForFunction((id) => document.querySelector("#status").textContent.startsWith(id), secondId);
+    const afterSwitch = savedDoc();
+    assert.ok(Math.abs(enEn(afterSwitch, firstId) - Number(typedEnEn)) < 0.05, `${firstId} en-en ${enEn(afterSwitch, firstId)}, typed ${typedEnEn}`);
+    assert.equal(enEn(afterSwitch, secondId), enEn(beforeSwitch, secondId), `${secondId} kept its own en-en`);
+    await page.click(`#member-list li[data-id="${firstId}"]`);
+    await page.waitForFunction((id) => document.querySelector("#status").textContent.startsWith(id), firstId);
+
     // Search across all measurements: only the rows that match stay.
     const allRows = await page.locator("#measure-panel .mrow").count();
     await page.fill("#measure-search", "nose");

@@ -15,12 +15,12 @@ export async function download(url: string, fallbackName: string): Promise<numbe
   }
   const blob = await res.blob();
   const named = /filename="?([^";]+)"?/.exec(res.headers.get("content-disposition") ?? "");
-  save(URL.createObjectURL(blob), named ? named[1] : fallbackName, true);
+  save(URL.createObjectURL(blob), named ? named[1] : fallbackName);
   return blob.size;
 }
 
-/** Hand `href` (a blob URL or a server attachment) to the browser as a file named `name`. */
-export function save(href: string, name: string, revoke = false): void {
+/** Hand `href` (a blob URL) to the browser as a file named `name`, then free it. */
+function save(href: string, name: string): void {
   const a = document.createElement("a");
   a.href = href;
   a.download = name;
@@ -28,7 +28,7 @@ export function save(href: string, name: string, revoke = false): void {
   a.click();
   a.remove();
   // The browser has taken the file once the click is handled; a minute is ample before freeing it.
-  if (revoke) setTimeout(() => URL.revokeObjectURL(href), 60_000);
+  setTimeout(() => URL.revokeObjectURL(href), 60_000);
 }
 
 /** "3/24 …" in a progress message: how far a job is, for a progress bar. */

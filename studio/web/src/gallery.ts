@@ -19,9 +19,9 @@ const LABEL_MIN_CELL_PX = 72;
 const LABEL_MAX_PX = 13;
 const LABEL_MIN_PX = 8; // smaller text is not read; the cell-width rule above hides it first
 const LABEL_FILL = 0.95; // of a cell's width, so neighbouring labels keep a gap
-const CLICK_SLOP_PX = 4;
+const CLICK_SLOP_PX = 4; // a pointer that moved further between press and release panned
 const GALLERY_FULL_DETAIL_MEMBERS = 200; // about two million triangles: a frame under a second on a software renderer
-const GALLERY_COARSE_LEVEL = 2; // 10 % of the triangles (exchange.topology.LOD_RATIOS) // a pointer that moved further between press and release panned
+const GALLERY_COARSE_LEVEL = 2; // the coarsest of exchange.topology.LOD_RATIOS: 10 % of the triangles
 
 interface Placed { id: string; home: THREE.Vector3; }
 
@@ -46,6 +46,7 @@ export class Gallery {
   private homes = new Map<string, THREE.Vector3>();
   private cells = new Map<string, THREE.Vector3>(); // each shown member's grid place (m)
   private pressedAt: { x: number; y: number } | null = null;
+  private request = 0; // the latest show(): an older one's answer is dropped
 
   constructor(private host: HTMLElement, private open: (id: string) => void) {
     this.renderer = new THREE.WebGLRenderer({ antialias: true, preserveDrawingBuffer: true });
@@ -64,8 +65,6 @@ export class Gallery {
     this.controls.mouseButtons.LEFT = THREE.MOUSE.PAN;
     this.controls.screenSpacePanning = true;
     this.controls.addEventListener("change", () => this.draw());
-    // A large crowd's frame can take seconds on a software renderer: draws wait for the next
-    // animation frame and merge, so a drag does not queue one frame per pointer event.
     // A drag pans; only a press released where it began is a click on a face.
     this.renderer.domElement.addEventListener("pointerdown", (e) => { this.pressedAt = { x: e.clientX, y: e.clientY }; });
     this.renderer.domElement.addEventListener("click", (e) => {
@@ -80,6 +79,7 @@ export class Gallery {
     // ten million triangles, a frame of about 9 s on a software renderer (0.9 s at 10 %).
     const url = `/api/crowds/${crowdName}/gallery.glb${members.length > GALLERY_FULL_DETAIL_MEMBERS ? `?lod=${GALLERY_COARSE_LEVEL}` : ""}`;
     // The server answers 304 when the file is unchanged (ETag), so this costs no download.
+    const mine = ++this.request;
     const res = await fetch(url, { cache: "no-cache" });
     if (!res.ok) {
       const body = await res.json().catch(() => ({ error: res.statusText }));
@@ -88,6 +88,7 @@ export class Gallery {
     const etag = res.headers.get("etag");
     if (!this.gltf || crowdName !== this.crowdName || etag === null || etag !== this.etag) {
       const gltf = await new GLTFLoader().parseAsync(await res.arrayBuffer(), "");
+      if (mine !== this.request) return; // a newer crowd or filter was asked for meanwhile
       this.loads += 1;
       if (this.gltf) this.scene.remove(this.gltf.scene);
       this.gltf = gltf;
@@ -229,6 +230,8 @@ export class Gallery {
     this.draw();
   }
 
+  // A large crowd's frame can take seconds on a software renderer: draws wait for the next
+  // animation frame and merge, so a drag does not queue one frame per pointer event.
   private drawPending = false;
   private draw(): void {
     if (this.drawPending) return;

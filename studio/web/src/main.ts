@@ -3,7 +3,7 @@
 // All geometry arrives from the server in millimetres; the scene works in millimetres too.
 import * as THREE from "three";
 import { OrbitControls } from "three/examples/jsm/controls/OrbitControls.js";
-import { download, fraction, save as saveFile } from "./downloads";
+import { download, fraction } from "./downloads";
 import { Gallery } from "./gallery";
 import { type Overview, renderOverview } from "./overview";
 
@@ -217,7 +217,8 @@ async function followJob(job: string, bar: HTMLProgressElement, cancel: HTMLButt
     cancel.hidden = true;
   }
 }
-const JOB_POLL_MS = 250; // a job's progress lines come per 128-member batch, about a second apart
+const JOB_POLL_MS = 250;
+const COMMIT_IDLE_MS = 250; // a slider or typed value is saved once its control is idle this long // a job's progress lines come per 128-member batch, about a second apart
 
 // ------------------------------------------------------------------ 3D viewer
 const viewport = $("#viewport");
@@ -318,9 +319,13 @@ function keepHistory() {
   } catch { /* storage full or refused: the history still works until the page is left */ }
 }
 
+let crowdRandomized = true; // false: the crowd's faces sit at their populations' means
 async function openCrowd(name: string) {
+  await settle();
+  const summary = await api<CrowdSummary & { spec: { randomize_faces?: boolean } }>(`/api/crowds/${name}`);
   currentCrowd = name;
-  crowd = await api<CrowdSummary>(`/api/crowds/${name}`);
+  crowd = summary;
+  crowdRandomized = summary.spec.randomize_faces !== false;
   await loadTopology(name);
   renderMemberList();
   const last = lastOpen();
@@ -402,6 +407,7 @@ function openMember(id: string): Promise<void> {
 }
 async function openMemberNow(id: string) {
   const mine = ++openRequest;
+  await settle();
   const view = await api<MemberView>(`/api/crowds/${currentCrowd}/members/${id}`);
   const res = await fetch(`/api/crowds/${currentCrowd}/members/${id}/mesh`);
   const positions = await res.arrayBuffer();
@@ -570,7 +576,7 @@ function renderBody() {
         answer = await api(`/api/crowds/${currentCrowd}/members/${member!.id}/body`, { method: "PUT", body: JSON.stringify({ values: { [id]: value } }) });
       } catch (err) {
         renderBody();
-        status(`not saved: ${(err as Error).message.replace(/ Nothing was saved\.$/, "")}; the values shown are the saved ones`, "error");
+        status(notSaved(err as Error), "error");
         return;
       }
       member = answer;
@@ -595,6 +601,20 @@ function currentValues(): Record<string, number> {
 let previewInFlight = false;
 let commitTimer: ReturnType<typeof setTimeout> | null = null;
 let saveChain: Promise<void> = Promise.resolve();
+let pendingCommit: (() => void) | null = null; // the save a commit timer waits to start
+// Every change the server stores (saves, undo, reset, re-roll, landmark moves) runs one at a
+// time, in order; a failure puts the saved member back on the page and never ends the chain
+// (every later change would be skipped with it).
+function serial(work: () => Promise<void>): Promise<void> {
+  saveChain = saveChain.then(work).catch((err) => failedSave(err as Error));
+  return saveChain;
+}
+// Before another member or crowd opens: a save still waiting starts now, and every queued
+// change finishes, against the member it was made on.
+async function settle() {
+  if (pendingCommit) { clearTimeout(commitTimer!); pendingCommit(); }
+  await saveChain;
+}
 let pendingPreview: { values: Record<string, number>; t0: number } | null = null;
 // Unsaved edits: a value typed but not yet stored. Leaving the page then asks first.
 const unsaved = () => Object.keys(edited).length > 0 || commitTimer !== null;
@@ -624,22 +644,18 @@ async function change(id: string, value: number, commit: boolean) {
   if (commit) {
     // Keyboard and drag fire many commits: save once the control is idle, one save at a time.
     if (commitTimer) clearTimeout(commitTimer);
-    commitTimer = setTimeout(() => {
+    pendingCommit = () => {
       commitTimer = null;
-      // A failed save must not end the chain (every later save would be skipped with it).
-      saveChain = saveChain.then(async () => {
+      pendingCommit = null;
+      void serial(async () => {
         const before = currentValues();
-        try {
-          await save({ ...before, ...edited }, false);
-        } catch (err) {
-          failedSave(err as Error);
-          return;
-        }
+        await save({ ...before, ...edited }, false);
         undoStack.push(before);
         redoStack.length = 0;
         refreshUndo();
       });
-    }, 250);
+    };
+    commitTimer = setTimeout(pendingCommit, COMMIT_IDLE_MS);
   }
   // While a slider moves, it acts as a blend shape (the face's motion per mm, fetched when the
   // slider is grabbed): instant, client-side. The exact solve runs when the value is saved.
@@ -694,10 +710,12 @@ async function direction(id: string) {
   if (!member) return;
   const key = directionKey(id);
   if (directions.has(key)) return;
+  const asked = committed;
   const res = await fetch(`/api/crowds/${currentCrowd}/members/${member.id}/direction`, {
     method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify({ measures: key.split("+") }),
   });
-  if (res.ok) {
+  // Only for the face it was asked at: another member, or a save since, makes it stale.
+  if (res.ok && asked === committed) {
     directions.set(key, new Float32Array(await res.arrayBuffer()));
     hooks.blendShapes = directions.size;
   }
@@ -707,8 +725,9 @@ async function flushPreview() {
     const { values, t0 } = pendingPreview;
     pendingPreview = null;
     previewInFlight = true;
-    const res = await fetch(`/api/crowds/${currentCrowd}/members/${member!.id}/preview`, { method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify({ values }) });
-    if (res.ok) {
+    const asked = committed;
+    const res = await fetch(`/api/crowds/${currentCrowd}/members/${member!.id}/preview`, { method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify({ values }) }).catch(() => null);
+    if (res?.ok && asked === committed) { // not for a member opened or saved since
       setPositions(await res.arrayBuffer());
       reportLatency(t0);
     }
@@ -717,11 +736,13 @@ async function flushPreview() {
 }
 // What the server did not store goes back to what it has: the rows and the face show the
 // saved member again, and the status says why.
+const notSaved = (err: Error) => `not saved: ${err.message.replace(/ Nothing was saved\.$/, "")}; the values shown are the saved ones`;
 function failedSave(err: Error) {
   edited = {};
   renderMeasurements();
+  renderLandmarks();
   if (committed.length) setPositions(committed);
-  status(`not saved: ${err.message.replace(/ Nothing was saved\.$/, "")}; the values shown are the saved ones`, "error");
+  status(notSaved(err), "error");
 }
 async function save(values: Record<string, number>, rebuildPanel = true) {
   const sent = { ...edited };
@@ -764,35 +785,39 @@ document.addEventListener("keydown", (e) => {
 });
 // One step of the history: `from` gives it, `to` takes the current values; a failed save
 // puts both back as they were.
-async function step(from: Record<string, number>[], to: Record<string, number>[]) {
-  const values = from.pop();
-  if (!values || !member) return;
-  const now = currentValues();
-  to.push(now);
-  try {
-    await save(values);
-  } catch (err) {
-    to.pop();
-    from.push(values);
-    failedSave(err as Error);
-  }
-  refreshUndo();
+function step(from: Record<string, number>[], to: Record<string, number>[]) {
+  return serial(async () => {
+    const values = from.pop();
+    if (!values || !member) return;
+    to.push(currentValues());
+    try {
+      await save(values);
+    } catch (err) {
+      to.pop();
+      from.push(values);
+      throw err;
+    } finally {
+      refreshUndo();
+    }
+  });
 }
 $("#undo").addEventListener("click", () => step(undoStack, redoStack));
 $("#redo").addEventListener("click", () => step(redoStack, undoStack));
-$("#reset-member").addEventListener("click", async () => {
-  if (!member) return;
-  undoStack.push(currentValues());
-  member = await api<MemberView>(`/api/crowds/${currentCrowd}/members/${member.id}/reset`, { method: "POST", body: "{}" });
-  await refreshMesh();
-});
-$("#reroll").addEventListener("click", async () => {
-  if (!member) return;
-  undoStack.push(currentValues());
-  member = await api<MemberView>(`/api/crowds/${currentCrowd}/members/${member.id}/reroll`, { method: "POST", body: JSON.stringify({ locked: [...locks] }) });
-  await refreshMesh();
-  status(`re-rolled ${member.id}, ${locks.size} measurements locked`);
-});
+// A change the server makes to the whole member: one step of its history once it is stored.
+function changeMember(path: string, body: unknown, said: () => string) {
+  return serial(async () => {
+    if (!member) return;
+    const before = currentValues();
+    member = await api<MemberView>(`/api/crowds/${currentCrowd}/members/${member.id}/${path}`, { method: "POST", body: JSON.stringify(body) });
+    undoStack.push(before);
+    redoStack.length = 0;
+    await refreshMesh();
+    status(said());
+  });
+}
+$("#reset-member").addEventListener("click", () => changeMember("reset", {}, () => `reset ${member!.id} to its sampled values`));
+$("#reroll").addEventListener("click", () => changeMember("reroll", { locked: [...locks] },
+  () => `re-rolled ${member!.id}${crowdRandomized ? `, ${locks.size} measurements locked` : " to its population's mean (this crowd's faces are not randomized)"}`));
 // ------------------------------------------------------------------ downloads
 // The member as the command line's export writes it (the crowd's solver, region, rig), as a
 // file in the browser's downloads.
@@ -822,8 +847,11 @@ $("#download-crowd").addEventListener("click", async () => {
     const s = await followJob(job, $<HTMLProgressElement>("#download-progress"), $<HTMLButtonElement>("#cancel-download"),
       (m) => status(`zipping ${currentCrowd}: ${m ?? "starting…"}`, "busy"));
     if (s.state !== "done") throw new Error(s.error ?? s.state);
-    saveFile(s.download!, s.filename!);
-    status(`downloading ${s.filename} (${(s.bytes! / 2 ** 20).toFixed(1)} MB)`);
+    // Fetched, not linked: a zip that is gone (served once already) says so instead of
+    // landing in the downloads as an error page named .zip.
+    status(`downloading ${s.filename} (${(s.bytes! / 2 ** 20).toFixed(1)} MB)…`, "busy");
+    await download(s.download!, s.filename!);
+    status(`downloaded ${s.filename} (${(s.bytes! / 2 ** 20).toFixed(1)} MB)`);
   } catch (err) {
     status(`crowd download failed: ${(err as Error).message}`, "error");
   } finally {
@@ -836,9 +864,12 @@ $("#download-crowd").addEventListener("click", async () => {
 $<HTMLInputElement>("#show-sampled").addEventListener("change", async (e) => {
   if (!member) return;
   if (!(e.target as HTMLInputElement).checked) { setPositions(committed); status(`${member.id} as edited`); return; }
+  const asked = committed;
   const res = await fetch(`/api/crowds/${currentCrowd}/members/${member.id}/mesh?sampled=true`);
   if (!res.ok) { status(`the sampled face could not be shown (${res.status})`, "error"); return; }
-  setPositions(await res.arrayBuffer());
+  const positions = await res.arrayBuffer();
+  if (asked !== committed || !$<HTMLInputElement>("#show-sampled").checked) return; // another face since
+  setPositions(positions);
   status(`the face of ${member.id} as sampled, before any edit (the rows keep the edited values): untick "before edits" to return`);
 });
 // Two members side by side: the other one to the right, the measures that differ listed.
@@ -961,14 +992,12 @@ renderer.domElement.addEventListener("pointerup", async () => {
   const name = dragging.name;
   dragging = null;
   controls.enabled = true;
-  undoStack.push(currentValues());
-  member = await api<MemberView>(`/api/crowds/${currentCrowd}/members/${member.id}/landmark`, { method: "POST", body: JSON.stringify({ landmark: name, position: [p.x, p.y, p.z] }) });
-  await refreshMesh();
-  status(`moved ${name}; the measurements that use it followed`);
+  await changeMember("landmark", { landmark: name, position: [p.x, p.y, p.z] }, () => `moved ${name}; the measurements that use it followed`);
 });
 
 // ------------------------------------------------------------------ overview
 // One measurement across the crowd: every member a dot against its norm; click one to open it.
+let overviewRequest = 0;
 async function showOverview() {
   const host = $("#overview-plot");
   if (!currentCrowd || !member) { host.innerHTML = '<p class="hint">Open or generate a crowd first.</p>'; return; }
@@ -977,7 +1006,9 @@ async function showOverview() {
   const kept = sel.value;
   sel.innerHTML = choices.map(([id, label]) => `<option value="${id}">${label}</option>`).join("");
   sel.value = choices.some(([id]) => id === kept) ? kept : choices[0][0];
+  const mine = ++overviewRequest;
   const data = await api<Overview>(`/api/crowds/${currentCrowd}/overview?measure=${encodeURIComponent(sel.value)}`);
+  if (mine !== overviewRequest) return; // another measure or crowd asked for since
   renderOverview(host, data, (id) => { showTab("browser"); void openMember(id); });
   const beyond = data.members.filter((m) => Math.abs(m.z) > 2).length;
   status(`${data.measure.name}: ${data.members.length} members, ${beyond} beyond ±2 SD of their norm`);
@@ -986,6 +1017,7 @@ $<HTMLSelectElement>("#overview-measure").addEventListener("change", () => { voi
 
 // ------------------------------------------------------------------ gallery (the thesis's museum of busts)
 let gallery: Gallery | null = null;
+let galleryRequest = 0;
 async function showGallery() {
   if (!currentCrowd || !crowd) { $("#gallery-count").textContent = "no crowd yet: make one in New crowd"; return; }
   gallery ??= new Gallery($("#gallery-view"), (id) => { showTab("browser"); void openMember(id); });
@@ -995,12 +1027,14 @@ async function showGallery() {
   popSel.innerHTML = '<option value="">all</option>' + pops.map((p) => `<option>${p}</option>`).join("");
   popSel.value = pops.includes(keptPop) ? keptPop : "";
   status(`loading ${currentCrowd}'s gallery…`, "busy");
+  const mine = ++galleryRequest;
   try {
     await gallery.show(currentCrowd, crowd.members, { population: popSel.value, sex: $<HTMLSelectElement>("#gallery-sex").value });
   } catch (err) {
-    status(String((err as Error).message), "error");
+    if (mine === galleryRequest) status(String((err as Error).message), "error");
     return;
   }
+  if (mine !== galleryRequest) return; // a newer filter or crowd is on its way
   hooks.galleryMembers = gallery.visible();
   hooks.galleryLoads = gallery.loads;
   hooks.galleryPoint = (id: string) => gallery!.pointOf(id);
