@@ -207,16 +207,19 @@ class Studio:
         def run() -> None:
             try:
                 work(job, progress)
+            except JobStopped as stop:
+                ended = ("cancelled", str(stop))
+            except Exception as exc:  # reported to the page, which shows it next to the form
+                ended = ("error", str(exc))
+            else:
                 with self.lock:
                     job.state = "done"
                     if job.zip_path is not None:
                         self._expire_older_downloads(job)
                 return
-            except JobStopped as stop:
-                job.state, job.error = "cancelled", str(stop)
-            except Exception as exc:  # reported to the page, which shows it next to the form
-                job.state, job.error = "error", str(exc)
+            # Cleared before the state says the job ended: whoever reads that finds nothing left.
             shutil.rmtree(job.folder, ignore_errors=True)
+            job.error, job.state = ended[1], ended[0]  # the reason first: an ended state always has one
 
         threading.Thread(target=run, daemon=True).start()
         return job_id
