@@ -463,12 +463,14 @@ function restateRows() {
   if (!member) return;
   for (const r of member.measurements) {
     const row = document.querySelector<HTMLDivElement>(`#measure-panel .mrow[data-id="${r.id}"]`);
-    if (!row) continue;
-    const value = edited[r.id] ?? r.requested;
-    row.querySelector<HTMLSpanElement>(".stats")!.textContent = statsText(r, value);
-    row.classList.remove("z2", "z3");
-    if (zClass(zOf(r, value))) row.classList.add(zClass(zOf(r, value)));
+    if (row) restateRow(row, r, edited[r.id] ?? r.requested);
   }
+}
+// One row's words and colour for `value` (mm) against its norm.
+function restateRow(row: HTMLElement, r: Row, value: number) {
+  row.querySelector<HTMLSpanElement>(".stats")!.textContent = statsText(r, value);
+  row.classList.remove("z2", "z3");
+  if (zClass(zOf(r, value))) row.classList.add(zClass(zOf(r, value)));
 }
 function renderMeasurements() {
   if (!member) return;
@@ -508,13 +510,8 @@ function renderMeasurements() {
     row.addEventListener("pointerenter", () => { void direction(id); });
     slider.addEventListener("pointerdown", () => { void direction(id); });
     slider.addEventListener("focus", () => { void direction(id); });
-    const shownRow = member!.measurements.find((m) => m.id === id)!;
-    const stats = row.querySelector<HTMLSpanElement>(".stats")!;
-    const restate = (value: number) => {
-      stats.textContent = statsText(shownRow, value);
-      row.classList.remove("z2", "z3");
-      if (zClass(zOf(shownRow, value))) row.classList.add(zClass(zOf(shownRow, value)));
-    };
+    // The member as saved now (a save without rebuilding the panel replaces it).
+    const restate = (value: number) => restateRow(row, member!.measurements.find((m) => m.id === id)!, value);
     slider.addEventListener("input", () => {
       const t0 = performance.now();
       number.value = Number(slider.value).toFixed(1);
@@ -886,12 +883,14 @@ function fillCompareChoices() {
 }
 $<HTMLSelectElement>("#compare-with").addEventListener("change", () => { void refreshCompare(true); });
 let compareRequest = 0;
+let compared: { key: string; view: MemberView } | null = null; // the other member shown, by crowd/id
 async function refreshCompare(announce = false) {
   const other = $<HTMLSelectElement>("#compare-with").value;
   const panel = $("#compare-panel");
   const mine = ++compareRequest;
   if (!other || !member || other === member.id) {
     panel.hidden = true;
+    compared = null; // the other member may be edited while it is the open one
     if (compareMesh.visible) {
       compareMesh.visible = false;
       target.x = 0;
@@ -899,21 +898,30 @@ async function refreshCompare(announce = false) {
     }
     return;
   }
-  const [view, res] = await Promise.all([api<MemberView>(`/api/crowds/${currentCrowd}/members/${other}`),
-    fetch(`/api/crowds/${currentCrowd}/members/${other}/mesh`)]);
-  const positions = new Float32Array(await res.arrayBuffer());
-  if (mine !== compareRequest || !member) return;
-  compareGeometry.setIndex(geometry.getIndex());
-  compareGeometry.setAttribute("position", new THREE.BufferAttribute(positions, 3));
-  compareGeometry.computeVertexNormals();
+  // The other member is fetched once per choice: a save of this one changes only the table.
+  const key = `${currentCrowd}/${other}`;
+  if (compared?.key !== key) {
+    const [view, res] = await Promise.all([api<MemberView>(`/api/crowds/${currentCrowd}/members/${other}`),
+      fetch(`/api/crowds/${currentCrowd}/members/${other}/mesh`)]);
+    const positions = new Float32Array(await res.arrayBuffer());
+    if (mine !== compareRequest || !member) return;
+    compared = { key, view };
+    compareGeometry.setIndex(geometry.getIndex());
+    compareGeometry.setAttribute("position", new THREE.BufferAttribute(positions, 3));
+    compareGeometry.computeVertexNormals();
+  }
+  const view = compared.view;
   // The other bust's own width: this one's geometry may be between crowds (zeros) just now.
   compareGeometry.computeBoundingBox();
   compareGeometry.computeBoundingSphere();
   const width = compareGeometry.boundingBox!.max.x - compareGeometry.boundingBox!.min.x;
   compareMesh.position.x = width * COMPARE_GAP;
-  compareMesh.visible = true;
-  target.x = compareMesh.position.x / 2;
-  viewFrom(0);
+  // The camera moves only when the pair's centre does (not after every save of this member).
+  if (!compareMesh.visible || target.x !== compareMesh.position.x / 2) {
+    compareMesh.visible = true;
+    target.x = compareMesh.position.x / 2;
+    viewFrom(0);
+  }
   const theirs = new Map(view.measurements.map((r) => [r.id, r.requested]));
   const rows = member.measurements.map((r) => ({ r, d: (theirs.get(r.id) ?? r.requested) - r.requested }))
     .filter(({ d }) => Math.abs(d) >= COMPARE_MIN_MM).sort((a, b) => Math.abs(b.d) / b.r.norm.sd - Math.abs(a.d) / a.r.norm.sd);
