@@ -1,0 +1,581 @@
+"""Fit the default head to a user's head mesh of any topology, and carry its landmarks across.
+
+`prepare_landmarks` is what `crowdface base-mesh prepare` runs. In four steps:
+
+1. Units and axes. The target's unit (mm, cm, dm or m) is given or found from its extent: a
+   head (vertex to gnathion about 220-240 mm, a bust with some neck up to HEAD_MAX_MM) or a
+   whole body (BODY_MM). A body is cut to its top HEAD_CROP_MM. Axes are given (`up`,
+   `front`) or found: every proper rotation between the target's and the default head's
+   principal axes is tried, and the one whose fit is closest wins (the face side is the one
+   the default head's nose, lips and brows fit).
+2. A similarity (rotation, one scale, translation): from the given landmark hints if there are
+   at least three (Umeyama), else closest-point ICP from the principal-axes start.
+3. A non-rigid registration of the default head's skin and eyeballs onto the target:
+   closest point ICP, each step a sparse least-squares displacement field regularised by the
+   head's graph Laplacian, its stiffness lowered over STIFFNESS_SCHEDULE.
+4. Every landmark is moved with the registered head and put on the target's surface: the
+   nearest point of the target's triangles, written as that triangle's three OBJ vertices and
+   barycentric weights. A landmark that needed to move far (RESIDUAL_UNSURE_MM), or whose
+   neighbourhood found no trustworthy match (SUPPORT_UNSURE), is reported as unsure.
+
+Everything inside works in millimetres in the default head's frame (Y up, Z forward, +X the
+subject's left); the landmark file keeps the target's own vertex numbering and unit.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+from crowdface.errors import CrowdfaceError
+from crowdface.geometry.basemesh import LANDMARK_FORMAT, SKIN_PART, load_base_mesh
+from crowdface.geometry.mesh import fan_triangulate
+from crowdface.geometry.objfile import ObjMesh, read_obj
+
+# ---- units ----
+UNITS_MM = {"mm": 1.0, "cm": 10.0, "dm": 100.0, "m": 1000.0}  # dm: MakeHuman's own OBJs
+# A head alone measures 220-240 mm from vertex to gnathion; with a neck and the top of the
+# shoulders (a bust) its largest extent stays under HEAD_MAX_MM. HEAD_MIN_MM allows a small
+# adult head cut just under the chin.
+HEAD_MIN_MM, HEAD_MAX_MM = 170.0, 700.0
+# A whole standing adult, stature with arms or an A-pose's span: 1.0-2.3 m.
+BODY_MM = (1000.0, 2300.0)
+# A body is cut to its top this far down from the crown: the head and neck, not the shoulders
+# (the default head's template reaches NECK_BELOW_GN_MM under gnathion, 262 mm under the vertex).
+HEAD_CROP_MM = 300.0
+# Registration keeps the head fitted to the target within this range of scales; outside it the
+# unit (or the mesh) is wrong: adult head heights span about +/- 15 % around the default's.
+SCALE_RANGE = (0.7, 1.4)
+
+# ---- the default head's template ----
+# The template is the default skin down to this far under gnathion: the whole head and the top
+# of the neck, clear of the shoulders (which start about 55 mm under gnathion on hm08).
+NECK_BELOW_GN_MM = 30.0
+RIGID_SAMPLES = 1500  # template points per rigid ICP step: plenty for 7 parameters, and fast
+RIGID_SEED = 0  # the subsample is fixed, so a prepare is reproducible
+
+# ---- rigid ICP ----
+# The axes are searched by scoring SEARCH_ROTATIONS rotations of SEARCH_SAMPLES template
+# points (random but fixed: about 10 degrees between neighbours, inside ICP's basin of about
+# 20 degrees on a head); SEARCH_KEEP best go on to ICP. Distances are capped at SEARCH_CAP_MM,
+# so the neck or hair of a target does not outweigh its face.
+SEARCH_ROTATIONS = 4000
+SEARCH_SAMPLES = 300
+SEARCH_KEEP = 6
+SEARCH_CAP_MM = 10.0
+SEARCH_TILT_DEG = 30.0  # with --up/--front, how far the head may still lean in the file
+RIGID_SEARCH_STEPS = 10  # ICP steps per kept start at its fixed scale
+RIGID_REFINE_STEPS = 40  # then with the scale free
+RIGID_MIN_CUTOFF_MM = 1.0  # the outlier cutoff never drops under this (a perfect fit's median is ~0)
+# A correspondence farther than this multiple of the current median distance is an outlier
+# (the target's hair, a neck cut elsewhere, shoulders): a common robust-ICP rule.
+OUTLIER_MEDIAN_FACTOR = 3.0
+# Pairs whose normals differ by more than this are not the same surface (inside of the lips
+# against the outer lip, the back of the ear against the skull).
+NORMAL_COS_MIN = np.cos(np.radians(60.0))
+
+# No face was found when, after the similarity, under this share of the default head's
+# vertices match the target, or the matched ones lie farther than FACE_MAX_RMS_MM (RMS): a head
+# of another shape still fits within a few mm, a sphere or a box does not.
+FACE_MIN_MATCHED = 0.5
+FACE_MAX_RMS_MM = 6.0
+
+# ---- non-rigid ICP ----
+# Laplacian stiffness per round (dimensionless: the smoothness term's weight against one
+# vertex's data term on the degree-normalised graph Laplacian), from nearly rigid to supple;
+# the last value lets the template follow a face that differs by several millimetres.
+STIFFNESS_SCHEDULE = (100.0, 30.0, 10.0, 3.0, 1.0)
+NONRIGID_STEPS = 4  # closest-point steps per stiffness
+# Pairs farther than this (mm) are not trusted in the non-rigid rounds: the rigid fit has left
+# the head within a few mm everywhere a face is.
+NONRIGID_MAX_MM = 15.0
+
+# ---- landmark transfer ----
+CANDIDATE_TRIANGLES = 24  # nearest triangle centroids searched for a closest point
+# A landmark whose registered position is farther than this from the target's surface was not
+# brought onto it by the fit: the target differs there (an open mouth, no eyeball, a hole).
+RESIDUAL_UNSURE_MM = 2.0
+# A landmark is also unsure where fewer than this share of its template neighbours (within
+# SUPPORT_RADIUS_MM) found a match in the last step: the fit there is the smoothness's guess.
+SUPPORT_UNSURE = 0.5
+SUPPORT_RADIUS_MM = 6.0
+# A target's vertex positions must differ by more than this (in mm) to count as a mesh.
+DEGENERATE_EXTENT_MM = 1e-6
+
+AXES = {"+x": (0, 1.0), "-x": (0, -1.0), "+y": (1, 1.0), "-y": (1, -1.0), "+z": (2, 1.0), "-z": (2, -1.0)}
+
+
+@dataclass
+class Prepared:
+    doc: dict  # the landmark file
+    unsure: list[tuple[str, str]]  # (landmark id, why)
+    unit: str
+    unit_how: str
+    rotation: np.ndarray  # (3, 3): target file axes -> Y up, Z forward
+    scale: float  # similarity scale, target mm -> default head mm
+    rms_mm: float  # final RMS distance of the matched template vertices to the target
+    residual_mm: dict[str, float]
+    seconds: float
+    notes: list[str] = field(default_factory=list)
+
+
+# --------------------------------------------------------------------------- geometry helpers
+
+def closest_points_on_triangles(points: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray):
+    """Closest point of each triangle (a, b, c) to each point (all (N, 3)); returns the points
+    and barycentric weights (N, 3). Ericson, Real-Time Collision Detection, 5.1.5."""
+    ab, ac, ap = b - a, c - a, points - a
+    d1, d2 = np.einsum("ij,ij->i", ab, ap), np.einsum("ij,ij->i", ac, ap)
+    bp = points - b
+    d3, d4 = np.einsum("ij,ij->i", ab, bp), np.einsum("ij,ij->i", ac, bp)
+    cp = points - c
+    d5, d6 = np.einsum("ij,ij->i", ab, cp), np.einsum("ij,ij->i", ac, cp)
+    va, vb, vc = d3 * d6 - d5 * d4, d5 * d2 - d1 * d6, d1 * d4 - d3 * d2
+    n = len(points)
+    w = np.zeros((n, 3))
+    done = np.zeros(n, bool)
+
+    def put(mask, weights):
+        nonlocal done
+        m = mask & ~done
+        w[m] = weights[m] if weights.ndim == 2 else weights
+        done |= m
+
+    eps = 1e-30
+    put((d1 <= 0) & (d2 <= 0), np.array([1.0, 0, 0]))
+    put((d3 >= 0) & (d4 <= d3), np.array([0, 1.0, 0]))
+    put((d6 >= 0) & (d5 <= d6), np.array([0, 0, 1.0]))
+    t = d1 / np.where(np.abs(d1 - d3) > eps, d1 - d3, eps)
+    put((vc <= 0) & (d1 >= 0) & (d3 <= 0), np.stack([1 - t, t, 0 * t], 1))
+    t = d2 / np.where(np.abs(d2 - d6) > eps, d2 - d6, eps)
+    put((vb <= 0) & (d2 >= 0) & (d6 <= 0), np.stack([1 - t, 0 * t, t], 1))
+    den = (d4 - d3) + (d5 - d6)
+    t = (d4 - d3) / np.where(np.abs(den) > eps, den, eps)
+    put((va <= 0) & ((d4 - d3) >= 0) & ((d5 - d6) >= 0), np.stack([0 * t, 1 - t, t], 1))
+    s = va + vb + vc
+    s = np.where(np.abs(s) > eps, s, eps)
+    put(np.ones(n, bool), np.stack([va / s, vb / s, vc / s], 1))
+    w = np.clip(w, 0.0, 1.0)
+    w /= w.sum(1, keepdims=True)
+    return w[:, :1] * a + w[:, 1:2] * b + w[:, 2:] * c, w
+
+
+class Surface:
+    """A triangle soup with a closest-point query (k nearest centroids, then exact)."""
+
+    def __init__(self, positions: np.ndarray, triangles: np.ndarray):
+        self.positions, self.triangles = positions, triangles
+        corners = positions[triangles]
+        self.centroids = corners.mean(1)
+        n = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+        self.normals = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+        self.tree = cKDTree(self.centroids)
+
+    def closest(self, points: np.ndarray, k: int = 8):
+        k = min(k, len(self.triangles))
+        _, cand = self.tree.query(points, k=k)
+        cand = cand.reshape(len(points), k)
+        tris = self.triangles[cand.ravel()]
+        p = np.repeat(points, k, axis=0)
+        q, w = closest_points_on_triangles(p, self.positions[tris[:, 0]], self.positions[tris[:, 1]],
+                                           self.positions[tris[:, 2]])
+        d = np.linalg.norm(q - p, axis=1).reshape(len(points), k)
+        best = d.argmin(1)
+        rows = np.arange(len(points)) * k + best
+        face = cand[np.arange(len(points)), best]
+        return q[rows], w[rows], face, d[np.arange(len(points)), best]
+
+
+def vertex_normals(positions: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    n = np.cross(positions[triangles[:, 1]] - positions[triangles[:, 0]],
+                 positions[triangles[:, 2]] - positions[triangles[:, 0]])
+    out = np.zeros_like(positions)
+    for k in range(3):
+        np.add.at(out, triangles[:, k], n)
+    return out / np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-300)
+
+
+def umeyama(src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None = None):
+    """Similarity (s, R, t) minimising sum w |s R src + t - dst|^2 (Umeyama 1991)."""
+    w = np.ones(len(src)) if weights is None else weights
+    w = w / w.sum()
+    mu_s, mu_d = w @ src, w @ dst
+    xs, xd = src - mu_s, dst - mu_d
+    cov = (xd * w[:, None]).T @ xs
+    u, sig, vt = np.linalg.svd(cov)
+    d = np.ones(3)
+    if np.linalg.det(u) * np.linalg.det(vt) < 0:
+        d[2] = -1
+    rot = u @ np.diag(d) @ vt
+    var = w @ (xs ** 2).sum(1)
+    s = float((sig * d).sum() / var)
+    return s, rot, mu_d - s * rot @ mu_s
+
+
+def proper_signed_permutations() -> list[np.ndarray]:
+    out = []
+    for perm in itertools.permutations(range(3)):
+        for signs in itertools.product((1.0, -1.0), repeat=3):
+            m = np.zeros((3, 3))
+            m[np.arange(3), perm] = signs
+            if np.linalg.det(m) > 0:
+                out.append(m)
+    return out  # 24
+
+
+# --------------------------------------------------------------------------- the default head
+
+@dataclass
+class Template:
+    positions: np.ndarray  # (n, 3) mm, default head frame
+    triangles: np.ndarray  # (T, 3) into positions
+    laplacian: sp.csr_matrix  # degree-normalised graph Laplacian (n, n)
+    landmarks: dict[str, tuple[np.ndarray, np.ndarray]]  # id -> (template vertex ids, weights)
+    landmark_part: dict[str, str]  # id -> "skin" or "eye"
+    how: dict[str, str]
+
+
+def default_template() -> Template:
+    base = load_base_mesh()
+    P, n_skin = base.positions, base.skin_vertex_count
+    lm = base.landmark_positions()
+    floor = lm["gn"][1] - NECK_BELOW_GN_MM
+    tris = base.triangles
+    skin_tris = tris[(tris < n_skin).all(1) & (P[tris][:, :, 1] > floor).all(1)]
+    eye_verts = np.concatenate(list(base.rigid_parts.values()))
+    eye_tris = tris[np.isin(tris, eye_verts).all(1)]
+    used_tris = np.concatenate([skin_tris, eye_tris])
+    keep = np.unique(used_tris)
+    new = np.full(len(P), -1)
+    new[keep] = np.arange(len(keep))
+    T = new[used_tris]
+    n = len(keep)
+    edges = np.concatenate([T[:, [0, 1]], T[:, [1, 2]], T[:, [2, 0]]])
+    adj = sp.coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n)).tocsr()
+    adj = ((adj + adj.T) > 0).astype(float)
+    deg = np.asarray(adj.sum(1)).ravel()
+    lap = sp.identity(n, format="csr") - sp.diags(1.0 / np.maximum(deg, 1)) @ adj
+    landmarks, part = {}, {}
+    doc = json.loads(base.landmark_file.read_text(encoding="utf-8"))
+    how = {k: v.get("how", "") for k, v in doc["landmarks"].items()}
+    eye_set = set(eye_verts.tolist())
+    for lid, l in base.landmarks.items():
+        if (new[l.vertices] < 0).any():
+            raise CrowdfaceError(f"internal: landmark {lid} lies outside the default head's template")
+        landmarks[lid] = (new[l.vertices], l.weights)
+        part[lid] = "eye" if set(l.vertices.tolist()) <= eye_set else SKIN_PART
+    return Template(P[keep], T, lap.tocsr(), landmarks, part, how)
+
+
+# --------------------------------------------------------------------------- the target
+
+@dataclass
+class Target:
+    obj: ObjMesh
+    triangles: np.ndarray  # (T, 3) OBJ vertex indices (fan triangulation)
+    triangle_group: np.ndarray  # (T,) OBJ group index
+
+
+def read_target(path: Path) -> Target:
+    obj = read_obj(path)
+    tris = fan_triangulate(obj.faces)
+    groups = np.repeat(obj.face_groups, [len(f) - 2 for f in obj.faces])
+    P = obj.positions
+    area = np.linalg.norm(np.cross(P[tris[:, 1]] - P[tris[:, 0]], P[tris[:, 2]] - P[tris[:, 0]]), axis=1)
+    extent = float((P.max(0) - P.min(0)).max())
+    if extent <= 0 or not (area > area.max() * 1e-12).any() or area.max() == 0:
+        raise CrowdfaceError(f"{path}: the mesh is degenerate (all its triangles have zero area); "
+                             "nothing to fit a head to")
+    good = area > 1e-12 * max(area.max(), 1e-300)
+    return Target(obj, tris[good], groups[good])
+
+
+def detect_unit(extent: float) -> tuple[str, str]:
+    """The unit that makes `extent` (the largest bounding-box side, file units) a head, else a body."""
+    for kind, (lo, hi) in (("head", (HEAD_MIN_MM, HEAD_MAX_MM)), ("whole body", BODY_MM)):
+        for unit in ("mm", "cm", "m", "dm"):
+            size = extent * UNITS_MM[unit]
+            if lo <= size <= hi:
+                return unit, f"detected: its largest extent, {extent:g} units, is a {kind} ({size:.0f} mm) in {unit}"
+    raise CrowdfaceError(f"cannot tell the mesh's unit: its largest extent is {extent:g} units, which is neither "
+                         f"a head ({HEAD_MIN_MM:.0f}-{HEAD_MAX_MM:.0f} mm) nor a body "
+                         f"({BODY_MM[0]:.0f}-{BODY_MM[1]:.0f} mm) in mm, cm, dm or m; give --unit")
+
+
+def frame_from_flags(up: str | None, front: str | None) -> np.ndarray | None:
+    """Rotation from the target's file axes to Y up, Z forward, from --up/--front, or None."""
+    if up is None and front is None:
+        return None
+    if up is None or front is None:
+        raise CrowdfaceError("--up and --front go together (for example --up y --front +z)")
+    key = lambda s: s if s[0] in "+-" else "+" + s  # noqa: E731
+    try:
+        (ua, us), (fa, fs) = AXES[key(up.lower())], AXES[key(front.lower())]
+    except KeyError:
+        raise CrowdfaceError(f"--up/--front take +x, -x, +y, -y, +z or -z, got {up!r} and {front!r}") from None
+    if ua == fa:
+        raise CrowdfaceError(f"--up {up} and --front {front} are the same axis")
+    u, f = np.zeros(3), np.zeros(3)
+    u[ua], f[fa] = us, fs
+    x = np.cross(u, f)  # the subject's left = up x front in a right-handed frame
+    return np.stack([x, u, f])  # rows: where each file axis goes
+
+
+# --------------------------------------------------------------------------- fitting
+
+def _rotation_search(src: np.ndarray, centre: np.ndarray, points: np.ndarray, scale: float,
+                     rotations: np.ndarray) -> list[tuple[float, np.ndarray, np.ndarray]]:
+    """Score every rotation of the template (about its centroid, put on the target's) by the
+    capped mean squared distance of its points to the target's vertices; best first."""
+    tree = cKDTree(points)
+    mu_q = points.mean(0)
+    c = scale * (src - centre)
+    out = []
+    for chunk in np.array_split(np.arange(len(rotations)), max(1, len(rotations) // 500)):
+        moved = np.einsum("rij,nj->rni", rotations[chunk], c) + mu_q
+        d, _ = tree.query(moved.reshape(-1, 3), distance_upper_bound=SEARCH_CAP_MM)
+        score = (np.minimum(d, SEARCH_CAP_MM) ** 2).reshape(len(chunk), -1).mean(1)
+        out += [(float(sc), rotations[r], mu_q - scale * rotations[r] @ centre) for sc, r in zip(score, chunk)]
+    return sorted(out, key=lambda x: x[0])
+
+
+def _skew_exp(w: np.ndarray) -> np.ndarray:
+    theta = np.linalg.norm(w)
+    if theta < 1e-12:
+        return np.eye(3)
+    k = w / theta
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(theta) * K + (1 - np.cos(theta)) * K @ K
+
+
+def _rigid_icp(src: np.ndarray, surface: Surface, s: float, R: np.ndarray, t: np.ndarray, steps: int,
+               free_scale: bool = True):
+    """Point-to-plane similarity ICP of template points onto the target surface (mm, target
+    frame); pairs farther than OUTLIER_MEDIAN_FACTOR x the median distance are left out.
+    Returns (s, R, t, RMS of the kept pairs, share of points kept)."""
+    kept = np.ones(len(src), bool)
+    for _ in range(steps):
+        y = s * src @ R.T + t
+        q, _w, face, d = surface.closest(y, k=4)
+        n = surface.normals[face]
+        kept = d <= max(OUTLIER_MEDIAN_FACTOR * np.median(d), RIGID_MIN_CUTOFF_MM)
+        c = y[kept].mean(0)
+        yc = y[kept] - c
+        nk = n[kept]
+        cols = [np.cross(yc, nk), nk] + ([np.einsum("ij,ij->i", yc, nk)[:, None]] if free_scale else [])
+        A = np.hstack(cols)
+        b = np.einsum("ij,ij->i", q[kept] - y[kept], nk)
+        x = np.linalg.lstsq(A, b, rcond=None)[0]
+        dR = _skew_exp(x[:3])
+        ds = float(np.exp(x[6])) if free_scale else 1.0
+        R = dR @ R
+        t = ds * dR @ (t - c) + c + x[3:6]
+        s *= ds
+        if np.linalg.norm(x[:3]) < 1e-6 and np.linalg.norm(x[3:6]) < 1e-4:
+            break
+    y = s * src @ R.T + t
+    _q, _w, _f, d = surface.closest(y, k=4)
+    kept = d <= max(OUTLIER_MEDIAN_FACTOR * np.median(d), RIGID_MIN_CUTOFF_MM)
+    return s, R, t, float(np.sqrt(np.mean(d[kept] ** 2))), float(kept.mean())
+
+
+def _nonrigid(tpl: Template, surface: Surface, X: np.ndarray, notes: list[str]):
+    """Laplacian-regularised closest-point registration of template positions X (mm, target frame)."""
+    n = len(X)
+    L = tpl.laplacian
+    LtL = (L.T @ L).tocsc()
+    ok = np.zeros(n, bool)
+    D = np.zeros_like(X)
+    for alpha in STIFFNESS_SCHEDULE:
+        for _ in range(NONRIGID_STEPS):
+            Y = X + D
+            q, _w, face, d = surface.closest(Y, k=8)
+            nrm = vertex_normals(Y, tpl.triangles)
+            cos = np.abs(np.einsum("ij,ij->i", nrm, surface.normals[face]))
+            ok = (d < NONRIGID_MAX_MM) & (d < OUTLIER_MEDIAN_FACTOR * max(np.median(d), 0.05)) & (cos > NORMAL_COS_MIN)
+            A = (sp.diags(ok.astype(float)) + alpha * LtL).tocsc()
+            rhs = (q - X) * ok[:, None]
+            solve = spla.factorized(A)
+            D = np.stack([solve(rhs[:, k]) for k in range(3)], 1)
+    Y = X + D
+    _q, _w, _face, d = surface.closest(Y, k=8)
+    rms = float(np.sqrt(np.mean(d[ok] ** 2))) if ok.any() else float("inf")
+    return Y, ok, rms
+
+
+def prepare_landmarks(mesh_path: Path, unit: str | None = None, up: str | None = None, front: str | None = None,
+                      hints: dict[str, list[float]] | None = None) -> Prepared:
+    """Register the default head to `mesh_path` and build its landmark file (see the module doc)."""
+    t0 = time.perf_counter()
+    mesh_path = Path(mesh_path)
+    target = read_target(mesh_path)
+    P_file = target.obj.positions
+    extent = float((P_file.max(0) - P_file.min(0)).max())
+    if unit is None:
+        unit, unit_how = detect_unit(extent)
+    else:
+        if unit not in UNITS_MM:
+            raise CrowdfaceError(f"--unit takes {', '.join(UNITS_MM)}, got {unit!r}")
+        unit_how = "given with --unit"
+    mm = UNITS_MM[unit]
+    P = P_file * mm
+    notes: list[str] = []
+
+    tpl = default_template()
+    rng = np.random.default_rng(RIGID_SEED)
+    sample = rng.choice(len(tpl.positions), size=min(RIGID_SAMPLES, len(tpl.positions)), replace=False)
+    src = tpl.positions[sample]
+
+    flags_frame = frame_from_flags(up, front)
+    tris = target.triangles
+    candidates = []  # (surface triangles, start rotations)
+    if extent * mm > HEAD_MAX_MM:
+        if flags_frame is not None:
+            ups = [flags_frame[1]]
+        else:  # a body's longest principal axis is its height; the head is at one end or the other
+            c = P - P.mean(0)
+            axis = np.linalg.eigh(c.T @ c)[1][:, -1]
+            ups = [axis, -axis]
+        for u in ups:
+            h = P @ u
+            keep = (h[tris] > h.max() - HEAD_CROP_MM).all(1)
+            if keep.sum() >= 4:
+                candidates.append(tris[keep])
+        notes.append(f"the mesh is a whole body ({extent * mm:.0f} mm): fitted to its top {HEAD_CROP_MM:.0f} mm")
+    else:
+        candidates.append(tris)
+
+    best = None
+    for ctris in candidates:
+        used = np.unique(ctris)
+        Q = P[used]
+        surface = Surface(P, ctris)
+        centre = tpl.positions.mean(0)
+        if hints and len(hints) >= 3:
+            ids = [k for k in hints if k in tpl.landmarks]
+            if len(ids) < 3:
+                raise CrowdfaceError("hints name fewer than three known landmarks")
+            a = np.array([(tpl.positions[tpl.landmarks[k][0]] * tpl.landmarks[k][1][:, None]).sum(0) for k in ids])
+            b = np.array([hints[k] for k in ids], float) * mm
+            starts = [umeyama(a, b)]
+        else:
+            size_t = np.sqrt(((tpl.positions - centre) ** 2).sum(1).mean())
+            size_q = np.sqrt(((Q - Q.mean(0)) ** 2).sum(1).mean())
+            s0 = size_q / size_t
+            if flags_frame is not None:  # the given frame, tilted by up to about SEARCH_TILT_DEG
+                rots = Rotation.from_rotvec(np.radians(SEARCH_TILT_DEG) * rng.uniform(-1, 1, (SEARCH_ROTATIONS // 8, 3)))
+                rots = np.concatenate([flags_frame.T[None], rots.as_matrix() @ flags_frame.T])
+            else:
+                rots = Rotation.random(SEARCH_ROTATIONS, random_state=RIGID_SEED).as_matrix()
+            search = _rotation_search(src[:SEARCH_SAMPLES], centre, Q, s0, rots)
+            starts = [(s0, R, t) for _sc, R, t in search[:SEARCH_KEEP]]
+        for s, R, t in starts:
+            fit = _rigid_icp(src, surface, s, R, t, RIGID_SEARCH_STEPS, free_scale=False)
+            fit = _rigid_icp(src, surface, *fit[:3], RIGID_REFINE_STEPS)
+            # A start that ends at an implausible scale fitted the wrong thing (the head into
+            # the neck); it cannot win. Otherwise the closest fit of the most points wins.
+            score = fit[3] / max(fit[4], 1e-9) if SCALE_RANGE[0] <= fit[0] <= SCALE_RANGE[1] else np.inf
+            if best is None or score < best[0]:
+                best = (score, fit, surface, ctris)
+    _score, (s, R, t, rms_rigid, share), surface, ctris = best
+    # s maps default-head mm to target mm; the head's size relative to the default is s.
+    if not SCALE_RANGE[0] <= s <= SCALE_RANGE[1]:
+        raise CrowdfaceError(
+            f"{mesh_path}: no face found: the default head fits this mesh only at {s:.2f} times its size "
+            f"(in {unit}); is it a head, and in {unit}? (--unit)")
+
+    X = s * tpl.positions @ R.T + t  # template in the target's mm frame
+    Y, ok, rms = _nonrigid(tpl, surface, X, notes)
+    if ok.mean() < FACE_MIN_MATCHED or rms_rigid > FACE_MAX_RMS_MM:
+        raise CrowdfaceError(
+            f"{mesh_path}: no face found: after the best fit only {ok.mean():.0%} of the default head lies on the "
+            f"mesh (RMS {rms_rigid:.1f} mm); is it a head, and in {unit}? (--unit, --up, --front)")
+
+    # ---- transfer ----
+    ids = list(tpl.landmarks)
+    reg = np.array([(Y[tpl.landmarks[k][0]] * tpl.landmarks[k][1][:, None]).sum(0) for k in ids])
+    full = Surface(P, target.triangles)
+    q, w, face, d = full.closest(reg, k=CANDIDATE_TRIANGLES)
+    support_tree = cKDTree(Y)
+    group_names = target.obj.group_names
+    landmarks, unsure, residual = {}, [], {}
+    for i, lid in enumerate(ids):
+        tri = target.triangles[face[i]]
+        weights = [round(float(x), 6) for x in w[i]]
+        weights[0] = round(1.0 - weights[1] - weights[2], 6)
+        residual[lid] = float(d[i])
+        near = support_tree.query_ball_point(reg[i], SUPPORT_RADIUS_MM)
+        support = float(ok[near].mean()) if near else 0.0
+        why = []
+        if d[i] > RESIDUAL_UNSURE_MM * s:
+            why.append(f"{d[i] / s:.1f} mm from the mesh after the fit (over {RESIDUAL_UNSURE_MM} mm)")
+        if support < SUPPORT_UNSURE:
+            why.append(f"only {support:.0%} of the default head within {SUPPORT_RADIUS_MM:.0f} mm found the mesh")
+        landmarks[lid] = {"vertices": [int(v) for v in tri], "weights": weights,
+                          "how": f"registered from the default head ({tpl.how.get(lid, '')}); "
+                                 f"{d[i]:.2f} mm to the surface"}
+        if why:
+            unsure.append((lid, "; ".join(why)))
+
+    # ---- groups and parts ----
+    tri_group = target.triangle_group
+    skin_ids = [i for i, k in enumerate(ids) if tpl.landmark_part[k] == SKIN_PART]
+    gcount = np.bincount(tri_group[face[skin_ids]], minlength=len(group_names))
+    skin_group = int(gcount.argmax())
+    rigid, follow, eye_groups = [], {}, []
+    for i, lid in enumerate(ids):
+        if tpl.landmark_part[lid] != "eye":
+            continue
+        g = int(tri_group[face[i]])
+        if g == skin_group:
+            unsure.append((lid, f"lands on the skin group '{group_names[g]}': the mesh has no separate eyeball "
+                                "group, so the eye will not move rigidly"))
+        elif group_names[g] not in rigid:
+            rigid.append(group_names[g])
+            follow[group_names[g]] = [lid]
+            eye_groups.append(group_names[g])
+    present = sorted(set(tri_group.tolist()))
+    keep = [group_names[g] for g in present if g != skin_group]
+    parts: dict[str, list[str]] = {}
+    if eye_groups:
+        parts["eye"] = eye_groups
+    for g in keep:
+        low = g.lower()
+        for part, words in (("lashes", ("lash",)), ("teeth", ("teeth", "tooth")), ("tongue", ("tongue",))):
+            if g not in eye_groups and any(wd in low for wd in words):
+                parts.setdefault(part, []).append(g)
+
+    seconds = time.perf_counter() - t0
+    rotation = R.T  # file axes -> default frame (R maps default -> file)
+    doc = {
+        "format": LANDMARK_FORMAT,
+        "name": f"{mesh_path.stem} (prepared by crowdface base-mesh prepare)",
+        "mesh": mesh_path.name,
+        "mesh_unit_mm": mm,
+        "axes": "Y up, Z forward (out of the face), +X toward the subject's left",
+        "vertex_numbering": "0-based indices into the OBJ file's vertex list",
+        "skin_group": group_names[skin_group],
+        "keep_groups": keep,
+        "rigid_groups": rigid,
+        "rigid_follow": follow,
+        "parts": parts,
+        "generated_by": "crowdface base-mesh prepare",
+        "registration": {
+            "unit": unit, "unit_how": unit_how,
+            "rotation_to_y_up_z_forward": np.round(rotation, 6).tolist(),
+            "head_scale_vs_default": round(float(s), 4),
+            "rms_mm": round(rms, 3),
+            "unsure": {k: v for k, v in unsure},
+        },
+        "landmarks": landmarks,
+    }
+    return Prepared(doc, unsure, unit, unit_how, rotation, float(s), rms, residual, seconds, notes)

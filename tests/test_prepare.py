@@ -1,0 +1,87 @@
+"""`crowdface base-mesh prepare`: the default head's landmarks found again on a remeshed,
+turned, rescaled and renumbered copy of itself, and clear errors for meshes without a head."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from crowdface.cli import app
+from crowdface.geometry.basemesh import load_base_mesh
+from crowdface.geometry.register import prepare_landmarks
+
+# The ground truth's cut: the head and neck down to this far under gnathion (further than the
+# template's own 30 mm, so the two do not end at the same place).
+CUT_BELOW_GN_MM = 45.0
+KEEP_TRIANGLES = 0.5  # meshoptimizer simplifies the skin to half its triangles
+SIMPLIFY_ERROR = 0.02  # relative to the mesh's extent: loose enough to reach half
+CM = 10.0  # the target is written in centimetres
+TURN_DEG = (25.0, -40.0, 10.0)  # a turn about x, y, z: no axis of the file is the head's own
+
+
+def rotation(deg) -> np.ndarray:
+    ax, ay, az = np.radians(deg)
+    rx = np.array([[1, 0, 0], [0, np.cos(ax), -np.sin(ax)], [0, np.sin(ax), np.cos(ax)]])
+    ry = np.array([[np.cos(ay), 0, np.sin(ay)], [0, 1, 0], [-np.sin(ay), 0, np.cos(ay)]])
+    rz = np.array([[np.cos(az), -np.sin(az), 0], [np.sin(az), np.cos(az), 0], [0, 0, 1]])
+    return rz @ ry @ rx
+
+
+def write_obj(path, positions, groups) -> None:
+    lines = [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in positions]
+    for name, tris in groups:
+        lines.append(f"g {name}")
+        lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in tris]
+    path.write_text("\n".join(lines) + "\n")
+
+
+@pytest.fixture(scope="module")
+def remeshed(tmp_path_factory):
+    """MakeHuman's head (as basemesh.py reads it) simplified to half its skin triangles by
+    meshoptimizer, with both eyeballs, turned by TURN_DEG, in cm, its vertices shuffled."""
+    import meshoptimizer
+
+    base = load_base_mesh()
+    P, n_skin, T = base.positions, base.skin_vertex_count, base.triangles
+    floor = base.landmark_positions()["gn"][1] - CUT_BELOW_GN_MM
+    skin = T[(T < n_skin).all(1) & (P[T][:, :, 1] > floor).all(1)]
+    out = np.zeros(skin.size, np.uint32)
+    count = meshoptimizer.simplify(out, skin.astype(np.uint32).ravel(), P.astype(np.float32),
+                                   target_index_count=int(skin.size * KEEP_TRIANGLES) // 3 * 3,
+                                   target_error=SIMPLIFY_ERROR)
+    simple = out[:count].reshape(-1, 3).astype(np.int64)
+    assert 0.45 < len(simple) / len(skin) < 0.55
+    eyes = {name: T[np.isin(T, verts).all(1)] for name, verts in base.rigid_parts.items()}
+    used = np.unique(np.concatenate([simple, *eyes.values()]))
+    rng = np.random.default_rng(15)
+    order = rng.permutation(len(used))  # file vertex k is base vertex used[order[k]]
+    new = np.full(len(P), -1)
+    new[used[order]] = np.arange(len(used))
+    R = rotation(TURN_DEG)
+    file_pos = (P[used[order]] @ R.T) / CM
+    path = tmp_path_factory.mktemp("remeshed") / "head.obj"
+    groups = [("skin", new[simple][rng.permutation(len(simple))])]
+    groups += [(("eye_l" if "-l-" in name else "eye_r"), new[t]) for name, t in eyes.items()]
+    write_obj(path, file_pos, groups)
+    return path, R, base.landmark_positions()
+
+
+def test_landmarks_found_on_a_remeshed_turned_head(remeshed, tmp_path):
+    path, R, truth = remeshed
+    prepared = prepare_landmarks(path)
+    assert prepared.unit == "cm"
+    out = tmp_path / "head_landmarks.json"
+    out.write_text(json.dumps(prepared.doc))
+    got = load_base_mesh(path, out)  # the file loads as a base mesh's landmark file
+    pos = got.landmark_positions()  # mm, in the file's (turned) frame
+    err = {k: float(np.linalg.norm(pos[k] @ R - truth[k])) for k in truth}  # R^T undoes the turn
+    errors = np.array(list(err.values()))
+    worst = max(err, key=err.get)
+    print(f"median {np.median(errors):.3f} mm, worst {errors.max():.3f} mm ({worst}), {prepared.seconds:.1f} s")
+    assert np.median(errors) < 1.0
+    assert errors.max() < 2.0, f"{worst} is {err[worst]:.2f} mm off"
+    assert got.rigid_parts.keys() == {"eye_l", "eye_r"}
+    assert np.allclose(prepared.rotation @ R, np.eye(3), atol=0.02)
