@@ -85,3 +85,52 @@ def test_landmarks_found_on_a_remeshed_turned_head(remeshed, tmp_path):
     assert errors.max() < 2.0, f"{worst} is {err[worst]:.2f} mm off"
     assert got.rigid_parts.keys() == {"eye_l", "eye_r"}
     assert np.allclose(prepared.rotation @ R, np.eye(3), atol=0.02)
+
+
+def test_cli_writes_a_turned_copy_that_measures_like_the_default(remeshed, tmp_path):
+    path, _R, _truth = remeshed
+    out, turned = tmp_path / "lm.json", tmp_path / "head_aligned.obj"
+    result = CliRunner().invoke(app, ["base-mesh", "prepare", str(path), "--out", str(out),
+                                      "--aligned-obj", str(turned)])
+    assert result.exit_code == 0, result.output
+    assert "unit: cm" in result.output and "wrote" in result.output
+    doc = json.loads(out.read_text())
+    default = json.loads((load_base_mesh().landmark_file).read_text())["base_measurements_mm"]
+    diff = {k: abs(doc["base_measurements_mm"][k] - v) for k, v in default.items()}
+    # The default's globes are refitted to an adult's on loading; the copy's are as they were
+    # refitted, so the pupils' measures agree too. Half a millimetre covers the landmark error.
+    assert max(diff.values()) < 0.5, max(diff.items(), key=lambda kv: kv[1])
+
+
+def sphere_obj(path, radius=120.0, n=24) -> None:
+    theta, phi = np.meshgrid(np.linspace(0.1, np.pi - 0.1, n), np.linspace(0, 2 * np.pi, 2 * n, endpoint=False))
+    pos = np.stack([np.sin(theta) * np.cos(phi), np.cos(theta), np.sin(theta) * np.sin(phi)], -1).reshape(-1, 3)
+    idx = np.arange(len(pos)).reshape(2 * n, n)
+    tris = []
+    for i in range(2 * n):
+        j = (i + 1) % (2 * n)
+        for k in range(n - 1):
+            tris += [(idx[i, k], idx[i, k + 1], idx[j, k]), (idx[j, k], idx[i, k + 1], idx[j, k + 1])]
+    write_obj(path, pos * radius, [("skin", np.array(tris))])
+
+
+@pytest.mark.parametrize("kind", ["sphere", "empty", "flat", "point"])
+def test_clear_errors_for_meshes_without_a_head(kind, tmp_path):
+    path = tmp_path / f"{kind}.obj"
+    if kind == "sphere":
+        sphere_obj(path)
+        expect = "no face found"
+    elif kind == "empty":
+        path.write_text("# nothing\n")
+        expect = "no vertices or faces"
+    elif kind == "flat":  # every triangle's corners on one line: zero area
+        write_obj(path, np.array([[0, 0, 0], [100, 0, 0], [200, 0, 0], [300, 0, 0.0]]),
+                  [("skin", np.array([[0, 1, 2], [1, 2, 3]]))])
+        expect = "degenerate"
+    else:
+        write_obj(path, np.zeros((3, 3)), [("skin", np.array([[0, 1, 2]]))])
+        expect = "degenerate"
+    result = CliRunner().invoke(app, ["base-mesh", "prepare", str(path), "--out", str(tmp_path / "lm.json")])
+    assert result.exit_code == 2, result.output
+    assert expect in result.output and "Traceback" not in result.output
+    assert not (tmp_path / "lm.json").exists()

@@ -19,6 +19,9 @@ populations_app = typer.Typer(add_completion=False, invoke_without_command=True,
 app.add_typer(populations_app, name="populations")
 member_app = typer.Typer(add_completion=False, no_args_is_help=True, help="Edit one member of a crowd.")
 app.add_typer(member_app, name="member")
+base_mesh_app = typer.Typer(add_completion=False, no_args_is_help=True,
+                            help="Bring your own head: find the landmarks on a base mesh.")
+app.add_typer(base_mesh_app, name="base-mesh")
 
 
 def fail(message: str) -> None:
@@ -343,6 +346,39 @@ def member_import(crowd_dir: Path = typer.Argument(..., help="A crowd directory 
     typer.echo(f"{member} ({crowd.sexes[i]}, {crowd.member_populations[i]}) made from {source.name}: "
                f"{len(crowd.measurement_ids)} measurements, requested = achieved within "
                f"{np.abs(crowd.achieved[i] - crowd.requested[i]).max():.4f} mm")
+
+
+@base_mesh_app.command("prepare")
+@guarded
+def base_mesh_prepare(
+        mesh: Path = typer.Argument(..., help="The head mesh (OBJ), any topology."),
+        out: Path = typer.Option(..., "--out", help="The landmark file to write (JSON)."),
+        unit: Optional[str] = typer.Option(None, help="The OBJ's unit: mm, cm, dm or m (default: from its size)."),
+        up: Optional[str] = typer.Option(None, help="The file's up axis: y, z, -y, ... (with --front; default: "
+                                                    "found by the fit)."),
+        front: Optional[str] = typer.Option(None, help="The axis out of the face: +z, -z, +x, ... (with --up)."),
+        aligned_obj: Optional[Path] = typer.Option(None, "--aligned-obj",
+                                                   help="Also write the mesh turned into Y up, Z forward (same "
+                                                        "vertices and faces): what --base-mesh needs when the "
+                                                        "file's own axes are others."),
+) -> None:
+    """Find every landmark on MESH by fitting the default head to it; write them as a landmark file."""
+    from crowdface.geometry.register import RESIDUAL_UNSURE_MM, prepare_landmarks, write_prepared
+
+    prepared = prepare_landmarks(mesh, unit=unit, up=up, front=front)
+    notes = prepared.notes + write_prepared(prepared, mesh, out, aligned_obj)
+    typer.echo(f"unit: {prepared.unit} ({prepared.unit_how}); head {prepared.scale:.3f} x the default's size; "
+               f"fit RMS {prepared.rms_mm:.2f} mm; {prepared.seconds:.1f} s")
+    for note in notes:
+        typer.echo(f"note: {note}")
+    if prepared.unsure:
+        typer.echo(f"unsure of {len(prepared.unsure)} landmark(s) (check them; residual threshold "
+                   f"{RESIDUAL_UNSURE_MM} mm):")
+        for lid, why in prepared.unsure:
+            typer.echo(f"  {lid}: {why}")
+    else:
+        typer.echo(f"every landmark within {RESIDUAL_UNSURE_MM} mm of the mesh after the fit")
+    typer.echo(f"wrote {out} with {len(prepared.doc['landmarks'])} landmarks")
 
 
 if __name__ == "__main__":  # pragma: no cover

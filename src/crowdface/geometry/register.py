@@ -579,3 +579,64 @@ def prepare_landmarks(mesh_path: Path, unit: str | None = None, up: str | None =
         "landmarks": landmarks,
     }
     return Prepared(doc, unsure, unit, unit_how, rotation, float(s), rms, residual, seconds, notes)
+
+
+# A file whose axes are within this of Y up, Z forward needs no turned copy: the measurements'
+# axes (heights along Y, depths along Z) then err by under 1 - cos(2 deg) = 0.06 %.
+ALIGNED_TOLERANCE_DEG = 2.0
+
+
+def rotation_angle_deg(rotation: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(rotation) - 1) / 2, -1.0, 1.0))))
+
+
+def turned_obj_text(mesh_path: Path, rotation: np.ndarray) -> str:
+    """The OBJ's text with every `v` and `vn` turned by `rotation` (about the origin, in file
+    units) and every other line as it was, so vertex numbering, UVs, groups and materials stay."""
+    lines = Path(mesh_path).read_text(encoding="utf-8", errors="replace").splitlines()
+    out = []
+    for line in lines:
+        parts = line.split()
+        if parts and parts[0] in ("v", "vn") and len(parts) >= 4:
+            x = rotation @ np.array([float(v) for v in parts[1:4]])
+            out.append(" ".join([parts[0], *(f"{c:.7g}" for c in x), *parts[4:]]))
+        else:
+            out.append(line)
+    return "\n".join(out) + "\n"
+
+
+def write_prepared(prepared: Prepared, mesh_path: Path, out: Path, aligned_obj: Path | None = None) -> list[str]:
+    """Write the landmark file (and the turned OBJ), atomically; returns notes for the user.
+
+    The landmark file says Y up, Z forward, as every landmark file does. If the target's own axes
+    are not those, the landmarks still index its vertices, but crowdface measures along Y and Z:
+    so the turned copy is what `generate --base-mesh` needs (the file then names it)."""
+    from crowdface.anthropometry.measurements import load_measurement_set
+    from crowdface.atomic import atomic_write_text
+    from crowdface.geometry.basemesh import measure_base_mesh
+
+    notes = []
+    doc = dict(prepared.doc)
+    angle = rotation_angle_deg(prepared.rotation)
+    mesh_for_file = Path(mesh_path)
+    if aligned_obj is not None:
+        atomic_write_text(aligned_obj, turned_obj_text(mesh_path, prepared.rotation))
+        mesh_for_file = Path(aligned_obj)
+        doc["mesh"] = mesh_for_file.name
+        notes.append(f"wrote {aligned_obj}: the mesh turned {angle:.1f} degrees into Y up, Z forward "
+                     "(same vertices, order and faces); use it with --base-mesh")
+    elif angle > ALIGNED_TOLERANCE_DEG:
+        notes.append(f"the mesh's axes are {angle:.1f} degrees from Y up, Z forward: measurements on it would be "
+                     "taken along the wrong axes; write a turned copy with --aligned-obj and use that with "
+                     "--base-mesh")
+    atomic_write_text(out, json.dumps(doc, indent=1) + "\n")
+    if aligned_obj is not None or angle <= ALIGNED_TOLERANCE_DEG:
+        # The base mesh's own values, as the default's file records them.
+        try:
+            values = measure_base_mesh(load_base_mesh(mesh_for_file, out), load_measurement_set())
+        except CrowdfaceError as exc:
+            notes.append(f"could not measure the prepared mesh: {exc}")
+        else:
+            doc["base_measurements_mm"] = {k: round(v, 3) for k, v in values.items()}
+            atomic_write_text(out, json.dumps(doc, indent=1) + "\n")
+    return notes
