@@ -55,6 +55,17 @@ def eye_globes(base: BaseMesh) -> list[np.ndarray]:
     return [globe for globe in base.rigid_parts.values() if (base.vertex_part[globe] == eye).all()]
 
 
+def _face_uv(eye_uv: np.ndarray, own: np.ndarray) -> np.ndarray:
+    """A kept polygon's UV indices: the eyeball's generated UVs at its eyeball corners, else the
+    base mesh's own. A mesh without UVs (a prepared user head, say) has polygons with none
+    (`own` empty): an eyeball polygon still gets the generated iris layout, so the eyes are
+    textured, and any other polygon stays without UVs (empty)."""
+    on_eye = eye_uv >= 0
+    if len(own) == len(eye_uv):
+        return np.where(on_eye, eye_uv, own)
+    return eye_uv if on_eye.all() else own
+
+
 def build_topology(base: BaseMesh, keep: np.ndarray | None = None) -> Topology:
     n_all = len(base.positions)
     keep_mask = np.ones(n_all, bool) if keep is None else np.isin(np.arange(n_all), keep)
@@ -80,7 +91,7 @@ def build_topology(base: BaseMesh, keep: np.ndarray | None = None) -> Topology:
             eye = eye_uvs(base.positions, kept_globe)
             uvs.append(np.c_[eye[:, 0], 1.0 - eye[:, 1]])
     uvs = np.concatenate(uvs)
-    face_uvs = [np.where(uv_of_vertex[f] >= 0, uv_of_vertex[f], t) for f, t in zip(faces, face_uvs)]
+    face_uvs = [_face_uv(uv_of_vertex[f], t) for f, t in zip(faces, face_uvs)]
     faces = [new_id[f] for f in faces]
     tris, tri_uv = fan_triangulate(faces, face_uvs)
     pairs = np.stack([tris.ravel(), tri_uv.ravel()], axis=1)
@@ -93,7 +104,8 @@ def build_topology(base: BaseMesh, keep: np.ndarray | None = None) -> Topology:
     gl_parts = tuple((base.part_names[p], gl_tris[tri_part == p].ravel()) for p in present)
     # The OBJ's faces per part, in the glTF primitives' (and `faces`') order; vn k is vertex k's normal.
     obj_faces = tuple((base.part_names[p], "".join(
-        "f " + " ".join(f"{a + 1}/{b + 1}/{a + 1}" for a, b in zip(f, t)) + "\n"
+        "f " + " ".join(f"{a + 1}/{b + 1}/{a + 1}" if len(t) else f"{a + 1}//{a + 1}"
+                        for a, b in zip(f, t if len(t) else f)) + "\n"
         for f, t, q in zip(faces, face_uvs, parts) if q == p)) for p in present)
     obj_vt = "\n".join(f"vt {u:.6f} {v:.6f}" for u, v in uvs) + "\n"
     part_of_face = np.asarray(parts)

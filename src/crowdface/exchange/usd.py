@@ -78,10 +78,12 @@ def _member_stage(tmp: Path, topology: Topology, positions_mm: np.ndarray, name:
     mesh.CreateNormalsAttr(Vt.Vec3fArray.FromNumpy(topology.vertex_normals(kept).astype(np.float32)))
     mesh.SetNormalsInterpolation(UsdGeom.Tokens.vertex)
     mesh.CreateExtentAttr(Vt.Vec3fArray([Gf.Vec3f(*points.min(0)), Gf.Vec3f(*points.max(0))]))
-    st = UsdGeom.PrimvarsAPI(mesh).CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray,
-                                                  UsdGeom.Tokens.faceVarying)
-    st.Set(Vt.Vec2fArray.FromNumpy(topology.uvs.astype(np.float32)))
-    st.SetIndices(Vt.IntArray(np.concatenate(topology.face_uvs).astype(int).tolist()))
+    # faceVarying st needs a UV on every corner: a mesh with polygons lacking UVs gets none.
+    if all(len(t) == len(f) for f, t in zip(topology.faces, topology.face_uvs)):
+        st = UsdGeom.PrimvarsAPI(mesh).CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray,
+                                                      UsdGeom.Tokens.faceVarying)
+        st.Set(Vt.Vec2fArray.FromNumpy(topology.uvs.astype(np.float32)))
+        st.SetIndices(Vt.IntArray(np.concatenate(topology.face_uvs).astype(int).tolist()))
     _bind_parts(stage, mesh, topology, look, eye_texture, prim_name)
     if skeleton is not None:
         _add_skeleton(stage, mesh, topology, positions_mm, ground_mm, skeleton, shapes, prim_name)
