@@ -134,3 +134,54 @@ def test_clear_errors_for_meshes_without_a_head(kind, tmp_path):
     assert result.exit_code == 2, result.output
     assert expect in result.output and "Traceback" not in result.output
     assert not (tmp_path / "lm.json").exists()
+
+
+# The default mesh's own tolerances for a crowd (tests/test_faces.py, the issue "Faces that are
+# exact and plausible"): re-measured values within these of the requested ones.
+CROWD_MAE_MM, CROWD_MAX_MM = 0.1, 0.5
+
+
+@pytest.fixture(scope="module")
+def prepared_crowd(remeshed, tmp_path_factory):
+    """A 4-member head-only crowd on the prepared remeshed head (which has no UVs), exported as OBJ."""
+    from crowdface.crowd import CrowdSpec
+    from crowdface.geometry.register import write_prepared
+    from crowdface.pipeline import generate_crowd
+
+    path, _R, _truth = remeshed
+    folder = tmp_path_factory.mktemp("prepared_crowd")
+    prepared = prepare_landmarks(path)
+    out, turned = folder / "head_landmarks.json", folder / "head_aligned.obj"
+    write_prepared(prepared, path, out, turned)
+    crowd, _ = generate_crowd(CrowdSpec(name="c", size=4, female_percent=50, mix={"3dfn-eur": 100}, seed=1),
+                              folder / "c", formats=["obj"], gallery=False, contact_sheet=False, head_only=True,
+                              mesh_path=turned, landmark_path=out)
+    return prepared, crowd, folder / "c"
+
+
+def test_margin_landmarks_sit_on_a_vertex_or_are_reported(prepared_crowd):
+    prepared, _crowd, _folder = prepared_crowd
+    unsure = dict(prepared.unsure)
+    for lid, spec in prepared.doc["landmarks"].items():
+        if lid.split("_")[0] in ("en", "ex", "ps", "pi", "ch", "sto", "ls", "li"):
+            assert "vertex" in spec or "no vertex at this margin point" in unsure.get(lid, ""), lid
+
+
+def test_a_uvless_prepared_head_exports_and_re_measures(prepared_crowd):
+    _prepared, crowd, folder = prepared_crowd
+    obj = (folder / "meshes" / f"{crowd.ids[0]}.obj").read_text()
+    faces = [line for line in obj.splitlines() if line.startswith("f ")]
+    assert any("//" in f for f in faces)  # the skin has no UVs: v//vn
+    assert any("//" not in f for f in faces)  # the eyeballs get the generated iris layout
+    err = np.abs(crowd.achieved - crowd.requested)
+    print(f"MAE {err.mean():.4f} mm, max {err.max():.4f} mm")
+    assert err.mean() < CROWD_MAE_MM
+
+
+@pytest.mark.xfail(strict=True, reason="the 50 % remesh has no vertex at ex_r (nearest 3.8 mm): ex_r stays a "
+                                       "surface point of a triangle across the canthus; en-ex_r misses by ~3 mm")
+def test_a_crowd_on_the_prepared_head_is_as_exact_as_on_the_default(prepared_crowd):
+    _prepared, crowd, _folder = prepared_crowd
+    err = np.abs(crowd.achieved - crowd.requested)
+    flips = [int(crowd.engine.flipped(crowd.geometry(k).positions).sum()) for k in range(len(crowd))]
+    assert err.max() < CROWD_MAX_MM and not any(flips), (err.max(), flips)

@@ -33,6 +33,7 @@ from pathlib import Path
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
+from scipy.sparse.csgraph import dijkstra
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
@@ -108,6 +109,28 @@ RESIDUAL_UNSURE_MM = 2.0
 # SUPPORT_RADIUS_MM) found a match in the last step: the fit there is the smoothness's guess.
 SUPPORT_UNSURE = 0.5
 SUPPORT_RADIUS_MM = 6.0
+# Landmarks on a lid or lip margin (Farkas: the fissure's corners and mid-lid points, the lips'
+# midline points), by code. The default puts each on a vertex of its margin; carried across as a
+# surface point, one can land inside a triangle that bridges the fissure (upper to lower lid at a
+# canthus of a coarse mesh), and the rig, pulling that point, pulls both lids apart. So each is
+# snapped to a target vertex on its own side of the fissure.
+MARGIN_CODES = ("en", "ex", "ps", "pi", "ch", "sto", "ls", "li")
+SNAP_CANDIDATES = 8  # nearest target vertices tried, nearest first
+# A candidate is on the landmark's side of the fissure when the template vertex it lies on is
+# within this far (default head mm, along the template's edges) of the landmark's own vertex:
+# about two edges of a mesh at half the default's density; across a fissure the path runs round
+# the canthus or through the socket, far longer.
+SNAP_MAX_MM = 3.0
+# ...and only a vertex this near the registered point (default head mm: a few times the fit's
+# own landmark error, 0.05-0.25 mm on a remeshed copy): a vertex farther off would move the
+# landmark itself (sto off the midline); then the mesh has no vertex at the margin point and the
+# landmark stays a surface point, reported as unsure.
+SNAP_NEAR_MM = 0.5
+# A triangle spans a fissure when two of its corners, this close in space, are more than
+# FISSURE_DETOUR times (plus FISSURE_SLACK_MM, for the template's own edge zigzag) as far apart
+# along the default head's surface: its edge bridges a gap the default's skin goes around.
+FISSURE_DETOUR = 3.0
+FISSURE_SLACK_MM = 1.0
 # A target's vertex positions must differ by more than this (in mm) to count as a mesh.
 DEGENERATE_EXTENT_MM = 1e-6
 
@@ -242,6 +265,7 @@ class Template:
     landmarks: dict[str, tuple[np.ndarray, np.ndarray]]  # id -> (template vertex ids, weights)
     landmark_part: dict[str, str]  # id -> "skin" or "eye"
     how: dict[str, str]
+    skin: np.ndarray  # (n,) True for the skin's vertices (the rest are the eyeballs')
 
 
 def default_template() -> Template:
@@ -273,7 +297,9 @@ def default_template() -> Template:
             raise CrowdfaceError(f"internal: landmark {lid} lies outside the default head's template")
         landmarks[lid] = (new[l.vertices], l.weights)
         part[lid] = "eye" if set(l.vertices.tolist()) <= eye_set else SKIN_PART
-    return Template(P[keep], T, lap.tocsr(), landmarks, part, how)
+    skin = np.zeros(n, bool)
+    skin[np.unique(new[skin_tris])] = True
+    return Template(P[keep], T, lap.tocsr(), landmarks, part, how, skin)
 
 
 # --------------------------------------------------------------------------- the target
@@ -412,6 +438,54 @@ def _nonrigid(tpl: Template, surface: Surface, X: np.ndarray, notes: list[str]):
     return Y, ok, rms
 
 
+class _MarginSnap:
+    """Margin landmarks onto a target vertex on their side of the fissure (MARGIN_CODES).
+
+    Target vertices are matched to the registered template's nearest skin vertex; sides are told
+    apart by distance along the template's edges (the default's skin goes round a fissure)."""
+
+    def __init__(self, tpl: Template, Y: np.ndarray, P: np.ndarray, target: Target, s: float):
+        self.tpl, self.P, self.s = tpl, P, s
+        skin_ids = np.flatnonzero(tpl.skin)
+        self.skin_ids = skin_ids
+        self.skin_tree = cKDTree(Y[skin_ids])
+        T = tpl.triangles
+        e = np.concatenate([T[:, [0, 1]], T[:, [1, 2]], T[:, [2, 0]]])
+        length = np.linalg.norm(Y[e[:, 0]] - Y[e[:, 1]], axis=1) / s  # default head mm
+        n = len(Y)
+        self.graph = sp.coo_matrix((length, (e[:, 0], e[:, 1])), shape=(n, n)).tocsr()
+        self.graph = self.graph.maximum(self.graph.T)
+        self.target = target
+        self.vertex_tree: dict[int, tuple[cKDTree, np.ndarray]] = {}
+
+    def template_vertex(self, points: np.ndarray) -> np.ndarray:
+        return self.skin_ids[self.skin_tree.query(points)[1]]
+
+    def snap(self, lid: str, point: np.ndarray, group: int) -> int | None:
+        """The nearest target vertex (of `group`, the carrying triangle's) on the landmark's side."""
+        if group not in self.vertex_tree:
+            verts = np.unique(self.target.triangles[self.target.triangle_group == group])
+            self.vertex_tree[group] = (cKDTree(self.P[verts]), verts)
+        tree, verts = self.vertex_tree[group]
+        k = min(SNAP_CANDIDATES, len(verts))
+        _d, cand = tree.query(point, k=k)
+        cand = verts[np.atleast_1d(cand)]
+        own = self.tpl.landmarks[lid][0]
+        along = dijkstra(self.graph, indices=own, limit=SNAP_MAX_MM).min(0)
+        for v in cand:
+            if np.linalg.norm(self.P[v] - point) > SNAP_NEAR_MM * self.s:
+                break
+            if along[self.template_vertex(self.P[v][None])[0]] <= SNAP_MAX_MM:
+                return int(v)
+        return None
+
+    def spans_fissure(self, tri: np.ndarray) -> bool:
+        m = self.template_vertex(self.P[tri])
+        along = dijkstra(self.graph, indices=m)[:, m]
+        apart = np.linalg.norm(self.P[tri][:, None] - self.P[tri][None], axis=2) / self.s
+        return bool((along > FISSURE_DETOUR * apart + FISSURE_SLACK_MM).any())
+
+
 def prepare_landmarks(mesh_path: Path, unit: str | None = None, up: str | None = None, front: str | None = None,
                       hints: dict[str, list[float]] | None = None) -> Prepared:
     """Register the default head to `mesh_path` and build its landmark file (see the module doc)."""
@@ -506,6 +580,7 @@ def prepare_landmarks(mesh_path: Path, unit: str | None = None, up: str | None =
     full = Surface(P, target.triangles)
     q, w, face, d = full.closest(reg, k=CANDIDATE_TRIANGLES)
     support_tree = cKDTree(Y)
+    margin = _MarginSnap(tpl, Y, P, target, s)
     group_names = target.obj.group_names
     landmarks, unsure, residual = {}, [], {}
     for i, lid in enumerate(ids):
@@ -520,9 +595,22 @@ def prepare_landmarks(mesh_path: Path, unit: str | None = None, up: str | None =
             why.append(f"{d[i] / s:.1f} mm from the mesh after the fit (over {RESIDUAL_UNSURE_MM} mm)")
         if support < SUPPORT_UNSURE:
             why.append(f"only {support:.0%} of the default head within {SUPPORT_RADIUS_MM:.0f} mm found the mesh")
-        landmarks[lid] = {"vertices": [int(v) for v in tri], "weights": weights,
-                          "how": f"registered from the default head ({tpl.how.get(lid, '')}); "
-                                 f"{d[i]:.2f} mm to the surface"}
+        entry = {"vertices": [int(v) for v in tri], "weights": weights,
+                 "how": f"registered from the default head ({tpl.how.get(lid, '')}); "
+                        f"{d[i]:.2f} mm to the surface"}
+        if lid.split("_")[0] in MARGIN_CODES and tpl.landmark_part[lid] == SKIN_PART:
+            v = margin.snap(lid, reg[i], int(target.triangle_group[face[i]]))
+            if v is not None:
+                entry = {"vertex": v, "how": f"registered from the default head ({tpl.how.get(lid, '')}); "
+                                             f"snapped to the margin's vertex {np.linalg.norm(P[v] - reg[i]):.2f} mm "
+                                             "from the registered point"}
+            else:
+                why.append(f"the mesh has no vertex at this margin point (none within {SNAP_NEAR_MM} mm on its "
+                           "side of the fissure): a surface point there moves with the triangle's corners")
+                if margin.spans_fissure(tri):
+                    why.append("its triangle bridges the fissure (corners on both lids or lips): the rig would "
+                               "pull them apart")
+        landmarks[lid] = entry
         if why:
             unsure.append((lid, "; ".join(why)))
 
