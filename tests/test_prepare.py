@@ -38,6 +38,33 @@ def write_obj(path, positions, groups) -> None:
     path.write_text("\n".join(lines) + "\n")
 
 
+# The margins kept at full density: each eye's lid margin (en, ps, ex, pi and back to en) and
+# the mouth's upper lip, lip contact and lower lip lines from ch_r to ch_l, as shortest paths
+# along the skin's edges between the default's landmark vertices.
+MARGIN_LOOPS = [[f"en_{s}", f"ps_{s}", f"ex_{s}", f"pi_{s}", f"en_{s}"] for s in "lr"]
+MARGIN_LOOPS += [["ch_r", mid, "ch_l"] for mid in ("ls", "sto", "li")]
+
+
+def margin_loops(P, tris, landmark_file) -> np.ndarray:
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import dijkstra
+
+    vertex = {k: v["vertex"] for k, v in json.loads(landmark_file.read_text())["landmarks"].items() if "vertex" in v}
+    edges = np.unique(np.sort(tris[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), 1), axis=0)
+    length = np.linalg.norm(P[edges[:, 0]] - P[edges[:, 1]], axis=1)
+    graph = coo_matrix((length, (edges[:, 0], edges[:, 1])), shape=(len(P), len(P))).tocsr()
+    kept = set()
+    for loop in MARGIN_LOOPS:
+        for a, b in zip(loop, loop[1:]):
+            _d, pred = dijkstra(graph, directed=False, indices=vertex[a], return_predecessors=True)
+            v = vertex[b]
+            while v != vertex[a]:
+                kept.add(v)
+                v = pred[v]
+            kept.add(v)
+    return np.array(sorted(kept))
+
+
 @pytest.fixture(scope="module")
 def remeshed(tmp_path_factory):
     """MakeHuman's head (as basemesh.py reads it) simplified to half its skin triangles by
@@ -48,11 +75,16 @@ def remeshed(tmp_path_factory):
     P, n_skin, T = base.positions, base.skin_vertex_count, base.triangles
     floor = base.landmark_positions()["gn"][1] - CUT_BELOW_GN_MM
     skin = T[(T < n_skin).all(1) & (P[T][:, :, 1] > floor).all(1)]
-    out = np.zeros(skin.size, np.uint32)
-    count = meshoptimizer.simplify(out, skin.astype(np.uint32).ravel(), P.astype(np.float32),
-                                   target_index_count=int(skin.size * KEEP_TRIANGLES) // 3 * 3,
-                                   target_error=SIMPLIFY_ERROR)
-    simple = out[:count].reshape(-1, 3).astype(np.int64)
+    # An artist's head has its eye and mouth corners as vertices: the triangles touching the
+    # lid and lip margin loops stay as they are, the rest is simplified with its border (the
+    # neck cut and the ring round those strips) locked, to half the skin's triangles in all.
+    near = np.isin(skin, margin_loops(P, skin, base.landmark_file)).any(1)
+    rest = skin[~near]
+    out = np.zeros(rest.size, np.uint32)
+    count = meshoptimizer.simplify(out, rest.astype(np.uint32).ravel(), P.astype(np.float32),
+                                   target_index_count=int(len(skin) * KEEP_TRIANGLES - near.sum()) * 3,
+                                   target_error=SIMPLIFY_ERROR, options=meshoptimizer.SIMPLIFY_LOCK_BORDER)
+    simple = np.concatenate([skin[near], out[:count].reshape(-1, 3)]).astype(np.int64)
     assert 0.45 < len(simple) / len(skin) < 0.55
     eyes = {name: T[np.isin(T, verts).all(1)] for name, verts in base.rigid_parts.items()}
     used = np.unique(np.concatenate([simple, *eyes.values()]))
@@ -178,10 +210,20 @@ def test_a_uvless_prepared_head_exports_and_re_measures(prepared_crowd):
     assert err.mean() < CROWD_MAE_MM
 
 
-@pytest.mark.xfail(strict=True, reason="the 50 % remesh has no vertex at ex_r (nearest 3.8 mm): ex_r stays a "
-                                       "surface point of a triangle across the canthus; en-ex_r misses by ~3 mm")
 def test_a_crowd_on_the_prepared_head_is_as_exact_as_on_the_default(prepared_crowd):
     _prepared, crowd, _folder = prepared_crowd
     err = np.abs(crowd.achieved - crowd.requested)
+    assert err.max() < CROWD_MAX_MM, err.max()
+
+
+# The default's head-only crowd with this spec has no flipped triangles from its face rig (its
+# faces judged against its bodies with the base face, or put on the base body: 0 per member;
+# against the base mesh alone the bodies' own lid folds count 1-20). The prepared head has no
+# body, so what is counted here is the rig's alone.
+@pytest.mark.xfail(strict=True, reason="3-5 triangles per member flip: slivers the simplification left (min "
+                                       "angle 0.5-2.5 deg, e.g. edges 1.1+2.7=3.8 mm, normals ill-defined) and "
+                                       "single members' nose triangles turned over")
+def test_a_crowd_on_the_prepared_head_has_no_flipped_triangles(prepared_crowd):
+    _prepared, crowd, _folder = prepared_crowd
     flips = [int(crowd.engine.flipped(crowd.geometry(k).positions).sum()) for k in range(len(crowd))]
-    assert err.max() < CROWD_MAX_MM and not any(flips), (err.max(), flips)
+    assert not any(flips), flips
