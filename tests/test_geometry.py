@@ -1,4 +1,4 @@
-"""Mesh operations and export topology: the cotangent Laplacian, triangulation, seam splitting."""
+"""Mesh operations and export topology: the intrinsic Delaunay Laplacian, triangulation, seam splitting."""
 
 import numpy as np
 import pytest
@@ -7,7 +7,7 @@ from scipy.spatial import Delaunay
 from crowdface.geometry.objfile import read_obj
 from crowdface.exchange.topology import build_topology
 from crowdface.geometry.engine import face_engine
-from crowdface.geometry.mesh import cotangent_laplacian, fan_triangulate, triangle_normals
+from crowdface.geometry.mesh import fan_triangulate, intrinsic_laplacian, triangle_normals
 
 
 def flat_patch(seed=0, n=15):
@@ -23,18 +23,18 @@ def flat_patch(seed=0, n=15):
     return P, tris, inner
 
 
-def test_cotangent_laplacian_rows_sum_to_zero_and_it_is_symmetric():
+def test_laplacian_rows_sum_to_zero_and_it_is_symmetric():
     P, tris, _inner = flat_patch()
-    L, mass = cotangent_laplacian(P, tris, len(P))
+    L, mass = intrinsic_laplacian(P, tris)
     assert np.abs(L @ np.ones(len(P))).max() < 1e-12
     assert abs(L - L.T).max() < 1e-12
     assert np.linalg.eigvalsh(L.toarray()).max() < 1e-9  # negative semi-definite
-    assert mass.sum() == pytest.approx(10 * 8)  # barycentric: a third of each triangle per corner
+    assert mass.sum() == pytest.approx(10 * 8, rel=1e-4)  # the patch's area (edges mollified by 1e-5)
 
 
-def test_cotangent_laplacian_has_linear_precision_on_a_flat_patch():
+def test_laplacian_has_linear_precision_on_a_flat_patch():
     P, tris, inner = flat_patch(seed=3)
-    L, _mass = cotangent_laplacian(P, tris, len(P))
+    L, _mass = intrinsic_laplacian(P, tris)
     for a, b, c in ((1.0, 0.0, 0.0), (0.3, -2.0, 5.0)):
         f = a * P[:, 0] + b * P[:, 1] + c
         assert np.abs((L @ f)[inner]).max() < 1e-9  # harmonic inside: the rig reproduces affine motion
@@ -45,8 +45,21 @@ def test_cotangent_weight_of_one_edge():
     # Two triangles sharing edge 0-1, with angles 90 and 45 degrees opposite it: (cot 90 + cot 45) / 2.
     P = np.array([[0.0, 0, 0], [2, 0, 0], [1, 1, 0], [2, -2, 0]])
     tris = np.array([[0, 1, 2], [1, 0, 3]])
-    L, _ = cotangent_laplacian(P, tris, 4)
-    assert L[0, 1] == pytest.approx((0.0 + 1.0) / 2)
+    L, _ = intrinsic_laplacian(P, tris)
+    assert L[0, 1] == pytest.approx((0.0 + 1.0) / 2, rel=1e-4)  # a Delaunay edge keeps its cotangent weight
+
+
+def test_a_sliver_gets_no_negative_or_huge_weight():
+    # A flat 20 x 1 parallelogram cut along its long diagonal into two slivers: the mesh's own
+    # cotangents weigh the cut edge -0.5 and the short sides 10.25 each; the intrinsic Delaunay
+    # triangulation flips the cut to the other diagonal, so the weights are 1 on the short
+    # sides, 0.05 across, none negative.
+    P = np.array([[0.0, 0, 0], [20, 0, 0], [20.5, 1, 0], [0.5, 1, 0]])
+    tris = np.array([[0, 1, 2], [0, 2, 3]])
+    L, _ = intrinsic_laplacian(P, tris)
+    off = L.toarray() - np.diag(L.diagonal())
+    assert off.min() > -1e-9
+    assert off.max() < 1.0 + 1e-3
 
 
 def test_fan_triangulation_keeps_the_winding():

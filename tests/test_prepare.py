@@ -219,10 +219,9 @@ def test_a_crowd_on_the_prepared_head_is_as_exact_as_on_the_default(prepared_cro
 # The default's head-only crowd with this spec has no flipped triangles from its face rig (its
 # faces judged against its bodies with the base face, or put on the base body: 0 per member;
 # against the base mesh alone the bodies' own lid folds count 1-20). The prepared head has no
-# body, so what is counted here is the rig's alone.
-@pytest.mark.xfail(strict=True, reason="3-5 triangles per member flip: slivers the simplification left (min "
-                                       "angle 0.5-2.5 deg, e.g. edges 1.1+2.7=3.8 mm, normals ill-defined) and "
-                                       "single members' nose triangles turned over")
+# body, so what is counted here is the rig's alone. The ground truth keeps meshoptimizer's
+# slivers (corners down to 0.5 degrees): with the mesh's own cotangent Laplacian the rig folded
+# 3-5 of them per member, and the chin or an ear of single members.
 def test_a_crowd_on_the_prepared_head_has_no_flipped_triangles(prepared_crowd):
     _prepared, crowd, _folder = prepared_crowd
     flips = [int(crowd.engine.flipped(crowd.geometry(k).positions).sum()) for k in range(len(crowd))]

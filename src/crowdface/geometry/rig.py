@@ -10,8 +10,9 @@ mesh and cached on disk, so it runs anywhere numpy runs:
    local part's job. It fades to zero down the neck with a smoothstep, and the body below
    stays unchanged.
 2. Local part, in place of the thesis's local cage and joints: the rest of each landmark's
-   displacement, spread over the skin by biharmonic interpolation on the mesh (cotangent
-   Laplacian with barycentric lumped mass; Jacobson et al. 2010/2011 "bounded biharmonic
+   displacement, spread over the skin by biharmonic interpolation on the mesh (the intrinsic
+   Delaunay cotangent Laplacian and its lumped mass, Sharp & Crane 2020, so slivers in a
+   user's head do not bend the field; Jacobson et al. 2010/2011 "bounded biharmonic
    weights" without the bounds). It minimises the surface's bending, so the skin stays smooth
    around each landmark; it follows the surface, not space, so the upper and lower lids
    and lips (close in space, far apart on the surface) move independently; and it is
@@ -43,9 +44,9 @@ from scipy.spatial import cKDTree
 from crowdface.cache import cached_arrays, file_digest, key_of
 from crowdface.errors import CrowdfaceError
 from crowdface.geometry.basemesh import BaseMesh
-from crowdface.geometry.mesh import cotangent_laplacian
+from crowdface.geometry.mesh import intrinsic_laplacian
 
-RIG_VERSION = "rig-3"  # part of the cache key: bump when build_rig computes something else
+RIG_VERSION = "rig-4"  # part of the cache key: bump when build_rig computes something else
 # Neck levels as fractions of the vertex-gnathion height (v-gn), so they scale with any
 # base mesh: nothing moves below NECK_FIXED_FRACTION under gnathion (on MakeHuman's mesh:
 # the neck just above the shoulders, where a collar would hide the seam), and the band
@@ -146,7 +147,7 @@ def build_rig(base: BaseMesh, landmark_ids: list[str], handles: set[str] | None 
     tris = tris[(local_of[tris] >= 0).all(axis=1)]
     tris_local = local_of[tris]
     n = len(domain)
-    lap, mass = cotangent_laplacian(positions[domain], tris_local, n)
+    lap, mass = intrinsic_laplacian(positions[domain], tris_local)
     mass = np.maximum(mass, mass[mass > 0].min() if (mass > 0).any() else 1.0)
     Q = (lap.T @ sp.diags(1.0 / mass) @ lap).tocsc()
 
