@@ -226,3 +226,61 @@ def test_a_crowd_on_the_prepared_head_has_no_flipped_triangles(prepared_crowd):
     _prepared, crowd, _folder = prepared_crowd
     flips = [int(crowd.engine.flipped(crowd.geometry(k).positions).sum()) for k in range(len(crowd))]
     assert not any(flips), flips
+
+
+HINTED = ("en_l", "en_r", "prn", "sto", "gn")
+
+
+def test_hints_place_their_landmarks_and_the_rest_stay_as_exact(remeshed, tmp_path):
+    path, R, truth = remeshed
+    file_point = {k: truth[k] @ R.T / CM for k in HINTED}  # the file's frame and unit
+    P_file = np.array([[float(x) for x in line.split()[1:4]] for line in path.read_text().splitlines()
+                       if line.startswith("v ")])
+    tip = int(np.argmin(np.linalg.norm(P_file - file_point["prn"], axis=1)))
+    hints = {k: file_point[k].tolist() for k in HINTED if k != "prn"} | {"prn": {"vertex": tip}}
+    hints_path = tmp_path / "hints.json"
+    hints_path.write_text(json.dumps({"landmarks": hints}))
+    prepared = prepare_landmarks(path, hints_path=hints_path)
+    assert set(prepared.hinted) == set(HINTED)
+    assert prepared.doc["landmarks"]["prn"]["vertex"] == tip
+    out = tmp_path / "lm.json"
+    out.write_text(json.dumps(prepared.doc))
+    pos = load_base_mesh(path, out).landmark_positions()
+    for k in HINTED:  # where the hint put it (a point: on the simplified surface under it)
+        assert np.linalg.norm(pos[k] - file_point[k] * CM) < (0.6 if k == "prn" else 0.3), k
+    errors = np.array([np.linalg.norm(pos[k] @ R - truth[k]) for k in truth])
+    assert np.median(errors) < 1.0 and errors.max() < 2.0
+
+
+@pytest.mark.parametrize("hints, field", [
+    ({"landmarks": {"nosuch": [0, 0, 0]}}, "landmarks.nosuch: no such landmark"),
+    ({"landmarks": {"prn": [0, 0]}}, "landmarks.prn: must be [x, y, z]"),
+    ({"landmarks": {"prn": {"vertex": -1}}}, "landmarks.prn.vertex: must be a vertex index"),
+    ({"points": {}}, "needs an object 'landmarks'"),
+    ("{not json", "not JSON"),
+])
+def test_bad_hints_name_the_field_and_write_nothing(remeshed, tmp_path, hints, field):
+    path, _R, _truth = remeshed
+    hints_path = tmp_path / "hints.json"
+    hints_path.write_text(hints if isinstance(hints, str) else json.dumps(hints))
+    out = tmp_path / "lm.json"
+    result = CliRunner().invoke(app, ["base-mesh", "prepare", str(path), "--out", str(out), "--hints", str(hints_path)])
+    assert result.exit_code == 2, result.output
+    assert field in result.output and "Traceback" not in result.output
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["hints.json"]
+
+
+def test_the_check_picture_shows_the_head_and_its_landmarks(prepared_crowd):
+    from PIL import Image
+
+    from crowdface.exchange.render import CHECK_COLOURS, CHECK_VIEW_SIZE, CHECK_YAWS
+
+    _prepared, _crowd, folder = prepared_crowd
+    image = np.asarray(Image.open(folder.parent / "head_landmarks.png").convert("RGB")).astype(int)
+    assert image.shape[1] == CHECK_VIEW_SIZE * len(CHECK_YAWS)
+    for k in range(len(CHECK_YAWS)):
+        view = image[-CHECK_VIEW_SIZE:, k * CHECK_VIEW_SIZE:(k + 1) * CHECK_VIEW_SIZE]
+        head = (np.abs(view - view[0, 0]).sum(2) > 30).mean()  # not the background
+        dots = sum((np.abs(view - np.array(c)).sum(2) < 30).sum() for c in CHECK_COLOURS.values())
+        assert 0.2 < head < 0.9, (k, head)  # the head fills the view, framed on its landmarks
+        assert dots > 200, (k, dots)  # dots and their labels

@@ -34,12 +34,14 @@ def rotation_y(degrees: float) -> np.ndarray:
 
 def render_view(positions: np.ndarray, triangles: np.ndarray, yaw_degrees: float = 0.0,
                 size: int = 256, centre: np.ndarray | None = None, extent: float | None = None,
-                markers: np.ndarray | None = None) -> Image.Image:
+                markers: np.ndarray | None = None, labels: list[str] | None = None,
+                colours: list[tuple[int, int, int]] | None = None) -> Image.Image:
     """Render triangles seen from +Z after turning the model by `yaw_degrees` about Y.
 
     `centre` and `extent` (the half-width of the square view, in model units) frame the
     shot; passing the same values for every member keeps a contact sheet comparable.
-    `markers` (M, 3) are drawn as red dots where they are visible.
+    `markers` (M, 3) are drawn as dots (red, or `colours`), filled where they are visible;
+    `labels` names each visible one beside its dot.
     """
     rot = rotation_y(yaw_degrees)
     used = np.unique(triangles)
@@ -78,13 +80,15 @@ def render_view(positions: np.ndarray, triangles: np.ndarray, yaw_degrees: float
     if markers is not None and len(markers):
         draw = ImageDraw.Draw(img)
         q = (markers - centre) @ rot.T
-        for (mx, my, mz) in q:
+        for k, (mx, my, mz) in enumerate(q):
             px, py = mx * scale + size / 2, size / 2 - my * scale
             ix, iy = int(px), int(py)
             visible = 0 <= ix < size and 0 <= iy < size and mz >= zbuf[iy, ix] - MARKER_DEPTH_SLACK * extent
             r = max(2, size // 120)
-            draw.ellipse([px - r, py - r, px + r, py + r],
-                         fill=(220, 30, 30) if visible else None, outline=(220, 30, 30))
+            colour = colours[k] if colours is not None else (220, 30, 30)
+            draw.ellipse([px - r, py - r, px + r, py + r], fill=colour if visible else None, outline=colour)
+            if labels is not None and visible:
+                draw.text((px + r + 1, py - 6), labels[k], fill=colour)
     return img
 
 
@@ -264,3 +268,27 @@ def lineup_image(engine, members: list[tuple[str, np.ndarray]], size: int = LINE
             sheet.paste(view, (x, y))
             x += view.width
     return sheet
+
+
+# The check picture of a prepared head: front, 30 degrees and profile, 640 px each (about 2 px
+# per mm over a head, so neighbouring landmarks' labels can be told apart).
+CHECK_VIEW_SIZE = 640
+CHECK_YAWS = (0.0, 30.0, 90.0)
+CHECK_FRAME = 0.7  # half the view's width, as a share of the landmarks' largest span
+CHECK_COLOURS = {"found": (200, 30, 30), "unsure": (235, 130, 0), "hint": (30, 90, 220)}
+
+
+def render_landmark_check(positions: np.ndarray, triangles: np.ndarray, landmarks: dict[str, np.ndarray],
+                          kinds: dict[str, str], path: Path, size: int = CHECK_VIEW_SIZE) -> None:
+    """A head (mm, Y up, Z forward) from the front, 30 degrees and the side with every
+    landmark dotted and named, coloured by `kinds` (CHECK_COLOURS: found, unsure, hint)."""
+    ids = list(landmarks)
+    pts = np.array([landmarks[k] for k in ids])
+    centre = (pts.min(0) + pts.max(0)) / 2
+    extent = float((pts.max(0) - pts.min(0)).max()) * CHECK_FRAME
+    colours = [CHECK_COLOURS[kinds.get(k, "found")] for k in ids]
+    views = [render_view(positions, triangles, yaw, size=size, centre=centre, extent=extent,
+                         markers=pts, labels=ids, colours=colours) for yaw in CHECK_YAWS]
+    legend = "  ".join(f"{name}: {kind}" for kind, name in (("found", "red"), ("unsure", "orange"), ("hint", "blue")))
+    sheet = contact_sheet([(f"{path.stem}: front, {CHECK_YAWS[1]:.0f} degrees, profile. {legend}", views)], columns=1)
+    save_png(sheet, path)

@@ -133,6 +133,11 @@ FISSURE_DETOUR = 3.0
 FISSURE_SLACK_MM = 1.0
 # A target's vertex positions must differ by more than this (in mm) to count as a mesh.
 DEGENERATE_EXTENT_MM = 1e-6
+# A hint pulls its template landmark in the non-rigid fit with this weight against each
+# template vertex's closest-point pull of 1: strong enough to hold the fit's neighbourhood
+# there (the stiffness spreads it a few centimetres), not a hard constraint, since a hint
+# clicked a millimetre off should not tear the skin around it.
+HINT_WEIGHT = 50.0
 
 AXES = {"+x": (0, 1.0), "-x": (0, -1.0), "+y": (1, 1.0), "-y": (1, -1.0), "+z": (2, 1.0), "-z": (2, -1.0)}
 
@@ -149,6 +154,39 @@ class Prepared:
     residual_mm: dict[str, float]
     seconds: float
     notes: list[str] = field(default_factory=list)
+    hinted: tuple[str, ...] = ()  # landmarks placed where the hints file put them
+
+
+def read_hints(path: Path, n_vertices: int, known: set[str]) -> dict[str, np.ndarray | int]:
+    """A hints file: {"landmarks": {ID: [x, y, z] in the OBJ's own units and axes, or
+    {"vertex": K} a 0-based index into its vertex list}}. Returns id -> point or vertex."""
+    try:
+        doc = json.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError) as exc:
+        raise CrowdfaceError(f"--hints {path}: cannot read it ({exc})") from None
+    except json.JSONDecodeError as exc:
+        raise CrowdfaceError(f"--hints {path}: not JSON (line {exc.lineno}: {exc.msg})") from None
+    if not isinstance(doc, dict) or not isinstance(doc.get("landmarks"), dict) or not doc["landmarks"]:
+        raise CrowdfaceError(f"--hints {path}: needs an object 'landmarks' naming at least one landmark, "
+                             'e.g. {"landmarks": {"prn": [0, 12.5, 11.0], "en_l": {"vertex": 4211}}}')
+    out: dict[str, np.ndarray | int] = {}
+    for lid, value in doc["landmarks"].items():
+        where = f"--hints {path}: landmarks.{lid}"
+        if lid not in known:
+            raise CrowdfaceError(f"{where}: no such landmark (known: {', '.join(sorted(known))})")
+        if isinstance(value, dict) and set(value) == {"vertex"}:
+            v = value["vertex"]
+            if isinstance(v, bool) or not isinstance(v, int) or not 0 <= v < n_vertices:
+                raise CrowdfaceError(f"{where}.vertex: must be a vertex index 0..{n_vertices - 1}, got {v!r}")
+            out[lid] = v
+        elif (isinstance(value, list) and len(value) == 3
+              and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in value)
+              and np.isfinite(value).all()):
+            out[lid] = np.array(value, dtype=float)
+        else:
+            raise CrowdfaceError(f"{where}: must be [x, y, z] (the OBJ's units and axes) or {{\"vertex\": K}}, "
+                                 f"got {value!r}")
+    return out
 
 
 # --------------------------------------------------------------------------- geometry helpers
@@ -414,11 +452,19 @@ def _rigid_icp(src: np.ndarray, surface: Surface, s: float, R: np.ndarray, t: np
     return s, R, t, float(np.sqrt(np.mean(d[kept] ** 2))), float(kept.mean())
 
 
-def _nonrigid(tpl: Template, surface: Surface, X: np.ndarray, notes: list[str]):
-    """Laplacian-regularised closest-point registration of template positions X (mm, target frame)."""
+def _nonrigid(tpl: Template, surface: Surface, X: np.ndarray, notes: list[str], hints: dict | None = None):
+    """Laplacian-regularised closest-point registration of template positions X (mm, target
+    frame); each hint (id -> mm point) pulls its landmark's template point there."""
     n = len(X)
     L = tpl.laplacian
     LtL = (L.T @ L).tocsc()
+    ids = list(hints or {})
+    H = sp.csr_matrix((np.concatenate([tpl.landmarks[k][1] for k in ids]) if ids else [],
+                       (np.repeat(np.arange(len(ids)), [len(tpl.landmarks[k][0]) for k in ids]),
+                        np.concatenate([tpl.landmarks[k][0] for k in ids]) if ids else [])),
+                      shape=(len(ids), n))
+    HtH = (HINT_WEIGHT * H.T @ H).tocsc()
+    pull = HINT_WEIGHT * H.T @ (np.array([hints[k] for k in ids]).reshape(-1, 3) - H @ X)
     ok = np.zeros(n, bool)
     D = np.zeros_like(X)
     for alpha in STIFFNESS_SCHEDULE:
@@ -428,8 +474,8 @@ def _nonrigid(tpl: Template, surface: Surface, X: np.ndarray, notes: list[str]):
             nrm = vertex_normals(Y, tpl.triangles)
             cos = np.abs(np.einsum("ij,ij->i", nrm, surface.normals[face]))
             ok = (d < NONRIGID_MAX_MM) & (d < OUTLIER_MEDIAN_FACTOR * max(np.median(d), 0.05)) & (cos > NORMAL_COS_MIN)
-            A = (sp.diags(ok.astype(float)) + alpha * LtL).tocsc()
-            rhs = (q - X) * ok[:, None]
+            A = (sp.diags(ok.astype(float)) + alpha * LtL + HtH).tocsc()
+            rhs = (q - X) * ok[:, None] + pull
             solve = spla.factorized(A)
             D = np.stack([solve(rhs[:, k]) for k in range(3)], 1)
     Y = X + D
@@ -487,8 +533,12 @@ class _MarginSnap:
 
 
 def prepare_landmarks(mesh_path: Path, unit: str | None = None, up: str | None = None, front: str | None = None,
-                      hints: dict[str, list[float]] | None = None) -> Prepared:
-    """Register the default head to `mesh_path` and build its landmark file (see the module doc)."""
+                      hints_path: Path | None = None) -> Prepared:
+    """Register the default head to `mesh_path` and build its landmark file (see the module doc).
+
+    `hints_path` (read_hints) places some landmarks by hand: three or more give the similarity
+    alignment (Umeyama) instead of the rotation search; every hint pulls its landmark in the
+    non-rigid fit (HINT_WEIGHT) and is written where it was given."""
     t0 = time.perf_counter()
     mesh_path = Path(mesh_path)
     target = read_target(mesh_path)
@@ -505,6 +555,8 @@ def prepare_landmarks(mesh_path: Path, unit: str | None = None, up: str | None =
     notes: list[str] = []
 
     tpl = default_template()
+    given = read_hints(hints_path, len(P), set(tpl.landmarks)) if hints_path is not None else {}
+    hints = {k: (P[v] if isinstance(v, int) else v * mm) for k, v in given.items()}  # mm, file frame
     rng = np.random.default_rng(RIGID_SEED)
     sample = rng.choice(len(tpl.positions), size=min(RIGID_SAMPLES, len(tpl.positions)), replace=False)
     src = tpl.positions[sample]
@@ -534,13 +586,10 @@ def prepare_landmarks(mesh_path: Path, unit: str | None = None, up: str | None =
         Q = P[used]
         surface = Surface(P, ctris)
         centre = tpl.positions.mean(0)
-        if hints and len(hints) >= 3:
-            ids = [k for k in hints if k in tpl.landmarks]
-            if len(ids) < 3:
-                raise CrowdfaceError("hints name fewer than three known landmarks")
+        if len(hints) >= 3:
+            ids = list(hints)
             a = np.array([(tpl.positions[tpl.landmarks[k][0]] * tpl.landmarks[k][1][:, None]).sum(0) for k in ids])
-            b = np.array([hints[k] for k in ids], float) * mm
-            starts = [umeyama(a, b)]
+            starts = [umeyama(a, np.array([hints[k] for k in ids]))]
         else:
             size_t = np.sqrt(((tpl.positions - centre) ** 2).sum(1).mean())
             size_q = np.sqrt(((Q - Q.mean(0)) ** 2).sum(1).mean())
@@ -568,7 +617,7 @@ def prepare_landmarks(mesh_path: Path, unit: str | None = None, up: str | None =
             f"(in {unit}); is it a head, and in {unit}? (--unit)")
 
     X = s * tpl.positions @ R.T + t  # template in the target's mm frame
-    Y, ok, rms = _nonrigid(tpl, surface, X, notes)
+    Y, ok, rms = _nonrigid(tpl, surface, X, notes, hints)
     if ok.mean() < FACE_MIN_MATCHED or rms_rigid > FACE_MAX_RMS_MM:
         raise CrowdfaceError(
             f"{mesh_path}: no face found: after the best fit only {ok.mean():.0%} of the default head lies on the "
@@ -598,7 +647,10 @@ def prepare_landmarks(mesh_path: Path, unit: str | None = None, up: str | None =
         entry = {"vertices": [int(v) for v in tri], "weights": weights,
                  "how": f"registered from the default head ({tpl.how.get(lid, '')}); "
                         f"{d[i]:.2f} mm to the surface"}
-        if lid.split("_")[0] in MARGIN_CODES and tpl.landmark_part[lid] == SKIN_PART:
+        if lid in given:
+            entry = hinted_entry(given[lid], hints[lid], full)
+            why = []
+        elif lid.split("_")[0] in MARGIN_CODES and tpl.landmark_part[lid] == SKIN_PART:
             v = margin.snap(lid, reg[i], int(target.triangle_group[face[i]]))
             if v is not None:
                 entry = {"vertex": v, "how": f"registered from the default head ({tpl.how.get(lid, '')}); "
@@ -666,7 +718,19 @@ def prepare_landmarks(mesh_path: Path, unit: str | None = None, up: str | None =
         },
         "landmarks": landmarks,
     }
-    return Prepared(doc, unsure, unit, unit_how, rotation, float(s), rms, residual, seconds, notes)
+    return Prepared(doc, unsure, unit, unit_how, rotation, float(s), rms, residual, seconds, notes, tuple(given))
+
+
+def hinted_entry(given: np.ndarray | int, point_mm: np.ndarray, surface: "Surface") -> dict:
+    """A hinted landmark as the file writes it: the given vertex, or the given point put on
+    the nearest triangle."""
+    if isinstance(given, int):
+        return {"vertex": given, "how": "given as a hint (vertex)"}
+    _q, w, face, d = surface.closest(point_mm[None], k=CANDIDATE_TRIANGLES)
+    weights = [round(float(x), 6) for x in w[0]]
+    weights[0] = round(1.0 - weights[1] - weights[2], 6)
+    return {"vertices": [int(v) for v in surface.triangles[face[0]]], "weights": weights,
+            "how": f"given as a hint (a point {d[0]:.2f} mm from the surface)"}
 
 
 # A file whose axes are within this of Y up, Z forward needs no turned copy: the measurements'
@@ -693,8 +757,30 @@ def turned_obj_text(mesh_path: Path, rotation: np.ndarray) -> str:
     return "\n".join(out) + "\n"
 
 
+def check_picture_path(out: Path) -> Path:
+    return Path(out).with_suffix(".png")
+
+
+def write_check_picture(prepared: Prepared, mesh_path: Path, path: Path) -> None:
+    """The prepared head turned into Y up, Z forward (mm), its landmarks dotted and named."""
+    from crowdface.exchange.render import render_landmark_check
+
+    target = read_target(Path(mesh_path))
+    P = target.obj.positions * prepared.doc["mesh_unit_mm"] @ prepared.rotation.T
+    points = {}
+    for lid, spec in prepared.doc["landmarks"].items():
+        if "vertex" in spec:
+            points[lid] = P[spec["vertex"]]
+        else:
+            points[lid] = np.asarray(spec["weights"]) @ P[spec["vertices"]]
+    unsure = {k for k, _ in prepared.unsure}
+    kinds = {k: ("hint" if k in prepared.hinted else "unsure" if k in unsure else "found") for k in points}
+    render_landmark_check(P, target.triangles, points, kinds, path)
+
+
 def write_prepared(prepared: Prepared, mesh_path: Path, out: Path, aligned_obj: Path | None = None) -> list[str]:
-    """Write the landmark file (and the turned OBJ), atomically; returns notes for the user.
+    """Write the landmark file (and the turned OBJ) and its check picture beside it
+    (check_picture_path), atomically; returns notes for the user.
 
     The landmark file says Y up, Z forward, as every landmark file does. If the target's own axes
     are not those, the landmarks still index its vertices, but crowdface measures along Y and Z:
@@ -718,6 +804,9 @@ def write_prepared(prepared: Prepared, mesh_path: Path, out: Path, aligned_obj: 
                      "taken along the wrong axes; write a turned copy with --aligned-obj and use that with "
                      "--base-mesh")
     atomic_write_text(out, json.dumps(doc, indent=1) + "\n")
+    picture = check_picture_path(out)
+    write_check_picture(prepared, mesh_path, picture)
+    notes.append(f"wrote {picture}: look at it before you trust the landmarks")
     if aligned_obj is not None or angle <= ALIGNED_TOLERANCE_DEG:
         # The base mesh's own values, as the default's file records them.
         try:
