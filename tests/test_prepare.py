@@ -284,3 +284,58 @@ def test_the_check_picture_shows_the_head_and_its_landmarks(prepared_crowd):
         dots = sum((np.abs(view - np.array(c)).sum(2) < 30).sum() for c in CHECK_COLOURS.values())
         assert 0.2 < head < 0.9, (k, head)  # the head fills the view, framed on its landmarks
         assert dots > 200, (k, dots)  # dots and their labels
+
+
+def _obj_arrays(path):
+    lines = path.read_text().splitlines()
+    P = np.array([[float(x) for x in line.split()[1:4]] for line in lines if line.startswith("v ")])
+    F = np.array([[int(x) - 1 for x in line.split()[1:4]] for line in lines if line.startswith("f ")])
+    return P, F
+
+
+@pytest.mark.parametrize("fault, expect", [
+    ("fin", "non-manifold edge(s) in the face"),
+    ("zero", "zero-area triangle(s) in the face"),
+    ("two heads", "2 separate head-sized pieces"),
+])
+def test_broken_faces_get_clear_errors(remeshed, tmp_path, fault, expect):
+    path, R, truth = remeshed
+    P, F = _obj_arrays(path)
+    tip = truth["prn"] @ R.T / CM
+    near = F[np.argmin(np.linalg.norm(P[F].mean(1) - tip, axis=1))]  # the triangle under the nose tip
+    text = path.read_text()
+    n = len(P)
+    if fault == "fin":  # a third triangle on one of its edges, standing out of the surface
+        text += f"v {' '.join(f'{x:.6f}' for x in P[near[0]] + [0.3, 0.3, 0.3])}\nf {near[0] + 1} {near[1] + 1} {n + 1}\n"
+    elif fault == "zero":  # a triangle with a doubled corner
+        text += f"v {' '.join(f'{x:.6f}' for x in P[near[0]])}\nf {near[0] + 1} {n + 1} {near[1] + 1}\n"
+    else:  # the head again, 40 cm to the side, in a group of its own
+        text += "\n".join(f"v {x + 40:.6f} {y:.6f} {z:.6f}" for x, y, z in P) + "\ng other\n"
+        text += "\n".join(f"f {a + n + 1} {b + n + 1} {c + n + 1}" for a, b, c in F) + "\n"
+    broken = tmp_path / "broken.obj"
+    broken.write_text(text)
+    out = tmp_path / "lm.json"
+    result = CliRunner().invoke(app, ["base-mesh", "prepare", str(broken), "--out", str(out)])
+    assert result.exit_code == 2, result.output
+    assert expect in result.output and "Traceback" not in result.output
+    assert not out.exists()
+    if fault == "two heads":  # naming the head's group chooses it
+        result = CliRunner().invoke(app, ["base-mesh", "prepare", str(broken), "--out", str(out), "--skin-group", "skin"])
+        assert result.exit_code == 0, result.output
+        got = load_base_mesh(broken, out).landmark_positions()
+        assert np.linalg.norm(got["prn"] - tip * CM) < 1.0
+
+
+def test_a_mesh_too_coarse_for_the_landmarks_says_what_edge_length_it_needs(tmp_path):
+    # anny's MakeHuman body collapsed to 10 % of its vertices: a head of a few hundred triangles.
+    import importlib.util
+    from pathlib import Path
+
+    coarse = Path(importlib.util.find_spec("anny").submodule_search_locations[0]) / "data/topology/notoes_collapse10pc.obj"
+    out = tmp_path / "lm.json"
+    result = CliRunner().invoke(app, ["base-mesh", "prepare", str(coarse), "--out", str(out)])
+    assert result.exit_code == 2, result.output
+    assert "too coarse to carry the landmarks" in result.output and "The face needs edges under" in result.output
+    needed = float(result.output.split("The face needs edges under")[1].split("mm")[0])
+    assert 2.5 < needed < 10  # half the distance of a pair of landmarks over COARSE_PAIR_MM apart
+    assert not out.exists()

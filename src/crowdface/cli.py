@@ -365,12 +365,15 @@ def base_mesh_prepare(
                                              help='Landmarks placed by hand, where the automatic fit fails: '
                                                   '{"landmarks": {"prn": [x, y, z], "en_l": {"vertex": K}}} '
                                                   "(the OBJ's units and axes; K 0-based)."),
+        skin_group: Optional[str] = typer.Option(None, "--skin-group",
+                                                 help="The OBJ group of the head's skin, when the file holds several "
+                                                      "head-sized pieces."),
 ) -> None:
     """Find every landmark on MESH by fitting the default head to it; write them as a landmark
     file, and a check picture beside it (OUT with .png)."""
     from crowdface.geometry.register import RESIDUAL_UNSURE_MM, prepare_landmarks, write_prepared
 
-    prepared = prepare_landmarks(mesh, unit=unit, up=up, front=front, hints_path=hints)
+    prepared = prepare_landmarks(mesh, unit=unit, up=up, front=front, hints_path=hints, skin_group=skin_group)
     notes = prepared.notes + write_prepared(prepared, mesh, out, aligned_obj)
     typer.echo(f"unit: {prepared.unit} ({prepared.unit_how}); head {prepared.scale:.3f} x the default's size; "
                f"fit RMS {prepared.rms_mm:.2f} mm; {prepared.seconds:.1f} s")

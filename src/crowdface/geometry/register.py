@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
-from scipy.sparse.csgraph import dijkstra
+from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
@@ -99,6 +99,7 @@ NONRIGID_STEPS = 4  # closest-point steps per stiffness
 # Pairs farther than this (mm) are not trusted in the non-rigid rounds: the rigid fit has left
 # the head within a few mm everywhere a face is.
 NONRIGID_MAX_MM = 15.0
+NONRIGID_MIN_CUTOFF_MM = 10.0
 
 # ---- landmark transfer ----
 CANDIDATE_TRIANGLES = 24  # nearest triangle centroids searched for a closest point
@@ -133,6 +134,17 @@ FISSURE_DETOUR = 3.0
 FISSURE_SLACK_MM = 1.0
 # A target's vertex positions must differ by more than this (in mm) to count as a mesh.
 DEGENERATE_EXTENT_MM = 1e-6
+# A triangle with under this share of the largest's area is degenerate (its corners on a line
+# or doubled): it has no normal, so no flip or lid slide can be judged on it.
+DEGENERATE_AREA_FRACTION = 1e-12
+# The face region the mesh checks look at: triangles within this of a measured landmark.
+FACE_REGION_MM = 10.0
+# Two measured landmarks farther apart than this that fall on triangles sharing an edge cannot
+# be moved apart by the rig without stretching that edge's triangles across both: the mesh is
+# too coarse there. (Closer pairs, n and se 2.8 mm apart, share edges on MakeHuman's own
+# head; on the half-simplified test head the farthest pair sharing one is 3.7 mm apart, on
+# anny's 10 %-collapsed body al and sbal are, 7.1 mm.)
+COARSE_PAIR_MM = 5.0
 # A hint pulls its template landmark in the non-rigid fit with this weight against each
 # template vertex's closest-point pull of 1: strong enough to hold the fit's neighbourhood
 # there (the stiffness spreads it a few centimetres), not a hard constraint, since a hint
@@ -345,8 +357,29 @@ def default_template() -> Template:
 @dataclass
 class Target:
     obj: ObjMesh
-    triangles: np.ndarray  # (T, 3) OBJ vertex indices (fan triangulation)
+    triangles: np.ndarray  # (T, 3) OBJ vertex indices (fan triangulation), zero-area ones left out
     triangle_group: np.ndarray  # (T,) OBJ group index
+    degenerate: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.int64))  # the zero-area ones
+
+
+def head_sized_pieces(target: Target, mm: float) -> list[tuple[np.ndarray, list[str], float]]:
+    """The target's connected pieces (through shared vertices) big enough to be a head (HEAD_MIN_MM):
+    (triangle indices, their groups, extent mm) each, largest first."""
+    T = target.triangles
+    n = len(target.obj.positions)
+    edges = np.concatenate([T[:, [0, 1]], T[:, [1, 2]]])
+    _k, label = connected_components(sp.coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n)),
+                                     directed=False)
+    piece = label[T[:, 0]]
+    out = []
+    for c in np.unique(piece):
+        tris = np.flatnonzero(piece == c)
+        verts = np.unique(T[tris])
+        extent = float((target.obj.positions[verts].max(0) - target.obj.positions[verts].min(0)).max()) * mm
+        if extent >= HEAD_MIN_MM:
+            groups = sorted({target.obj.group_names[g] for g in np.unique(target.triangle_group[tris])})
+            out.append((tris, groups, extent))
+    return sorted(out, key=lambda x: -len(x[0]))
 
 
 def read_target(path: Path) -> Target:
@@ -359,8 +392,8 @@ def read_target(path: Path) -> Target:
     if extent <= 0 or not (area > area.max() * 1e-12).any() or area.max() == 0:
         raise CrowdfaceError(f"{path}: the mesh is degenerate (all its triangles have zero area); "
                              "nothing to fit a head to")
-    good = area > 1e-12 * max(area.max(), 1e-300)
-    return Target(obj, tris[good], groups[good])
+    good = area > DEGENERATE_AREA_FRACTION * max(area.max(), 1e-300)
+    return Target(obj, tris[good], groups[good], tris[~good])
 
 
 def detect_unit(extent: float) -> tuple[str, str]:
@@ -473,7 +506,7 @@ def _nonrigid(tpl: Template, surface: Surface, X: np.ndarray, notes: list[str], 
             q, _w, face, d = surface.closest(Y, k=8)
             nrm = vertex_normals(Y, tpl.triangles)
             cos = np.abs(np.einsum("ij,ij->i", nrm, surface.normals[face]))
-            ok = (d < NONRIGID_MAX_MM) & (d < OUTLIER_MEDIAN_FACTOR * max(np.median(d), 0.05)) & (cos > NORMAL_COS_MIN)
+            ok = (d < NONRIGID_MAX_MM) & (d < max(OUTLIER_MEDIAN_FACTOR * np.median(d), NONRIGID_MIN_CUTOFF_MM)) & (cos > NORMAL_COS_MIN)
             A = (sp.diags(ok.astype(float)) + alpha * LtL + HtH).tocsc()
             rhs = (q - X) * ok[:, None] + pull
             solve = spla.factorized(A)
@@ -533,12 +566,13 @@ class _MarginSnap:
 
 
 def prepare_landmarks(mesh_path: Path, unit: str | None = None, up: str | None = None, front: str | None = None,
-                      hints_path: Path | None = None) -> Prepared:
+                      hints_path: Path | None = None, skin_group: str | None = None) -> Prepared:
     """Register the default head to `mesh_path` and build its landmark file (see the module doc).
 
     `hints_path` (read_hints) places some landmarks by hand: three or more give the similarity
     alignment (Umeyama) instead of the rotation search; every hint pulls its landmark in the
-    non-rigid fit (HINT_WEIGHT) and is written where it was given."""
+    non-rigid fit (HINT_WEIGHT) and is written where it was given. `skin_group` names the OBJ
+    group to fit when the file holds several head-sized pieces."""
     t0 = time.perf_counter()
     mesh_path = Path(mesh_path)
     target = read_target(mesh_path)
@@ -562,7 +596,19 @@ def prepare_landmarks(mesh_path: Path, unit: str | None = None, up: str | None =
     src = tpl.positions[sample]
 
     flags_frame = frame_from_flags(up, front)
-    tris = target.triangles
+    if skin_group is not None:
+        if skin_group not in target.obj.group_names:
+            raise CrowdfaceError(f"--skin-group {skin_group!r}: {mesh_path} has no such group (it has "
+                                 f"{', '.join(target.obj.group_names)})")
+        chosen = target.triangle_group == target.obj.group_names.index(skin_group)
+        tris = target.triangles[chosen]
+    else:
+        pieces = head_sized_pieces(target, mm)
+        if len(pieces) > 1:
+            listed = "; ".join(f"{len(t)} triangles, {e:.0f} mm, group(s) {', '.join(g)}" for t, g, e in pieces)
+            raise CrowdfaceError(f"{mesh_path}: {len(pieces)} separate head-sized pieces of mesh ({listed}): "
+                                 "name the head's group with --skin-group, or keep one head in the file")
+        tris = target.triangles
     candidates = []  # (surface triangles, start rotations)
     if extent * mm > HEAD_MAX_MM:
         if flags_frame is not None:
@@ -666,6 +712,8 @@ def prepare_landmarks(mesh_path: Path, unit: str | None = None, up: str | None =
         if why:
             unsure.append((lid, "; ".join(why)))
 
+    check_face_region(target, P, landmarks, reg, ids, tpl, mesh_path)
+
     # ---- groups and parts ----
     tri_group = target.triangle_group
     skin_ids = [i for i, k in enumerate(ids) if tpl.landmark_part[k] == SKIN_PART]
@@ -719,6 +767,58 @@ def prepare_landmarks(mesh_path: Path, unit: str | None = None, up: str | None =
         "landmarks": landmarks,
     }
     return Prepared(doc, unsure, unit, unit_how, rotation, float(s), rms, residual, seconds, notes, tuple(given))
+
+
+def _support(entry: dict) -> set[int]:
+    return {entry["vertex"]} if "vertex" in entry else set(entry["vertices"])
+
+
+def check_face_region(target: Target, P: np.ndarray, landmarks: dict, points: np.ndarray, ids: list[str],
+                      tpl: "Template", mesh_path: Path) -> None:
+    """Refuse a face the rig cannot deform well: degenerate or non-manifold triangles within
+    FACE_REGION_MM of a measured landmark, or a mesh too coarse to keep measured landmarks apart
+    (COARSE_PAIR_MM)."""
+    from crowdface.anthropometry.measurements import load_measurement_set
+
+    used = [k for k in ids if k in set(load_measurement_set().used_landmarks) and tpl.landmark_part[k] == SKIN_PART]
+    where = cKDTree(points[[ids.index(k) for k in used]])
+    near_face = lambda tris: where.query(P[tris].mean(1))[0] < FACE_REGION_MM  # noqa: E731
+    if len(target.degenerate) and near_face(target.degenerate).any():
+        bad = target.degenerate[near_face(target.degenerate)]
+        raise CrowdfaceError(f"{mesh_path}: {len(bad)} zero-area triangle(s) in the face (the first has OBJ vertices "
+                             f"{', '.join(str(v + 1) for v in bad[0])}): merge doubled vertices and remove them")
+    T = target.triangles
+    edges = np.sort(np.concatenate([T[:, [0, 1]], T[:, [1, 2]], T[:, [2, 0]]]), axis=1)
+    unique, count = np.unique(edges, axis=0, return_counts=True)
+    fins = unique[count > 2]
+    if len(fins):
+        mid = P[fins].mean(1)
+        in_face = where.query(mid)[0] < FACE_REGION_MM
+        if in_face.any():
+            a, b = fins[in_face][0]
+            raise CrowdfaceError(f"{mesh_path}: {int(in_face.sum())} non-manifold edge(s) in the face, shared by more "
+                                 f"than two triangles (the first between OBJ vertices {a + 1} and {b + 1}): the rig "
+                                 "needs a surface there; remove the extra faces")
+    support = {k: _support(landmarks[k]) for k in used}
+    pos = dict(zip(ids, points))
+    coarse = []
+    for i, a in enumerate(used):
+        for b in used[i + 1:]:
+            d = float(np.linalg.norm(pos[a] - pos[b]))
+            if d > COARSE_PAIR_MM and len(support[a] & support[b]) >= 2:
+                coarse.append((d, a, b))
+    if coarse:
+        # The tightest pair sets the edge length the face needs: two points on triangles that
+        # share an edge lie at most about two edge lengths apart.
+        d, a, b = min(coarse)
+        verts = sorted(support[a] | support[b])
+        local = max(float(np.linalg.norm(P[u] - P[v])) for u, v in itertools.combinations(verts, 2))
+        pairs = ", ".join(f"{x}-{y} ({dd:.0f} mm)" for dd, x, y in sorted(coarse)[:6])
+        raise CrowdfaceError(
+            f"{mesh_path}: too coarse to carry the landmarks: {len(coarse)} pair(s) of measured landmarks more than "
+            f"{COARSE_PAIR_MM:.0f} mm apart lie on triangles sharing an edge, so the rig cannot move them apart "
+            f"({pairs}{', ...' if len(coarse) > 6 else ''}). The face needs edges under {d / 2:.1f} mm (half of "
+            f"{a}-{b}, {d:.1f} mm; its edges there reach {local:.1f} mm): subdivide it and prepare it again")
 
 
 def hinted_entry(given: np.ndarray | int, point_mm: np.ndarray, surface: "Surface") -> dict:
