@@ -339,3 +339,26 @@ def test_a_mesh_too_coarse_for_the_landmarks_says_what_edge_length_it_needs(tmp_
     needed = float(result.output.split("The face needs edges under")[1].split("mm")[0])
     assert 2.5 < needed < 10  # half the distance of a pair of landmarks over COARSE_PAIR_MM apart
     assert not out.exists()
+
+
+BUMP_MM, BUMP_RADIUS_MM = 4.0, 6.0  # the nose tip drawn out: a narrower tip than the default's
+
+
+def test_profile_extremes_land_on_the_targets_own_extreme(remeshed, tmp_path):
+    path, R, truth = remeshed
+    P, _F = _obj_arrays(path)
+    mm = P * CM @ R  # the default head's frame
+    r = np.linalg.norm(mm - truth["prn"], axis=1)
+    mm[:, 2] += BUMP_MM * np.clip(1 - r / BUMP_RADIUS_MM, 0, None) ** 2
+    lines = path.read_text().splitlines()
+    k = iter((mm @ R.T) / CM)
+    text = "\n".join(f"v {' '.join(f'{x:.6f}' for x in next(k))}" if line.startswith("v ") else line for line in lines)
+    bumped = tmp_path / "bumped.obj"
+    bumped.write_text(text + "\n")
+    prepared = prepare_landmarks(bumped)
+    midline = np.flatnonzero(np.abs(mm[:, 0] - truth["prn"][0]) < 1.0)
+    tip = midline[np.argmax(mm[midline, 2])]
+    out = tmp_path / "lm.json"
+    out.write_text(json.dumps(prepared.doc))
+    got = load_base_mesh(bumped, out).landmark_positions()["prn"] @ R
+    assert np.linalg.norm(got - mm[tip]) < 0.5, (got, mm[tip])

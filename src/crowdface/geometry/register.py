@@ -15,8 +15,14 @@
    head's graph Laplacian, its stiffness lowered over STIFFNESS_SCHEDULE.
 4. Every landmark is moved with the registered head and put on the target's surface: the
    nearest point of the target's triangles, written as that triangle's three OBJ vertices and
-   barycentric weights. A landmark that needed to move far (RESIDUAL_UNSURE_MM), or whose
-   neighbourhood found no trustworthy match (SUPPORT_UNSURE), is reported as unsure.
+   barycentric weights. Hinted landmarks go where the hints put them. Landmarks with a
+   definition the target can be checked against are refined by it: lid and lip margins snap
+   to a vertex on their side of the fissure (_MarginSnap), profile and other extremes of the
+   skin move to the target's own extreme (EXTREMES). A landmark that needed to move far
+   (RESIDUAL_UNSURE_MM), or whose neighbourhood found no trustworthy match (SUPPORT_UNSURE),
+   is reported as unsure.
+5. The face is checked for what the rig cannot deform (check_face_region): zero-area or
+   non-manifold triangles, or triangles too large to keep measured landmarks apart.
 
 Everything inside works in millimetres in the default head's frame (Y up, Z forward, +X the
 subject's left); the landmark file keeps the target's own vertex numbering and unit.
@@ -102,6 +108,22 @@ NONRIGID_MAX_MM = 15.0
 NONRIGID_MIN_CUTOFF_MM = 10.0
 
 # ---- landmark transfer ----
+# Landmarks defined as an extreme of the skin alone (the default's landmark file says so in each
+# one's "how"), checked on the target in the default head's frame: (direction, on the midline).
+# "op" is the midline point farthest from glabella. Extremes within a named region (al: of the
+# ala, zy: of the zygomatic arch, pra and pa: of the helix) are not: within the search radius
+# the cheek or the ear lies further out, and on the remeshed default head they moved 3-8 mm
+# off their true places.
+EXTREMES = {"v": ((0, 1, 0), True), "prn": ((0, 0, 1), True), "pg": ((0, 0, 1), True), "g": ((0, 0, 1), True),
+            "op": ("from g", True), "eu_l": ((1, 0, 0), False), "eu_r": ((-1, 0, 0), False),
+            "sa_l": ((0, 1, 0), False), "sa_r": ((0, 1, 0), False), "sba_l": ((0, -1, 0), False),
+            "sba_r": ((0, -1, 0), False)}
+EXTREME_RADIUS_MM = 8.0  # searched around the registered point (default head mm)
+EXTREME_MIDLINE_MM = 1.5  # a midline landmark's candidates lie this close to its registered sagittal plane
+# The registered point is kept unless a vertex lies this much further along the definition's
+# direction: on a flat crown or a round chin the extreme is ill-defined sideways, and a fit
+# within a fraction of a millimetre of it should not jump centimetres along the plateau.
+EXTREME_MIN_GAIN_MM = 0.5
 CANDIDATE_TRIANGLES = 24  # nearest triangle centroids searched for a closest point
 # A landmark whose registered position is farther than this from the target's surface was not
 # brought onto it by the fit: the target differs there (an open mouth, no eyeball, a hole).
@@ -517,6 +539,39 @@ def _nonrigid(tpl: Template, surface: Surface, X: np.ndarray, notes: list[str], 
     return Y, ok, rms
 
 
+class _Extremes:
+    """Landmarks defined as extremes (EXTREMES) put on the target's own extreme vertex near their
+    registered point, when the fit left them clearly short of it (EXTREME_MIN_GAIN_MM)."""
+
+    def __init__(self, P: np.ndarray, target: Target, s: float, R: np.ndarray, t: np.ndarray, g: np.ndarray):
+        self.Pd = (P - t) @ R / s  # the target in the default head's frame and mm
+        self.g = (g - t) @ R / s
+        self.target, self.s, self.R, self.t = target, s, R, t
+        self.groups: dict[int, tuple[cKDTree, np.ndarray]] = {}
+
+    def refine(self, lid: str, point: np.ndarray, group: int) -> tuple[int, float, float] | None:
+        if group not in self.groups:
+            verts = np.unique(self.target.triangles[self.target.triangle_group == group])
+            self.groups[group] = (cKDTree(self.Pd[verts]), verts)
+        tree, verts = self.groups[group]
+        here = (point - self.t) @ self.R / self.s
+        direction, midline = EXTREMES[lid]
+        cand = verts[tree.query_ball_point(here, EXTREME_RADIUS_MM)]
+        if midline:
+            cand = cand[np.abs(self.Pd[cand, 0] - here[0]) < EXTREME_MIDLINE_MM]
+        if not len(cand):
+            return None
+        if direction == "from g":
+            score, at = np.linalg.norm(self.Pd[cand] - self.g, axis=1), np.linalg.norm(here - self.g)
+        else:
+            score, at = self.Pd[cand] @ np.array(direction, float), here @ np.array(direction, float)
+        best = int(np.argmax(score))
+        gain = float(score[best] - at)
+        if gain < EXTREME_MIN_GAIN_MM:
+            return None
+        return int(cand[best]), gain, float(np.linalg.norm(self.Pd[cand[best]] - here))
+
+
 class _MarginSnap:
     """Margin landmarks onto a target vertex on their side of the fissure (MARGIN_CODES).
 
@@ -676,6 +731,7 @@ def prepare_landmarks(mesh_path: Path, unit: str | None = None, up: str | None =
     q, w, face, d = full.closest(reg, k=CANDIDATE_TRIANGLES)
     support_tree = cKDTree(Y)
     margin = _MarginSnap(tpl, Y, P, target, s)
+    extremes = _Extremes(P, target, s, R, t, reg[ids.index("g")])
     group_names = target.obj.group_names
     landmarks, unsure, residual = {}, [], {}
     for i, lid in enumerate(ids):
@@ -696,6 +752,10 @@ def prepare_landmarks(mesh_path: Path, unit: str | None = None, up: str | None =
         if lid in given:
             entry = hinted_entry(given[lid], hints[lid], full)
             why = []
+        elif lid in EXTREMES and (v := extremes.refine(lid, reg[i], int(target.triangle_group[face[i]]))):
+            v, gain, moved = v
+            entry = {"vertex": v, "how": f"registered from the default head ({tpl.how.get(lid, '')}), then moved "
+                                         f"{moved:.1f} mm to the target's own extreme ({gain:.1f} mm further out)"}
         elif lid.split("_")[0] in MARGIN_CODES and tpl.landmark_part[lid] == SKIN_PART:
             v = margin.snap(lid, reg[i], int(target.triangle_group[face[i]]))
             if v is not None:
