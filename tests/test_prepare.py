@@ -130,8 +130,10 @@ def test_cli_writes_a_turned_copy_that_measures_like_the_default(remeshed, tmp_p
     default = json.loads((load_base_mesh().landmark_file).read_text())["base_measurements_mm"]
     diff = {k: abs(doc["base_measurements_mm"][k] - v) for k, v in default.items()}
     # The default's globes are refitted to an adult's on loading; the copy's are as they were
-    # refitted, so the pupils' measures agree too. Half a millimetre covers the landmark error.
-    assert max(diff.values()) < 0.5, max(diff.items(), key=lambda kv: kv[1])
+    # refitted, so the pupils' measures agree too. The landmarks are within 0.7 mm of their true
+    # places here (the test above: zy worst), so a distance between two within about 1 mm.
+    assert max(diff.values()) < 1.0, max(diff.items(), key=lambda kv: kv[1])
+    assert np.median(list(diff.values())) < 0.1
 
 
 def sphere_obj(path, radius=120.0, n=24) -> None:

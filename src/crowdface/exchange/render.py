@@ -88,7 +88,7 @@ def render_view(positions: np.ndarray, triangles: np.ndarray, yaw_degrees: float
             colour = colours[k] if colours is not None else (220, 30, 30)
             draw.ellipse([px - r, py - r, px + r, py + r], fill=colour if visible else None, outline=colour)
             if labels is not None and visible:
-                draw.text((px + r + 1, py - 6), labels[k], fill=colour)
+                draw.text((px + r + 1, py - 6), labels[k], fill=colour, stroke_width=2, stroke_fill=(255, 255, 255))
     return img
 
 

@@ -188,11 +188,14 @@ def load_base_mesh(mesh_path: Path | None = None, landmark_path: Path | None = N
     """Load a (mesh, landmark file) pair. Both default to the MakeHuman pair."""
     landmark_path = Path(landmark_path) if landmark_path else DEFAULT_LANDMARK_FILE
     mesh_path = Path(mesh_path) if mesh_path else default_mesh_path()
-    return _load_cached(str(mesh_path.resolve()), str(landmark_path.resolve()))
+    # The files' sizes and times are part of the key: a landmark file written again under the
+    # same name (base-mesh prepare run twice in one process) must not come back as it was.
+    stamp = tuple((p.stat().st_size, p.stat().st_mtime_ns) if p.exists() else None for p in (mesh_path, landmark_path))
+    return _load_cached(str(mesh_path.resolve()), str(landmark_path.resolve()), stamp)
 
 
 @lru_cache(maxsize=4)
-def _load_cached(mesh_path_s: str, landmark_path_s: str) -> BaseMesh:
+def _load_cached(mesh_path_s: str, landmark_path_s: str, _stamp: tuple) -> BaseMesh:
     mesh_path, landmark_path = Path(mesh_path_s), Path(landmark_path_s)
     doc = read_landmark_file(landmark_path)
     obj = read_obj(mesh_path)

@@ -105,6 +105,10 @@ NONRIGID_STEPS = 4  # closest-point steps per stiffness
 # Pairs farther than this (mm) are not trusted in the non-rigid rounds: the rigid fit has left
 # the head within a few mm everywhere a face is.
 NONRIGID_MAX_MM = 15.0
+# The non-rigid rounds' outlier cut never drops under this: a head of another shape (anny's
+# SOMA wrap, its crown 7 mm off the default's) is then pulled there; with the median's multiple
+# alone (a fraction of a mm once most of the head fits) 30 of its landmarks were left unfitted
+# or unsure, 14 with this floor.
 NONRIGID_MIN_CUTOFF_MM = 10.0
 
 # ---- landmark transfer ----
@@ -528,7 +532,8 @@ def _nonrigid(tpl: Template, surface: Surface, X: np.ndarray, notes: list[str], 
             q, _w, face, d = surface.closest(Y, k=8)
             nrm = vertex_normals(Y, tpl.triangles)
             cos = np.abs(np.einsum("ij,ij->i", nrm, surface.normals[face]))
-            ok = (d < NONRIGID_MAX_MM) & (d < max(OUTLIER_MEDIAN_FACTOR * np.median(d), NONRIGID_MIN_CUTOFF_MM)) & (cos > NORMAL_COS_MIN)
+            ok = ((d < NONRIGID_MAX_MM) & (d < max(OUTLIER_MEDIAN_FACTOR * np.median(d), NONRIGID_MIN_CUTOFF_MM))
+                  & (cos > NORMAL_COS_MIN))
             A = (sp.diags(ok.astype(float)) + alpha * LtL + HtH).tocsc()
             rhs = (q - X) * ok[:, None] + pull
             solve = spla.factorized(A)
@@ -729,6 +734,14 @@ def prepare_landmarks(mesh_path: Path, unit: str | None = None, up: str | None =
     reg = np.array([(Y[tpl.landmarks[k][0]] * tpl.landmarks[k][1][:, None]).sum(0) for k in ids])
     full = Surface(P, target.triangles)
     q, w, face, d = full.closest(reg, k=CANDIDATE_TRIANGLES)
+    # The skin is the group most skin landmarks land on; a skin landmark goes on the skin even
+    # where an eyeball lies nearer (the lid corners sit over the globe, a fraction of a mm away).
+    tri_group = target.triangle_group
+    skin_ids = [i for i, k in enumerate(ids) if tpl.landmark_part[k] == SKIN_PART]
+    skin_group = int(np.bincount(tri_group[face[skin_ids]], minlength=len(target.obj.group_names)).argmax())
+    on_skin = np.flatnonzero(tri_group == skin_group)
+    _q, w[skin_ids], f_skin, d[skin_ids] = Surface(P, target.triangles[on_skin]).closest(reg[skin_ids], k=CANDIDATE_TRIANGLES)
+    face[skin_ids] = on_skin[f_skin]
     support_tree = cKDTree(Y)
     margin = _MarginSnap(tpl, Y, P, target, s)
     extremes = _Extremes(P, target, s, R, t, reg[ids.index("g")])
@@ -775,10 +788,6 @@ def prepare_landmarks(mesh_path: Path, unit: str | None = None, up: str | None =
     check_face_region(target, P, landmarks, reg, ids, tpl, mesh_path)
 
     # ---- groups and parts ----
-    tri_group = target.triangle_group
-    skin_ids = [i for i, k in enumerate(ids) if tpl.landmark_part[k] == SKIN_PART]
-    gcount = np.bincount(tri_group[face[skin_ids]], minlength=len(group_names))
-    skin_group = int(gcount.argmax())
     rigid, follow, eye_groups = [], {}, []
     for i, lid in enumerate(ids):
         if tpl.landmark_part[lid] != "eye":
