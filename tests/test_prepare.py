@@ -299,6 +299,7 @@ def _obj_arrays(path):
     ("fin", "non-manifold edge(s) in the face"),
     ("zero", "zero-area triangle(s) in the face"),
     ("two heads", "2 separate head-sized pieces"),
+    ("one eye group", "put each eyeball in an OBJ group of its own"),
 ])
 def test_broken_faces_get_clear_errors(remeshed, tmp_path, fault, expect):
     path, R, truth = remeshed
@@ -311,6 +312,8 @@ def test_broken_faces_get_clear_errors(remeshed, tmp_path, fault, expect):
         text += f"v {' '.join(f'{x:.6f}' for x in P[near[0]] + [0.3, 0.3, 0.3])}\nf {near[0] + 1} {near[1] + 1} {n + 1}\n"
     elif fault == "zero":  # a triangle with a doubled corner
         text += f"v {' '.join(f'{x:.6f}' for x in P[near[0]])}\nf {near[0] + 1} {n + 1} {near[1] + 1}\n"
+    elif fault == "one eye group":  # both eyeballs in one group, as many heads ship them
+        text = text.replace("g eye_l", "g eyes").replace("g eye_r", "g eyes")
     else:  # the head again, 40 cm to the side, in a group of its own
         text += "\n".join(f"v {x + 40:.6f} {y:.6f} {z:.6f}" for x, y, z in P) + "\ng other\n"
         text += "\n".join(f"f {a + n + 1} {b + n + 1} {c + n + 1}" for a, b, c in F) + "\n"

@@ -800,6 +800,11 @@ def prepare_landmarks(mesh_path: Path, unit: str | None = None, up: str | None =
             rigid.append(group_names[g])
             follow[group_names[g]] = [lid]
             eye_groups.append(group_names[g])
+        elif follow[group_names[g]][0][-2:] != lid[-2:]:
+            raise CrowdfaceError(
+                f"{mesh_path}: both eyes' landmarks ({follow[group_names[g]][0]} and {lid}) lie on the group "
+                f"'{group_names[g]}': its two eyeballs would move as one, and the distance between the pupils could "
+                "not change; put each eyeball in an OBJ group of its own")
     present = sorted(set(tri_group.tolist()))
     keep = [group_names[g] for g in present if g != skin_group]
     parts: dict[str, list[str]] = {}
