@@ -107,8 +107,8 @@ NONRIGID_STEPS = 4  # closest-point steps per stiffness
 NONRIGID_MAX_MM = 15.0
 # The non-rigid rounds' outlier cut never drops under this: a head of another shape (anny's
 # SOMA wrap, its crown 7 mm off the default's) is then pulled there; with the median's multiple
-# alone (a fraction of a mm once most of the head fits) 30 of its landmarks were left unfitted
-# or unsure, 14 with this floor.
+# alone (a fraction of a mm once most of the head fits) 28 of its landmarks were left unfitted
+# or unsure, 12 with this floor.
 NONRIGID_MIN_CUTOFF_MM = 10.0
 
 # ---- landmark transfer ----
@@ -816,6 +816,11 @@ def prepare_landmarks(mesh_path: Path, unit: str | None = None, up: str | None =
             if g not in eye_groups and any(wd in low for wd in words):
                 parts.setdefault(part, []).append(g)
 
+    # One entry per landmark, its reasons joined (a pupil can be both far from the mesh and on the skin).
+    reasons: dict[str, list[str]] = {}
+    for lid, why in unsure:
+        reasons.setdefault(lid, []).append(why)
+    unsure = [(lid, "; ".join(whys)) for lid, whys in reasons.items()]
     seconds = time.perf_counter() - t0
     rotation = R.T  # file axes -> default frame (R maps default -> file)
     doc = {
