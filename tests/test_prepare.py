@@ -367,3 +367,30 @@ def test_profile_extremes_land_on_the_targets_own_extreme(remeshed, tmp_path):
     out.write_text(json.dumps(prepared.doc))
     got = load_base_mesh(bumped, out).landmark_positions()["prn"] @ R
     assert np.linalg.norm(got - mm[tip]) < 0.5, (got, mm[tip])
+
+
+def test_parts_named_with_flags(remeshed, tmp_path):
+    path, R, truth = remeshed
+    P, _F = _obj_arrays(path)
+    # A small tetrahedron behind the lips in a group whose name says nothing: the mouth's insides.
+    inside = (truth["sto"] + np.array([[0, 0, -8], [4, 0, -12], [-4, 0, -12], [0, 4, -12.0]])) @ R.T / CM
+    n = len(P)
+    text = path.read_text().replace("g eye_l", "g Globe.001").replace("g eye_r", "g Globe.002")
+    text += "".join(f"v {x:.6f} {y:.6f} {z:.6f}\n" for x, y, z in inside) + "g Mouth_inner\n"
+    text += "".join(f"f {n + a} {n + b} {n + c}\n" for a, b, c in ((1, 2, 3), (1, 3, 4), (1, 4, 2), (2, 4, 3)))
+    named = tmp_path / "named.obj"
+    named.write_text(text)
+    out = tmp_path / "lm.json"
+    result = CliRunner().invoke(app, ["base-mesh", "prepare", str(named), "--out", str(out),
+                                      "--part", "teeth=Mouth_inner", "--part", "eye=Globe.002", "--part", "eye=Globe.001"])
+    assert result.exit_code == 0, result.output
+    doc = json.loads(out.read_text())
+    assert doc["parts"]["teeth"] == ["Mouth_inner"]  # its name alone would not have said so
+    assert sorted(doc["parts"]["eye"]) == ["Globe.001", "Globe.002"]
+    assert doc["rigid_follow"] == {"Globe.001": ["p_l"], "Globe.002": ["p_r"]}  # each follows its own pupil
+    assert load_base_mesh(named, out).rigid_parts.keys() == {"Globe.001", "Globe.002"}
+    for bad, says in ((["--part", "eyes=Globe.001"], "the kinds are"), (["--part", "teeth=nosuch"], "no group 'nosuch'"),
+                      (["--part", "teeth"], "give KIND=GROUP"), (["--part", "eye=skin"], "is the skin")):
+        result = CliRunner().invoke(app, ["base-mesh", "prepare", str(named), "--out", str(tmp_path / "x.json"), *bad])
+        assert result.exit_code == 2 and says in result.output, (bad, result.output)
+    assert not (tmp_path / "x.json").exists()

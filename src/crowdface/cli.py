@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import sys
 from pathlib import Path
-from typing import Optional
+from typing import List, Optional
 
 import numpy as np
 import typer
@@ -368,12 +368,22 @@ def base_mesh_prepare(
         skin_group: Optional[str] = typer.Option(None, "--skin-group",
                                                  help="The OBJ group of the head's skin, when the file holds several "
                                                       "head-sized pieces."),
+        part: Optional[List[str]] = typer.Option(None, "--part",
+                                                 help="KIND=GROUP: what an OBJ group is (eye, teeth, tongue, "
+                                                      "lashes), where its name and the fit do not say; repeat it."),
 ) -> None:
     """Find every landmark on MESH by fitting the default head to it; write them as a landmark
     file, and a check picture beside it (OUT with .png)."""
     from crowdface.geometry.register import RESIDUAL_UNSURE_MM, prepare_landmarks, write_prepared
 
-    prepared = prepare_landmarks(mesh, unit=unit, up=up, front=front, hints_path=hints, skin_group=skin_group)
+    named: dict[str, list[str]] = {}
+    for item in part or []:
+        kind, sep, group = item.partition("=")
+        if not sep or not kind or not group:
+            raise CrowdfaceError(f"--part {item!r}: give KIND=GROUP, e.g. --part teeth=Mouth")
+        named.setdefault(kind, []).append(group)
+    prepared = prepare_landmarks(mesh, unit=unit, up=up, front=front, hints_path=hints, skin_group=skin_group,
+                                 named_parts=named)
     notes = prepared.notes + write_prepared(prepared, mesh, out, aligned_obj)
     typer.echo(f"unit: {prepared.unit} ({prepared.unit_how}); head {prepared.scale:.3f} x the default's size; "
                f"fit RMS {prepared.rms_mm:.2f} mm; {prepared.seconds:.1f} s")

@@ -626,13 +626,16 @@ class _MarginSnap:
 
 
 def prepare_landmarks(mesh_path: Path, unit: str | None = None, up: str | None = None, front: str | None = None,
-                      hints_path: Path | None = None, skin_group: str | None = None) -> Prepared:
+                      hints_path: Path | None = None, skin_group: str | None = None,
+                      named_parts: dict[str, list[str]] | None = None) -> Prepared:
     """Register the default head to `mesh_path` and build its landmark file (see the module doc).
 
     `hints_path` (read_hints) places some landmarks by hand: three or more give the similarity
     alignment (Umeyama) instead of the rotation search; every hint pulls its landmark in the
     non-rigid fit (HINT_WEIGHT) and is written where it was given. `skin_group` names the OBJ
-    group to fit when the file holds several head-sized pieces."""
+    group to fit when the file holds several head-sized pieces. `named_parts` (kind -> OBJ groups,
+    kinds NAMED_PART_KINDS) says what a group is where the fit and its name cannot: a named
+    eyeball follows the pupil nearer to it."""
     t0 = time.perf_counter()
     mesh_path = Path(mesh_path)
     target = read_target(mesh_path)
@@ -815,6 +818,9 @@ def prepare_landmarks(mesh_path: Path, unit: str | None = None, up: str | None =
         for part, words in (("lashes", ("lash",)), ("teeth", ("teeth", "tooth")), ("tongue", ("tongue",))):
             if g not in eye_groups and any(wd in low for wd in words):
                 parts.setdefault(part, []).append(g)
+    if named_parts:
+        pupils = {k: reg[ids.index(k)] for k in ids if tpl.landmark_part[k] == "eye"}
+        _name_parts(named_parts, target, P, skin_group, pupils, parts, rigid, follow, keep, mesh_path)
 
     # One entry per landmark, its reasons joined (a pupil can be both far from the mesh and on the skin).
     reasons: dict[str, list[str]] = {}
@@ -846,6 +852,45 @@ def prepare_landmarks(mesh_path: Path, unit: str | None = None, up: str | None =
         "landmarks": landmarks,
     }
     return Prepared(doc, unsure, unit, unit_how, rotation, float(s), rms, residual, seconds, notes, tuple(given))
+
+
+NAMED_PART_KINDS = ("eye", "teeth", "tongue", "lashes")
+
+
+def _name_parts(named: dict[str, list[str]], target: Target, P: np.ndarray, skin_group: int, pupils: dict,
+                parts: dict, rigid: list, follow: dict, keep: list, mesh_path: Path) -> None:
+    """Groups the user named with --part, in place of what was found for them."""
+    names = target.obj.group_names
+    for kind, groups in named.items():
+        if kind not in NAMED_PART_KINDS:
+            raise CrowdfaceError(f"--part {kind}=...: the kinds are {', '.join(NAMED_PART_KINDS)}")
+        for g in groups:
+            if g not in names or not (target.triangle_group == names.index(g)).any():
+                raise CrowdfaceError(f"--part {kind}={g}: {mesh_path} has no group {g!r} with faces (it has "
+                                     f"{', '.join(names)})")
+            if names.index(g) == skin_group:
+                raise CrowdfaceError(f"--part {kind}={g}: {g!r} is the skin the landmarks lie on")
+    for kind, groups in named.items():
+        for g in groups:
+            for found in parts.values():
+                if g in found:
+                    found.remove(g)
+            if g in rigid:
+                rigid.remove(g)
+                follow.pop(g)
+            if g not in keep:
+                keep.append(g)
+            if kind == "eye":
+                centre = P[np.unique(target.triangles[target.triangle_group == names.index(g)])].mean(0)
+                lid = min(pupils, key=lambda k: np.linalg.norm(pupils[k] - centre))
+                if any(lid in leaders for leaders in follow.values()):
+                    raise CrowdfaceError(f"--part eye={g}: the eyeball nearest {lid} is already "
+                                         f"{next(h for h, ls in follow.items() if lid in ls)!r}; name one per eye")
+                rigid.append(g)
+                follow[g] = [lid]
+            parts.setdefault(kind, []).append(g)
+    for kind in [k for k, v in parts.items() if not v]:
+        del parts[kind]
 
 
 def _support(entry: dict) -> set[int]:
