@@ -394,3 +394,50 @@ def test_parts_named_with_flags(remeshed, tmp_path):
         result = CliRunner().invoke(app, ["base-mesh", "prepare", str(named), "--out", str(tmp_path / "x.json"), *bad])
         assert result.exit_code == 2 and says in result.output, (bad, result.output)
     assert not (tmp_path / "x.json").exists()
+
+
+@pytest.mark.parametrize("args, says", [
+    (["--aligned-obj", "{mesh}"], "are the same file"),
+    (["--out-is-mesh"], "are the same file"),
+    (["--out", "{tmp}/lm.png"], "the landmark file is JSON"),
+    (["--up", "y", "--front", "+z"], "degrees from those axes"),  # the file is turned 25/-40/10 degrees
+    (["--up", "", "--front", "z"], "--up/--front take"),
+    (["--unit", "m"], "--unit m: the mesh would then be"),
+])
+def test_outputs_that_would_overwrite_and_wrong_flags_are_refused(remeshed, tmp_path, args, says):
+    path, _R, _truth = remeshed
+    mesh = tmp_path / "head.obj"
+    mesh.write_bytes(path.read_bytes())
+    before = mesh.read_bytes()
+    out = ["--out", str(mesh)] if args == ["--out-is-mesh"] else ["--out", str(tmp_path / "lm.json")]
+    args = [] if args == ["--out-is-mesh"] else [a.format(mesh=mesh, tmp=tmp_path) for a in args]
+    result = CliRunner().invoke(app, ["base-mesh", "prepare", str(mesh), *out, *args])
+    assert result.exit_code == 2, result.output
+    assert says in result.output and "Traceback" not in result.output
+    assert mesh.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["head.obj"]
+
+
+@pytest.mark.parametrize("hint, says", [
+    ({"prn": "30 mm in front"}, "landmarks.prn lies 30.0 mm from the mesh's surface"),
+    ({"prn": "tip", "sn": "tip", "gn": "tip"}, "cannot give the head's rotation"),
+])
+def test_hints_off_the_skin_or_bunched_are_refused(remeshed, tmp_path, hint, says):
+    path, R, truth = remeshed
+    forward = np.array([0, 0, 30.0])
+    points = {k: (truth["prn"] + (forward if v == "30 mm in front" else 0)) @ R.T / CM for k, v in hint.items()}
+    hints = tmp_path / "hints.json"
+    hints.write_text(json.dumps({"landmarks": {k: v.tolist() for k, v in points.items()}}))
+    result = CliRunner().invoke(app, ["base-mesh", "prepare", str(path), "--out", str(tmp_path / "lm.json"),
+                                      "--hints", str(hints)])
+    assert result.exit_code == 2 and says in result.output, result.output
+    assert not (tmp_path / "lm.json").exists()
+
+
+def test_the_unit_follows_the_shape_of_a_head_or_a_body():
+    from crowdface.geometry.register import detect_unit
+
+    assert detect_unit(np.array([0.62, 1.75, 0.33]))[0] == "m"  # a body, not a 175 mm head in dm
+    assert detect_unit(np.array([1.6, 2.3, 2.0]))[0] == "dm"  # a head in dm
+    assert detect_unit(np.array([16.0, 23.0, 20.0]))[0] == "cm"
+    assert detect_unit(np.array([620.0, 1750.0, 330.0]))[0] == "mm"

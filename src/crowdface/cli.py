@@ -374,7 +374,9 @@ def base_mesh_prepare(
 ) -> None:
     """Find every landmark on MESH by fitting the default head to it; write them as a landmark
     file, and a check picture beside it (OUT with .png)."""
-    from crowdface.geometry.register import RESIDUAL_UNSURE_MM, prepare_landmarks, write_prepared
+    from crowdface.geometry.register import RESIDUAL_UNSURE_MM, check_output_paths, prepare_landmarks, write_prepared
+
+    check_output_paths(mesh, out, aligned_obj, hints)
 
     named: dict[str, list[str]] = {}
     for item in part or []:

@@ -25,6 +25,14 @@ class ObjMesh:
     group_names: list[str] = field(default_factory=list)
 
 
+def _index(number: int, count_so_far: int, token: str) -> int:
+    """A 0-based index from an OBJ index: 1-based, or negative counting back from the last
+    element read so far (the OBJ spec's relative indices)."""
+    if number == 0:
+        raise ValueError(f"index 0 in {token!r}: OBJ indices start at 1")
+    return number - 1 if number > 0 else count_so_far + number
+
+
 def read_obj(path: Path) -> ObjMesh:
     path = Path(path)
     try:
@@ -54,9 +62,9 @@ def read_obj(path: Path) -> ObjMesh:
                 vi, ti = [], []
                 for token in parts[1:]:
                     fields = token.split("/")
-                    vi.append(int(fields[0]) - 1)
+                    vi.append(_index(int(fields[0]), len(positions), token))
                     if len(fields) > 1 and fields[1]:
-                        ti.append(int(fields[1]) - 1)
+                        ti.append(_index(int(fields[1]), len(uvs), token))
                 if len(vi) < 3:
                     raise ValueError("face with fewer than 3 vertices")
                 faces.append(np.asarray(vi, dtype=np.int64))
@@ -76,7 +84,8 @@ def read_obj(path: Path) -> ObjMesh:
     n = len(pos)
     for f in faces:
         if f.min() < 0 or f.max() >= n:
-            raise CrowdfaceError(f"{path}: a face refers to vertex {int(f.max()) + 1}, but the file has {n}")
+            bad = int(f.min()) if f.min() < 0 else int(f.max())
+            raise CrowdfaceError(f"{path}: a face refers to vertex {bad + 1}, but the file has {n}")
     names = [None] * len(group_ids)
     for name, gid in group_ids.items():
         names[gid] = name

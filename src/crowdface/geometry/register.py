@@ -56,6 +56,9 @@ UNITS_MM = {"mm": 1.0, "cm": 10.0, "dm": 100.0, "m": 1000.0}  # dm: MakeHuman's 
 HEAD_MIN_MM, HEAD_MAX_MM = 170.0, 700.0
 # A whole standing adult, stature with arms or an A-pose's span: 1.0-2.3 m.
 BODY_MM = (1000.0, 2300.0)
+# A body's bounding box is flat (its depth about a fifth of its height: anny's bodies 0.16-0.26),
+# a head's or a bust's is not (the default head 0.65, with shoulders about 0.5).
+BODY_SHAPE_RATIO = 0.35
 # A body is cut to its top this far down from the crown: the head and neck, not the shoulders
 # (the default head's template reaches NECK_BELOW_GN_MM under gnathion, 262 mm under the vertex).
 HEAD_CROP_MM = 300.0
@@ -80,6 +83,7 @@ SEARCH_SAMPLES = 300
 SEARCH_KEEP = 6
 SEARCH_CAP_MM = 10.0
 SEARCH_TILT_DEG = 30.0  # with --up/--front, how far the head may still lean in the file
+FLAGS_SLACK_DEG = 15.0  # ICP may turn a start this much further; past that the flags were wrong
 RIGID_SEARCH_STEPS = 10  # ICP steps per kept start at its fixed scale
 RIGID_REFINE_STEPS = 40  # then with the scale free
 RIGID_MIN_CUTOFF_MM = 1.0  # the outlier cutoff never drops under this (a perfect fit's median is ~0)
@@ -159,7 +163,6 @@ SNAP_NEAR_MM = 0.5
 FISSURE_DETOUR = 3.0
 FISSURE_SLACK_MM = 1.0
 # A target's vertex positions must differ by more than this (in mm) to count as a mesh.
-DEGENERATE_EXTENT_MM = 1e-6
 # A triangle with under this share of the largest's area is degenerate (its corners on a line
 # or doubled): it has no normal, so no flip or lid slide can be judged on it.
 DEGENERATE_AREA_FRACTION = 1e-12
@@ -193,6 +196,33 @@ class Prepared:
     seconds: float
     notes: list[str] = field(default_factory=list)
     hinted: tuple[str, ...] = ()  # landmarks placed where the hints file put them
+
+
+# A hint is a point clicked on the skin: one farther than this from the mesh's surface is a typo
+# or another unit. Three or more hints whose spread is under HINT_MIN_SPREAD_MM (RMS about their
+# centre), or that lie on one line, cannot give a rotation.
+HINT_MAX_OFF_MM = 5.0
+HINT_MIN_SPREAD_MM = 10.0
+
+
+def check_hints(hints: dict[str, np.ndarray], surface: "Surface", path: Path | None) -> None:
+    if not hints:
+        return
+    ids = list(hints)
+    points = np.array([hints[k] for k in ids])
+    _q, _w, _f, d = surface.closest(points, k=CANDIDATE_TRIANGLES)
+    for k, dist in zip(ids, d):
+        if not dist <= HINT_MAX_OFF_MM:
+            raise CrowdfaceError(f"--hints {path}: landmarks.{k} lies {dist:.1f} mm from the mesh's surface (over "
+                                 f"{HINT_MAX_OFF_MM:.0f} mm): hints are points on the skin, in the OBJ's units and axes")
+    if len(ids) >= 3:
+        centred = points - points.mean(0)
+        spread = np.sqrt((centred ** 2).sum(1).mean())
+        rank = np.linalg.matrix_rank(centred, tol=HINT_MIN_SPREAD_MM / 10)
+        if spread < HINT_MIN_SPREAD_MM or rank < 2:
+            raise CrowdfaceError(f"--hints {path}: the {len(ids)} hints lie {'on one line' if rank < 2 else 'too close together'} "
+                                 f"(spread {spread:.1f} mm): they cannot give the head's rotation; hint landmarks "
+                                 "round the face (both inner canthi, pronasale, gnathion)")
 
 
 def read_hints(path: Path, n_vertices: int, known: set[str]) -> dict[str, np.ndarray | int]:
@@ -415,16 +445,22 @@ def read_target(path: Path) -> Target:
     P = obj.positions
     area = np.linalg.norm(np.cross(P[tris[:, 1]] - P[tris[:, 0]], P[tris[:, 2]] - P[tris[:, 0]]), axis=1)
     extent = float((P.max(0) - P.min(0)).max())
-    if extent <= 0 or not (area > area.max() * 1e-12).any() or area.max() == 0:
+    if extent <= 0 or area.max() == 0:
         raise CrowdfaceError(f"{path}: the mesh is degenerate (all its triangles have zero area); "
                              "nothing to fit a head to")
     good = area > DEGENERATE_AREA_FRACTION * max(area.max(), 1e-300)
     return Target(obj, tris[good], groups[good], tris[~good])
 
 
-def detect_unit(extent: float) -> tuple[str, str]:
-    """The unit that makes `extent` (the largest bounding-box side, file units) a head, else a body."""
-    for kind, (lo, hi) in (("head", (HEAD_MIN_MM, HEAD_MAX_MM)), ("whole body", BODY_MM)):
+def detect_unit(sides: np.ndarray) -> tuple[str, str]:
+    """The unit that makes the bounding box's sides (file units) a head, or a body when its shape
+    is a body's (BODY_SHAPE_RATIO): the size ranges alone overlap across units (a 1.8 m body in
+    m reads as a 180 mm head in dm)."""
+    extent = float(max(sides))
+    body = min(sides) / max(extent, 1e-300) < BODY_SHAPE_RATIO
+    kinds = (("whole body", BODY_MM), ("head", (HEAD_MIN_MM, HEAD_MAX_MM))) if body else \
+        (("head", (HEAD_MIN_MM, HEAD_MAX_MM)), ("whole body", BODY_MM))
+    for kind, (lo, hi) in kinds:
         for unit in ("mm", "cm", "m", "dm"):
             size = extent * UNITS_MM[unit]
             if lo <= size <= hi:
@@ -440,7 +476,7 @@ def frame_from_flags(up: str | None, front: str | None) -> np.ndarray | None:
         return None
     if up is None or front is None:
         raise CrowdfaceError("--up and --front go together (for example --up y --front +z)")
-    key = lambda s: s if s[0] in "+-" else "+" + s  # noqa: E731
+    key = lambda s: s if s[:1] in ("+", "-") else "+" + s  # noqa: E731
     try:
         (ua, us), (fa, fs) = AXES[key(up.lower())], AXES[key(front.lower())]
     except KeyError:
@@ -511,7 +547,7 @@ def _rigid_icp(src: np.ndarray, surface: Surface, s: float, R: np.ndarray, t: np
     return s, R, t, float(np.sqrt(np.mean(d[kept] ** 2))), float(kept.mean())
 
 
-def _nonrigid(tpl: Template, surface: Surface, X: np.ndarray, notes: list[str], hints: dict | None = None):
+def _nonrigid(tpl: Template, surface: Surface, X: np.ndarray, hints: dict | None = None):
     """Laplacian-regularised closest-point registration of template positions X (mm, target
     frame); each hint (id -> mm point) pulls its landmark's template point there."""
     n = len(X)
@@ -640,12 +676,19 @@ def prepare_landmarks(mesh_path: Path, unit: str | None = None, up: str | None =
     mesh_path = Path(mesh_path)
     target = read_target(mesh_path)
     P_file = target.obj.positions
-    extent = float((P_file.max(0) - P_file.min(0)).max())
+    used = P_file[np.unique(target.triangles)]  # a vertex no face uses says nothing of the size
+    sides = used.max(0) - used.min(0)
+    extent = float(sides.max())
     if unit is None:
-        unit, unit_how = detect_unit(extent)
+        unit, unit_how = detect_unit(sides)
     else:
         if unit not in UNITS_MM:
             raise CrowdfaceError(f"--unit takes {', '.join(UNITS_MM)}, got {unit!r}")
+        size = extent * UNITS_MM[unit]
+        if not (HEAD_MIN_MM <= size <= HEAD_MAX_MM or BODY_MM[0] <= size <= BODY_MM[1]):
+            raise CrowdfaceError(f"--unit {unit}: the mesh would then be {size:.0f} mm across, neither a head "
+                                 f"({HEAD_MIN_MM:.0f}-{HEAD_MAX_MM:.0f} mm) nor a body ({BODY_MM[0]:.0f}-"
+                                 f"{BODY_MM[1]:.0f} mm)")
         unit_how = "given with --unit"
     mm = UNITS_MM[unit]
     P = P_file * mm
@@ -654,6 +697,7 @@ def prepare_landmarks(mesh_path: Path, unit: str | None = None, up: str | None =
     tpl = default_template()
     given = read_hints(hints_path, len(P), set(tpl.landmarks)) if hints_path is not None else {}
     hints = {k: (P[v] if isinstance(v, int) else v * mm) for k, v in given.items()}  # mm, file frame
+    check_hints(hints, Surface(P, target.triangles), hints_path)
     rng = np.random.default_rng(RIGID_SEED)
     sample = rng.choice(len(tpl.positions), size=min(RIGID_SAMPLES, len(tpl.positions)), replace=False)
     src = tpl.positions[sample]
@@ -673,7 +717,7 @@ def prepare_landmarks(mesh_path: Path, unit: str | None = None, up: str | None =
                                  "name the head's group with --skin-group, or keep one head in the file")
         tris = target.triangles
     candidates = []  # (surface triangles, start rotations)
-    if extent * mm > HEAD_MAX_MM:
+    if extent * mm > HEAD_MAX_MM and (skin_group is None or np.ptp(P[np.unique(tris)], 0).max() > HEAD_MAX_MM):
         if flags_frame is not None:
             ups = [flags_frame[1]]
         else:  # a body's longest principal axis is its height; the head is at one end or the other
@@ -682,7 +726,7 @@ def prepare_landmarks(mesh_path: Path, unit: str | None = None, up: str | None =
             ups = [axis, -axis]
         for u in ups:
             h = P @ u
-            keep = (h[tris] > h.max() - HEAD_CROP_MM).all(1)
+            keep = (h[tris] > h[tris].max() - HEAD_CROP_MM).all(1)
             if keep.sum() >= 4:
                 candidates.append(tris[keep])
         notes.append(f"the mesh is a whole body ({extent * mm:.0f} mm): fitted to its top {HEAD_CROP_MM:.0f} mm")
@@ -718,7 +762,13 @@ def prepare_landmarks(mesh_path: Path, unit: str | None = None, up: str | None =
             score = fit[3] / max(fit[4], 1e-9) if SCALE_RANGE[0] <= fit[0] <= SCALE_RANGE[1] else np.inf
             if best is None or score < best[0]:
                 best = (score, fit, surface, ctris)
+    if best is None:
+        raise CrowdfaceError(f"{mesh_path}: no face found: nothing of the mesh is left to fit a head to")
     _score, (s, R, t, rms_rigid, share), surface, ctris = best
+    if flags_frame is not None and rotation_angle_deg(R.T @ flags_frame.T) > SEARCH_TILT_DEG + FLAGS_SLACK_DEG:
+        raise CrowdfaceError(f"--up {up} --front {front}: the best fit of the head is "
+                             f"{rotation_angle_deg(R.T @ flags_frame.T):.0f} degrees from those axes; are they the file's? "
+                             "(leave both out to have them found)")
     # s maps default-head mm to target mm; the head's size relative to the default is s.
     if not SCALE_RANGE[0] <= s <= SCALE_RANGE[1]:
         raise CrowdfaceError(
@@ -726,7 +776,7 @@ def prepare_landmarks(mesh_path: Path, unit: str | None = None, up: str | None =
             f"(in {unit}); is it a head, and in {unit}? (--unit)")
 
     X = s * tpl.positions @ R.T + t  # template in the target's mm frame
-    Y, ok, rms = _nonrigid(tpl, surface, X, notes, hints)
+    Y, ok, rms = _nonrigid(tpl, surface, X, hints)
     if ok.mean() < FACE_MIN_MATCHED or rms_rigid > FACE_MAX_RMS_MM:
         raise CrowdfaceError(
             f"{mesh_path}: no face found: after the best fit only {ok.mean():.0%} of the default head lies on the "
@@ -741,9 +791,12 @@ def prepare_landmarks(mesh_path: Path, unit: str | None = None, up: str | None =
     # where an eyeball lies nearer (the lid corners sit over the globe, a fraction of a mm away).
     tri_group = target.triangle_group
     skin_ids = [i for i, k in enumerate(ids) if tpl.landmark_part[k] == SKIN_PART]
-    skin_group = int(np.bincount(tri_group[face[skin_ids]], minlength=len(target.obj.group_names)).argmax())
+    skin_index = (target.obj.group_names.index(skin_group) if skin_group is not None
+                  else int(np.bincount(tri_group[face[skin_ids]], minlength=len(target.obj.group_names)).argmax()))
+    skin_group = skin_index  # from here the group's index
     on_skin = np.flatnonzero(tri_group == skin_group)
-    _q, w[skin_ids], f_skin, d[skin_ids] = Surface(P, target.triangles[on_skin]).closest(reg[skin_ids], k=CANDIDATE_TRIANGLES)
+    skin_surface = Surface(P, target.triangles[on_skin])
+    _q, w[skin_ids], f_skin, d[skin_ids] = skin_surface.closest(reg[skin_ids], k=CANDIDATE_TRIANGLES)
     face[skin_ids] = on_skin[f_skin]
     support_tree = cKDTree(Y)
     margin = _MarginSnap(tpl, Y, P, target, s)
@@ -766,7 +819,7 @@ def prepare_landmarks(mesh_path: Path, unit: str | None = None, up: str | None =
                  "how": f"registered from the default head ({tpl.how.get(lid, '')}); "
                         f"{d[i]:.2f} mm to the surface"}
         if lid in given:
-            entry = hinted_entry(given[lid], hints[lid], full)
+            entry = hinted_entry(given[lid], hints[lid], skin_surface if tpl.landmark_part[lid] == SKIN_PART else full)
             why = []
         elif lid in EXTREMES and (v := extremes.refine(lid, reg[i], int(target.triangle_group[face[i]]))):
             v, gain, moved = v
@@ -1002,42 +1055,74 @@ def write_check_picture(prepared: Prepared, mesh_path: Path, path: Path) -> None
     render_landmark_check(P, target.triangles, points, kinds, path)
 
 
+def check_output_paths(mesh_path: Path, out: Path, aligned_obj: Path | None, hints_path: Path | None) -> None:
+    """Refuse outputs that would overwrite the input, the hints or each other (before any work)."""
+    if Path(out).suffix.lower() == ".png":
+        raise CrowdfaceError(f"--out {out}: the landmark file is JSON; its check picture is written beside it as .png")
+    named = {"the mesh": mesh_path, "--out": out, "the check picture": check_picture_path(out)}
+    if aligned_obj is not None:
+        named["--aligned-obj"] = aligned_obj
+    if hints_path is not None:
+        named["--hints"] = hints_path
+    seen: dict[Path, str] = {}
+    for what, path in named.items():
+        resolved = Path(path).resolve()
+        if resolved in seen:
+            raise CrowdfaceError(f"{what} and {seen[resolved]} are the same file ({path}): nothing written")
+        seen[resolved] = what
+    for what in ("--out", "--aligned-obj"):
+        if what in named and Path(named[what]).is_dir():
+            raise CrowdfaceError(f"{what} {named[what]} is a folder: name the file to write")
+
+
 def write_prepared(prepared: Prepared, mesh_path: Path, out: Path, aligned_obj: Path | None = None) -> list[str]:
-    """Write the landmark file (and the turned OBJ) and its check picture beside it
-    (check_picture_path), atomically; returns notes for the user.
+    """Write the landmark file, its check picture beside it (check_picture_path) and the turned
+    OBJ: all of them or none (each is staged beside its place, then all are moved in); returns
+    notes for the user.
 
     The landmark file says Y up, Z forward, as every landmark file does. If the target's own axes
     are not those, the landmarks still index its vertices, but crowdface measures along Y and Z:
     so the turned copy is what `generate --base-mesh` needs (the file then names it)."""
+    import os
+
     from crowdface.anthropometry.measurements import load_measurement_set
     from crowdface.atomic import atomic_write_text
     from crowdface.geometry.basemesh import measure_base_mesh
 
+    check_output_paths(mesh_path, out, aligned_obj, None)
+    out, picture = Path(out), check_picture_path(out)
+    finals = [out, picture] + ([Path(aligned_obj)] if aligned_obj is not None else [])
+    staged = {final: final.with_name(f".{final.name}.staged") for final in finals}
     notes = []
     doc = dict(prepared.doc)
     angle = rotation_angle_deg(prepared.rotation)
-    mesh_for_file = Path(mesh_path)
-    if aligned_obj is not None:
-        atomic_write_text(aligned_obj, turned_obj_text(mesh_path, prepared.rotation))
-        mesh_for_file = Path(aligned_obj)
-        doc["mesh"] = mesh_for_file.name
-        notes.append(f"wrote {aligned_obj}: the mesh turned {angle:.1f} degrees into Y up, Z forward "
-                     "(same vertices, order and faces); use it with --base-mesh")
-    elif angle > ALIGNED_TOLERANCE_DEG:
-        notes.append(f"the mesh's axes are {angle:.1f} degrees from Y up, Z forward: measurements on it would be "
-                     "taken along the wrong axes; write a turned copy with --aligned-obj and use that with "
-                     "--base-mesh")
-    atomic_write_text(out, json.dumps(doc, indent=1) + "\n")
-    picture = check_picture_path(out)
-    write_check_picture(prepared, mesh_path, picture)
-    notes.append(f"wrote {picture}: look at it before you trust the landmarks")
-    if aligned_obj is not None or angle <= ALIGNED_TOLERANCE_DEG:
-        # The base mesh's own values, as the default's file records them.
-        try:
-            values = measure_base_mesh(load_base_mesh(mesh_for_file, out), load_measurement_set())
-        except CrowdfaceError as exc:
-            notes.append(f"could not measure the prepared mesh: {exc}")
-        else:
-            doc["base_measurements_mm"] = {k: round(v, 3) for k, v in values.items()}
-            atomic_write_text(out, json.dumps(doc, indent=1) + "\n")
+    try:
+        mesh_for_file = Path(mesh_path)
+        if aligned_obj is not None:
+            atomic_write_text(staged[Path(aligned_obj)], turned_obj_text(mesh_path, prepared.rotation))
+            mesh_for_file = staged[Path(aligned_obj)]
+            doc["mesh"] = Path(aligned_obj).name
+            notes.append(f"wrote {aligned_obj}: the mesh turned {angle:.1f} degrees into Y up, Z forward "
+                         "(same vertices, order and faces); use it with --base-mesh")
+        elif angle > ALIGNED_TOLERANCE_DEG:
+            notes.append(f"the mesh's axes are {angle:.1f} degrees from Y up, Z forward: measurements on it would "
+                         "be taken along the wrong axes; write a turned copy with --aligned-obj and use that with "
+                         "--base-mesh")
+        atomic_write_text(staged[out], json.dumps(doc, indent=1) + "\n")
+        write_check_picture(prepared, mesh_path, staged[picture])
+        notes.append(f"wrote {picture}: look at it before you trust the landmarks")
+        if aligned_obj is not None or angle <= ALIGNED_TOLERANCE_DEG:
+            # The base mesh's own values, as the default's file records them.
+            try:
+                values = measure_base_mesh(load_base_mesh(mesh_for_file, staged[out]), load_measurement_set())
+            except CrowdfaceError as exc:
+                notes.append(f"could not measure the prepared mesh: {exc}")
+            else:
+                doc["base_measurements_mm"] = {k: round(v, 3) for k, v in values.items()}
+                atomic_write_text(staged[out], json.dumps(doc, indent=1) + "\n")
+        for final in finals:
+            os.replace(staged[final], final)
+    finally:
+        for stage in staged.values():
+            stage.unlink(missing_ok=True)
     return notes
