@@ -210,7 +210,13 @@ def check_hints(hints: dict[str, np.ndarray], surface: "Surface", path: Path | N
         return
     ids = list(hints)
     points = np.array([hints[k] for k in ids])
-    _q, _w, _f, d = surface.closest(points, k=CANDIDATE_TRIANGLES)
+    lo, hi = surface.positions.min(0), surface.positions.max(0)
+    # Far outside the mesh's box the distance is the box's (a point at 1e300 overflows the search).
+    outside = np.linalg.norm(np.maximum(np.maximum(lo - points, points - hi), 0) / 1e3, axis=1) * 1e3
+    far = outside > HINT_MAX_OFF_MM
+    d = np.where(far, outside, 0.0)
+    if (~far).any():
+        d[~far] = surface.closest(points[~far], k=CANDIDATE_TRIANGLES)[3]
     for k, dist in zip(ids, d):
         if not dist <= HINT_MAX_OFF_MM:
             raise CrowdfaceError(f"--hints {path}: landmarks.{k} lies {dist:.1f} mm from the mesh's surface (over "
