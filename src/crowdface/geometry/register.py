@@ -45,7 +45,8 @@ from scipy.spatial.transform import Rotation
 
 from crowdface.errors import CrowdfaceError
 from crowdface.geometry.basemesh import LANDMARK_FORMAT, SKIN_PART, load_base_mesh
-from crowdface.geometry.mesh import fan_triangulate
+from crowdface.geometry.mesh import fan_triangulate, triangle_normals, vertex_normal_sum
+from crowdface.geometry.mesh import unit as unit_vectors  # "unit" here is a length unit
 from crowdface.geometry.objfile import ObjMesh, read_obj
 
 # ---- units ----
@@ -162,7 +163,6 @@ SNAP_NEAR_MM = 0.5
 # along the default head's surface: its edge bridges a gap the default's skin goes around.
 FISSURE_DETOUR = 3.0
 FISSURE_SLACK_MM = 1.0
-# A target's vertex positions must differ by more than this (in mm) to count as a mesh.
 # A triangle with under this share of the largest's area is degenerate (its corners on a line
 # or doubled): it has no normal, so no flip or lid slide can be judged on it.
 DEGENERATE_AREA_FRACTION = 1e-12
@@ -309,10 +309,8 @@ class Surface:
 
     def __init__(self, positions: np.ndarray, triangles: np.ndarray):
         self.positions, self.triangles = positions, triangles
-        corners = positions[triangles]
-        self.centroids = corners.mean(1)
-        n = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
-        self.normals = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+        self.centroids = positions[triangles].mean(1)
+        self.normals = unit_vectors(triangle_normals(positions, triangles))
         self.tree = cKDTree(self.centroids)
 
     def closest(self, points: np.ndarray, k: int = 8):
@@ -330,15 +328,6 @@ class Surface:
         return q[rows], w[rows], face, d[np.arange(len(points)), best]
 
 
-def vertex_normals(positions: np.ndarray, triangles: np.ndarray) -> np.ndarray:
-    n = np.cross(positions[triangles[:, 1]] - positions[triangles[:, 0]],
-                 positions[triangles[:, 2]] - positions[triangles[:, 0]])
-    out = np.zeros_like(positions)
-    for k in range(3):
-        np.add.at(out, triangles[:, k], n)
-    return out / np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-300)
-
-
 def umeyama(src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None = None):
     """Similarity (s, R, t) minimising sum w |s R src + t - dst|^2 (Umeyama 1991)."""
     w = np.ones(len(src)) if weights is None else weights
@@ -354,17 +343,6 @@ def umeyama(src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None = None)
     var = w @ (xs ** 2).sum(1)
     s = float((sig * d).sum() / var)
     return s, rot, mu_d - s * rot @ mu_s
-
-
-def proper_signed_permutations() -> list[np.ndarray]:
-    out = []
-    for perm in itertools.permutations(range(3)):
-        for signs in itertools.product((1.0, -1.0), repeat=3):
-            m = np.zeros((3, 3))
-            m[np.arange(3), perm] = signs
-            if np.linalg.det(m) > 0:
-                out.append(m)
-    return out  # 24
 
 
 # --------------------------------------------------------------------------- the default head
@@ -566,13 +544,14 @@ def _nonrigid(tpl: Template, surface: Surface, X: np.ndarray, hints: dict | None
                       shape=(len(ids), n))
     HtH = (HINT_WEIGHT * H.T @ H).tocsc()
     pull = HINT_WEIGHT * H.T @ (np.array([hints[k] for k in ids]).reshape(-1, 3) - H @ X)
+    corner_sum = vertex_normal_sum(tpl.triangles, n)
     ok = np.zeros(n, bool)
     D = np.zeros_like(X)
     for alpha in STIFFNESS_SCHEDULE:
         for _ in range(NONRIGID_STEPS):
             Y = X + D
             q, _w, face, d = surface.closest(Y, k=8)
-            nrm = vertex_normals(Y, tpl.triangles)
+            nrm = unit_vectors(corner_sum @ triangle_normals(Y, tpl.triangles))
             cos = np.abs(np.einsum("ij,ij->i", nrm, surface.normals[face]))
             ok = ((d < NONRIGID_MAX_MM) & (d < max(OUTLIER_MEDIAN_FACTOR * np.median(d), NONRIGID_MIN_CUTOFF_MM))
                   & (cos > NORMAL_COS_MIN))
@@ -586,6 +565,15 @@ def _nonrigid(tpl: Template, surface: Surface, X: np.ndarray, hints: dict | None
     return Y, ok, rms
 
 
+def _group_vertex_tree(cache: dict, target: Target, points: np.ndarray, group: int) -> tuple[cKDTree, np.ndarray]:
+    """A KD-tree of `points` at the vertices of OBJ group `group`'s triangles, and those vertices
+    (built once per group into `cache`)."""
+    if group not in cache:
+        verts = np.unique(target.triangles[target.triangle_group == group])
+        cache[group] = (cKDTree(points[verts]), verts)
+    return cache[group]
+
+
 class _Extremes:
     """Landmarks defined as extremes (EXTREMES) put on the target's own extreme vertex near their
     registered point, when the fit left them clearly short of it (EXTREME_MIN_GAIN_MM)."""
@@ -597,10 +585,7 @@ class _Extremes:
         self.groups: dict[int, tuple[cKDTree, np.ndarray]] = {}
 
     def refine(self, lid: str, point: np.ndarray, group: int) -> tuple[int, float, float] | None:
-        if group not in self.groups:
-            verts = np.unique(self.target.triangles[self.target.triangle_group == group])
-            self.groups[group] = (cKDTree(self.Pd[verts]), verts)
-        tree, verts = self.groups[group]
+        tree, verts = _group_vertex_tree(self.groups, self.target, self.Pd, group)
         here = (point - self.t) @ self.R / self.s
         direction, midline = EXTREMES[lid]
         cand = verts[tree.query_ball_point(here, EXTREME_RADIUS_MM)]
@@ -644,10 +629,7 @@ class _MarginSnap:
 
     def snap(self, lid: str, point: np.ndarray, group: int) -> int | None:
         """The nearest target vertex (of `group`, the carrying triangle's) on the landmark's side."""
-        if group not in self.vertex_tree:
-            verts = np.unique(self.target.triangles[self.target.triangle_group == group])
-            self.vertex_tree[group] = (cKDTree(self.P[verts]), verts)
-        tree, verts = self.vertex_tree[group]
+        tree, verts = _group_vertex_tree(self.vertex_tree, self.target, self.P, group)
         k = min(SNAP_CANDIDATES, len(verts))
         _d, cand = tree.query(point, k=k)
         cand = verts[np.atleast_1d(cand)]
@@ -682,8 +664,8 @@ def prepare_landmarks(mesh_path: Path, unit: str | None = None, up: str | None =
     mesh_path = Path(mesh_path)
     target = read_target(mesh_path)
     P_file = target.obj.positions
-    used = P_file[np.unique(target.triangles)]  # a vertex no face uses says nothing of the size
-    sides = used.max(0) - used.min(0)
+    faced = P_file[np.unique(target.triangles)]  # a vertex no face uses says nothing of the size
+    sides = faced.max(0) - faced.min(0)
     extent = float(sides.max())
     if unit is None:
         unit, unit_how = detect_unit(sides)
@@ -703,7 +685,8 @@ def prepare_landmarks(mesh_path: Path, unit: str | None = None, up: str | None =
     tpl = default_template()
     given = read_hints(hints_path, len(P), set(tpl.landmarks)) if hints_path is not None else {}
     hints = {k: (P[v] if isinstance(v, int) else v * mm) for k, v in given.items()}  # mm, file frame
-    check_hints(hints, Surface(P, target.triangles), hints_path)
+    full = Surface(P, target.triangles)
+    check_hints(hints, full, hints_path)
     rng = np.random.default_rng(RIGID_SEED)
     sample = rng.choice(len(tpl.positions), size=min(RIGID_SAMPLES, len(tpl.positions)), replace=False)
     src = tpl.positions[sample]
@@ -741,8 +724,7 @@ def prepare_landmarks(mesh_path: Path, unit: str | None = None, up: str | None =
 
     best = None
     for ctris in candidates:
-        used = np.unique(ctris)
-        Q = P[used]
+        Q = P[np.unique(ctris)]
         surface = Surface(P, ctris)
         centre = tpl.positions.mean(0)
         if len(hints) >= 3:
@@ -791,7 +773,6 @@ def prepare_landmarks(mesh_path: Path, unit: str | None = None, up: str | None =
     # ---- transfer ----
     ids = list(tpl.landmarks)
     reg = np.array([(Y[tpl.landmarks[k][0]] * tpl.landmarks[k][1][:, None]).sum(0) for k in ids])
-    full = Surface(P, target.triangles)
     q, w, face, d = full.closest(reg, k=CANDIDATE_TRIANGLES)
     # The skin is the group most skin landmarks land on; a skin landmark goes on the skin even
     # where an eyeball lies nearer (the lid corners sit over the globe, a fraction of a mm away).
@@ -799,8 +780,7 @@ def prepare_landmarks(mesh_path: Path, unit: str | None = None, up: str | None =
     skin_ids = [i for i, k in enumerate(ids) if tpl.landmark_part[k] == SKIN_PART]
     skin_index = (target.obj.group_names.index(skin_group) if skin_group is not None
                   else int(np.bincount(tri_group[face[skin_ids]], minlength=len(target.obj.group_names)).argmax()))
-    skin_group = skin_index  # from here the group's index
-    on_skin = np.flatnonzero(tri_group == skin_group)
+    on_skin = np.flatnonzero(tri_group == skin_index)
     skin_surface = Surface(P, target.triangles[on_skin])
     _q, w[skin_ids], f_skin, d[skin_ids] = skin_surface.closest(reg[skin_ids], k=CANDIDATE_TRIANGLES)
     face[skin_ids] = on_skin[f_skin]
@@ -855,7 +835,7 @@ def prepare_landmarks(mesh_path: Path, unit: str | None = None, up: str | None =
         if tpl.landmark_part[lid] != "eye":
             continue
         g = int(tri_group[face[i]])
-        if g == skin_group:
+        if g == skin_index:
             unsure.append((lid, f"lands on the skin group '{group_names[g]}': the mesh has no separate eyeball "
                                 "group, so the eye will not move rigidly"))
         elif group_names[g] not in rigid:
@@ -868,7 +848,7 @@ def prepare_landmarks(mesh_path: Path, unit: str | None = None, up: str | None =
                 f"'{group_names[g]}': its two eyeballs would move as one, and the distance between the pupils could "
                 "not change; put each eyeball in an OBJ group of its own")
     present = sorted(set(tri_group.tolist()))
-    keep = [group_names[g] for g in present if g != skin_group]
+    keep = [group_names[g] for g in present if g != skin_index]
     parts: dict[str, list[str]] = {}
     if eye_groups:
         parts["eye"] = eye_groups
@@ -879,7 +859,7 @@ def prepare_landmarks(mesh_path: Path, unit: str | None = None, up: str | None =
                 parts.setdefault(part, []).append(g)
     if named_parts:
         pupils = {k: reg[ids.index(k)] for k in ids if tpl.landmark_part[k] == "eye"}
-        _name_parts(named_parts, target, P, skin_group, pupils, parts, rigid, follow, keep, mesh_path)
+        _name_parts(named_parts, target, P, skin_index, pupils, parts, rigid, follow, keep, mesh_path)
 
     # One entry per landmark, its reasons joined (a pupil can be both far from the mesh and on the skin).
     reasons: dict[str, list[str]] = {}
@@ -895,7 +875,7 @@ def prepare_landmarks(mesh_path: Path, unit: str | None = None, up: str | None =
         "mesh_unit_mm": mm,
         "axes": "Y up, Z forward (out of the face), +X toward the subject's left",
         "vertex_numbering": "0-based indices into the OBJ file's vertex list",
-        "skin_group": group_names[skin_group],
+        "skin_group": group_names[skin_index],
         "keep_groups": keep,
         "rigid_groups": rigid,
         "rigid_follow": follow,
@@ -906,7 +886,7 @@ def prepare_landmarks(mesh_path: Path, unit: str | None = None, up: str | None =
             "rotation_to_y_up_z_forward": np.round(rotation, 6).tolist(),
             "head_scale_vs_default": round(float(s), 4),
             "rms_mm": round(rms, 3),
-            "unsure": {k: v for k, v in unsure},
+            "unsure": dict(unsure),
         },
         "landmarks": landmarks,
     }
@@ -916,7 +896,7 @@ def prepare_landmarks(mesh_path: Path, unit: str | None = None, up: str | None =
 NAMED_PART_KINDS = ("eye", "teeth", "tongue", "lashes")
 
 
-def _name_parts(named: dict[str, list[str]], target: Target, P: np.ndarray, skin_group: int, pupils: dict,
+def _name_parts(named: dict[str, list[str]], target: Target, P: np.ndarray, skin_index: int, pupils: dict,
                 parts: dict, rigid: list, follow: dict, keep: list, mesh_path: Path) -> None:
     """Groups the user named with --part, in place of what was found for them."""
     names = target.obj.group_names
@@ -927,7 +907,7 @@ def _name_parts(named: dict[str, list[str]], target: Target, P: np.ndarray, skin
             if g not in names or not (target.triangle_group == names.index(g)).any():
                 raise CrowdfaceError(f"--part {kind}={g}: {mesh_path} has no group {g!r} with faces (it has "
                                      f"{', '.join(names)})")
-            if names.index(g) == skin_group:
+            if names.index(g) == skin_index:
                 raise CrowdfaceError(f"--part {kind}={g}: {g!r} is the skin the landmarks lie on")
     for kind, groups in named.items():
         for g in groups:
@@ -965,9 +945,9 @@ def check_face_region(target: Target, P: np.ndarray, landmarks: dict, points: np
 
     used = [k for k in ids if k in set(load_measurement_set().used_landmarks) and tpl.landmark_part[k] == SKIN_PART]
     where = cKDTree(points[[ids.index(k) for k in used]])
-    near_face = lambda tris: where.query(P[tris].mean(1))[0] < FACE_REGION_MM  # noqa: E731
-    if len(target.degenerate) and near_face(target.degenerate).any():
-        bad = target.degenerate[near_face(target.degenerate)]
+    bad = target.degenerate[where.query(P[target.degenerate].mean(1))[0] < FACE_REGION_MM] \
+        if len(target.degenerate) else target.degenerate
+    if len(bad):
         raise CrowdfaceError(f"{mesh_path}: {len(bad)} zero-area triangle(s) in the face (the first has OBJ vertices "
                              f"{', '.join(str(v + 1) for v in bad[0])}): merge doubled vertices and remove them")
     T = target.triangles
