@@ -640,6 +640,8 @@ async function change(id: string, value: number, commit: boolean) {
   Object.assign(edited, values);
   if (commit) {
     // Keyboard and drag fire many commits: save once the control is idle, one save at a time.
+    // The status stops saying "saved" at once: the last save's word is not this edit's.
+    status(`saving ${member.id}…`, "busy");
     if (commitTimer) clearTimeout(commitTimer);
     pendingCommit = () => {
       commitTimer = null;
@@ -743,6 +745,7 @@ function failedSave(err: Error) {
 }
 async function save(values: Record<string, number>, rebuildPanel = true) {
   const sent = { ...edited };
+  status(`saving ${member!.id}…`, "busy");
   const answer = await api<MemberView & { limited?: Record<string, string> }>(`/api/crowds/${currentCrowd}/members/${member!.id}`, { method: "PUT", body: JSON.stringify({ values }) });
   member = answer;
   const limited = Object.values(answer.limited ?? {});
@@ -804,6 +807,7 @@ $("#redo").addEventListener("click", () => step(redoStack, undoStack));
 function changeMember(path: string, body: unknown, said: () => string) {
   return serial(async () => {
     if (!member) return;
+    status(`saving ${member.id}…`, "busy");
     const before = currentValues();
     member = await api<MemberView>(`/api/crowds/${currentCrowd}/members/${member.id}/${path}`, { method: "POST", body: JSON.stringify(body) });
     undoStack.push(before);
