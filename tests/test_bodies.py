@@ -280,3 +280,56 @@ def test_nuance_changes_the_surface_between_landmarks_and_no_measurement(crowd):
     assert not none.nuance.any()
     with pytest.raises(CrowdfaceError, match="nuance"):
         replace(crowd.spec, nuance=1.5)
+
+
+def test_the_bounded_step_is_the_box_constrained_least_squares_minimum():
+    """The solve's bounded step (an active-set method) against scipy's bounded least squares,
+    on problems shaped like the solve's (measures x controls, some answers far outside the
+    controls' range), from inside and from on the bounds."""
+    from scipy.optimize import lsq_linear
+
+    from crowdface.geometry.body import CONTROL_LIMITS, CONTROL_PRIOR, bounded_minimum
+
+    rng = np.random.default_rng(7)
+    prior = CONTROL_PRIOR * np.eye(len(CONTROLS))
+    held = 0
+    for _ in range(200):
+        A = rng.normal(size=(len(BODY_IDS), len(CONTROLS))) * rng.uniform(0.1, 30, len(CONTROLS))
+        b = rng.normal(size=len(BODY_IDS)) * 40
+        H, g = A.T @ A + prior.T @ prior, A.T @ b
+        # Some members' lower bounds raised (the fold guard holds a height up so).
+        lower = np.where(rng.random(len(CONTROLS)) < 0.2, rng.uniform(-0.5, 0.5, len(CONTROLS)), -CONTROL_LIMITS)
+        start = rng.normal(size=len(CONTROLS)) * 2
+        x = bounded_minimum(H, g, lower, CONTROL_LIMITS, start)
+        ref = lsq_linear(np.vstack([A, prior]), np.r_[b, np.zeros(len(CONTROLS))],
+                         bounds=(lower, CONTROL_LIMITS), method="bvls").x
+        cost = lambda v: 0.5 * v @ H @ v - g @ v  # noqa: E731
+        assert ((x >= lower) & (x <= CONTROL_LIMITS)).all()
+        assert cost(x) <= cost(ref) + 1e-9 * max(1.0, abs(cost(ref)))
+        np.testing.assert_allclose(x, ref, atol=1e-6)
+        held += int(((ref <= lower + 1e-9) | (ref >= CONTROL_LIMITS - 1e-9)).any())
+    assert held > 100, "most problems must reach a bound, or the test shows nothing"
+
+
+def test_the_solve_estimate_is_the_whole_meshs_measure():
+    """The volume's cubic in the target weights gives the skin volume the mesh itself has, and
+    the estimate's few vertices give every other measure as the whole mesh does, for weights
+    across the controls' range, both sexes and ages."""
+    from crowdface.geometry.body import BODY_DENSITY_KG_PER_MM3, CONTROL_LIMITS, hull_corners, measure_at
+
+    engine = face_engine()
+    shaper = body_shaper(engine)
+    rng = np.random.default_rng(3)
+    for sex in ("female", "male"):
+        estimator = shaper._estimator(sex, engine.carried)
+        stacked = shaper._carried(sex, engine.carried)
+        controls = rng.uniform(-1, 1, (6, len(CONTROLS))) * CONTROL_LIMITS
+        ages = np.array([20.0, 30.0, 45.0, 60.0, 75.0, np.nan])
+        a = shaper._coefficients(controls, ages)
+        meshes = shaper.base.positions[None] + (a @ stacked).reshape(len(a), -1, 3)
+        exact = shaper.measure(meshes)
+        np.testing.assert_allclose(estimator.volume(a) * BODY_DENSITY_KG_PER_MM3, exact[:, WEIGHT], rtol=1e-9)
+        kept = meshes[:, estimator.kept]
+        corners = hull_corners(kept, estimator.sites)
+        estimate = measure_at(kept, estimator.sites, estimator.volume(a), corners)
+        np.testing.assert_allclose(estimate, exact, rtol=1e-9, atol=1e-9)

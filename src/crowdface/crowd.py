@@ -57,7 +57,7 @@ import numpy as np
 
 from crowdface import __version__
 from crowdface.anthropometry.ages import valid_ages
-from crowdface.anthropometry.body import BODY_IDS, BODY_MEASURES, BodyNorms
+from crowdface.anthropometry.body import BODY_IDS, BODY_MEASURES, BodyNorms, tolerance
 from crowdface.anthropometry.measurements import DEFINITIONS, MeasurementSet, load_measurement_set
 from crowdface.anthropometry.populations import (SEXES, Norm, Population, complete_norms, definitions_of,
                                                  load_populations)
@@ -69,7 +69,7 @@ from crowdface.exchange.clusters import GALLERY_CLUSTERS
 from crowdface.atomic import atomic_file, atomic_write_bytes, atomic_write_text, folder_lock
 from crowdface.geometry.basemesh import DEFAULT_MESH_IN_ANNY, base_values, read_landmark_file
 from crowdface.geometry.engine import BATCH, FaceEngine, MemberGeometry, SolverWeights, face_engine
-from crowdface.geometry.body import AGE_STAGES, CONTROLS, age_weights, body_shaper
+from crowdface.geometry.body import AGE_STAGES, CONTROL_LIMITS, CONTROLS, age_weights, body_shaper
 from crowdface.geometry.nuance import NUANCE_IDS, nuance_basis, valid_strength
 from crowdface.geometry.solver import SOLVERS
 
@@ -101,6 +101,11 @@ STORED_DECIMALS = 4
 # stored_array to round it with Python's round(): far above x * 10^4's floating error (2e-9
 # for 2 m in mm), far below any real value's chance of landing there (2 in a million).
 STORED_HALF_MARGIN = 1e-6
+# The fold guard (Crowd._unfold): how much higher a folded member's macro height is held, and
+# how often. Derived from the one member it was made for (folded up to height 0, clean from
+# 0.5, solved to -0.21): steps of a quarter reach 0.5 in three.
+FOLD_HEIGHT_STEP = 0.25
+FOLD_RETRIES = 4
 UNITS = {"measurements": "mm", "mesh_exports": "glTF in metres, OBJ in millimetres; Y up, Z forward"}
 
 
@@ -669,10 +674,39 @@ class Crowd:
             # Each member's face and nuance on the base body; its body's offsets are added as the
             # face rig carries them (FaceEngine.carried), so each step's mesh is the exported one.
             rest = self.engine.deform_with(landmarks[chunk], nuance_basis(self.engine).offsets(self.nuance[rows[chunk]]))
-            controls[chunk], _reached = self.body.solve(key[1], requested[chunk], rest, self.ages[rows[chunk]],
-                                                        self.engine.carried)
+            solved, reached = self.body.solve(key[1], requested[chunk], rest, self.ages[rows[chunk]], self.engine.carried)
+            controls[chunk] = self._unfolded(rows[chunk], key[1], requested[chunk], rest, landmarks[chunk], solved, reached)
             if progress:
                 progress(len(chunk))
+        return controls
+
+    def _unfolded(self, rows: np.ndarray, sex: str, requested: np.ndarray, rest: np.ndarray, landmarks: np.ndarray,
+                  controls: np.ndarray, reached: np.ndarray) -> np.ndarray:
+        """Members whose body values the targets cannot all meet are driven to the controls'
+        bounds, where MakeHuman's targets combine as no measured body does: one such, a +3 SD
+        NIOSH African-American woman (weight and muscle at their bounds), was solved to macro
+        height -0.21, where her face folded 44 triangles under the jaw (MakeHuman's height
+        target scales the head too); she folds at any height up to 0 and at none from 0.5.
+        Such a member whose face folds is solved again with her macro height held
+        FOLD_HEIGHT_STEP higher, up to FOLD_RETRIES times: `controls` (N, C) so mended.
+        Members that meet their values are not checked: none of 360 drawn to 3 SD folded."""
+        missed = np.flatnonzero((np.abs(reached - requested) > tolerance(requested)).any(axis=1))
+        height = list(CONTROLS).index("height")
+        controls = controls.copy()
+        for _ in range(FOLD_RETRIES):
+            if not len(missed):
+                break
+            offsets = self.body_offsets(rows[missed], controls[missed])
+            base_face = np.repeat(self.engine.base_landmarks[None], len(missed), axis=0)
+            folds = self.engine.flipped(self.engine.deform_with(landmarks[missed], offsets),
+                                        self.engine.deform_with(base_face, offsets)).any(axis=1)
+            missed = missed[folds]
+            if not len(missed):
+                break
+            lower = np.tile(-CONTROL_LIMITS, (len(missed), 1))
+            lower[:, height] = np.minimum(controls[missed, height] + FOLD_HEIGHT_STEP, CONTROL_LIMITS[height])
+            controls[missed], _reached = self.body.solve(sex, requested[missed], rest[missed], self.ages[rows[missed]],
+                                                         self.engine.carried, lower)
         return controls
 
     @property

@@ -42,13 +42,13 @@ from dataclasses import dataclass
 from functools import cached_property, lru_cache
 
 import numpy as np
-from scipy.optimize import lsq_linear
 from scipy.sparse.csgraph import connected_components
 import scipy.sparse as sp
 from scipy.spatial import ConvexHull
+from threadpoolctl import threadpool_limits
 
 from crowdface.anthropometry.body import BODY_MEASURES, tolerance
-from crowdface.cache import cached_arrays, file_digest, key_of
+from crowdface.cache import bytes_digest, cached_arrays, file_digest, key_of
 from crowdface.errors import CrowdfaceError
 from crowdface.geometry.basemesh import BaseMesh, anny_data_dir, default_mesh_path
 from crowdface.geometry.mesh import unique_edges
@@ -131,6 +131,15 @@ CONTROL_PRIOR = 0.05
 # and 7 after 40, all but one of those by weight alone. Members that meet theirs stop early.
 SOLVE_ITERATIONS = 40
 SOLVE_GOAL = 0.1
+# The solve's estimate seeks the highest and lowest skin points among the skin vertices this
+# close to the top or the soles of the base mesh and of the sex shapes (a crown 30 mm round is
+# the skull's cap, 70 mm across): a member's crown and soles stay inside, and the whole mesh's
+# measure corrects the estimate where they do not (the defect, see BodyShaper.solve).
+STATURE_BAND_MM = 30.0
+# Rounds of estimate then whole-mesh measure, at most: the defect a round finds (the member's
+# face in the volume, the lids, a crown outside the band) barely changes as the controls move,
+# so a second round is rare and a third rarer.
+ESTIMATE_ROUNDS = 4
 # Umbrella-smoothing steps of the sex shapes on the head (smoothed_on_head), per age stage.
 # MakeHuman's old target sags the skin under the jaw, where the face rig fades into the neck:
 # at 3 steps 3 of 120 NIOSH members aged 50-66 (its weight 0.4-0.6) folded 1-2 triangles
@@ -179,6 +188,37 @@ class Section:
         return pts[..., [0, 2]]
 
 
+@dataclass(frozen=True)
+class MeasureSites:
+    """Where the body measures read a mesh: vertex indices into the meshes they are given
+    (the whole mesh, or the few vertices the solve's estimate builds: `kept`)."""
+
+    top: np.ndarray  # the vertices that may hold the highest skin point
+    bottom: np.ndarray  # ... and the lowest (the soles)
+    cuts: dict[str, Section]  # chest, hip, neck: cut at their reference's height
+    waist: np.ndarray  # the waist loop's vertices, in order
+    acromion_l: int
+    acromion_r: int
+    radiale_l: int
+    stylion_l: int
+    crotch: int
+    foot: np.ndarray
+
+    def vertices(self) -> np.ndarray:
+        """Every vertex the measures read, sorted."""
+        cut = [np.r_[c.a, c.b, c.ref] for c in self.cuts.values()]
+        single = [self.acromion_l, self.acromion_r, self.radiale_l, self.stylion_l, self.crotch]
+        return np.unique(np.concatenate([self.top, self.bottom, self.waist, self.foot, single, *cut]))
+
+    def kept(self, vertices: np.ndarray) -> "MeasureSites":
+        """The same sites on meshes of `vertices` (sorted, holding every site) only."""
+        at = lambda ix: np.searchsorted(vertices, ix)  # noqa: E731
+        return MeasureSites(at(self.top), at(self.bottom),
+                            {k: Section(at(c.a), at(c.b), int(at(c.ref))) for k, c in self.cuts.items()},
+                            at(self.waist), *(int(at(i)) for i in (self.acromion_l, self.acromion_r, self.radiale_l,
+                                                                   self.stylion_l, self.crotch)), at(self.foot))
+
+
 def _around_axis(points: np.ndarray, label: np.ndarray) -> int:
     """The component of a cut that holds its most forward point on the midline: the trunk or
     the neck, not an arm beside it."""
@@ -186,10 +226,18 @@ def _around_axis(points: np.ndarray, label: np.ndarray) -> int:
     return int(label[midline[np.argmax(points[midline, 2])]])
 
 
-def hull_perimeter(points: np.ndarray) -> float:
+def hull_perimeter(points: np.ndarray) -> tuple[float, np.ndarray]:
     """A tape's length around 2D points: the perimeter of their convex hull (scipy's 2D
-    `area` is the perimeter)."""
-    return float(ConvexHull(points).area)
+    `area` is the perimeter), and the hull's corners in order (indices into `points`)."""
+    hull = ConvexHull(points)
+    return float(hull.area), hull.vertices
+
+
+def polygon_perimeters(points: np.ndarray, corners: np.ndarray) -> np.ndarray:
+    """(N,) the lengths of closed polygons through points (N, E, 2) at `corners` (N, H), in
+    order (a row shorter than H repeats its last corner: a segment of no length)."""
+    ring = np.take_along_axis(points, corners[..., None], axis=1)
+    return np.linalg.norm(ring - np.roll(ring, 1, axis=1), axis=2).sum(axis=1)
 
 
 def skin_section(P: np.ndarray, tris: np.ndarray, height: float, ref: int, keep) -> Section:
@@ -295,27 +343,18 @@ class BodyShaper:
         ref = int(front[np.argmin(np.abs(P[front, 1] - height))])
         return skin_section(P, self.skin_tris, P[ref, 1], ref, _around_axis)
 
+    @cached_property
+    def sites(self) -> MeasureSites:
+        """The measures' sites on the whole mesh."""
+        pts, skin = self._points, np.arange(self.base.skin_vertex_count)
+        return MeasureSites(skin, skin, {k: self.sections[k] for k in ("chest", "hip", "neck")},
+                            self.sections["waist"].a, pts["acromion_l"], pts["acromion_r"], pts["radiale_l"],
+                            pts["stylion_l"], pts["crotch"], pts["foot"])
+
     def measure(self, meshes: np.ndarray) -> np.ndarray:
         """Body measures (N, B) of meshes (N, V, 3) mm, in BODY_IDS order (weight in kg)."""
         meshes = np.asarray(meshes, dtype=float)
-        n_skin = self.base.skin_vertex_count
-        pts = self._points
-        out = np.zeros((len(meshes), len(BODY_MEASURES)))
-        skin = meshes[:, :n_skin]
-        floor = skin[:, :, 1].min(axis=1)
-        out[:, 0] = skin[:, :, 1].max(axis=1) - floor
-        out[:, 1] = self.volume(meshes) * BODY_DENSITY_KG_PER_MM3
-        for col, name in ((2, "chest"), (3, "waist"), (4, "hip"), (8, "neck")):
-            section = self.sections[name]
-            points = section.points(meshes) if name != "waist" else meshes[:, section.a][..., [0, 2]]
-            out[:, col] = [hull_perimeter(p) for p in points]
-        out[:, 5] = np.linalg.norm(meshes[:, pts["acromion_l"]] - meshes[:, pts["acromion_r"]], axis=1)
-        out[:, 6] = meshes[:, pts["crotch"], 1] - floor
-        out[:, 7] = (np.linalg.norm(meshes[:, pts["acromion_l"]] - meshes[:, pts["radiale_l"]], axis=1)
-                     + np.linalg.norm(meshes[:, pts["radiale_l"]] - meshes[:, pts["stylion_l"]], axis=1))
-        foot = meshes[:, pts["foot"], 2]
-        out[:, 9] = foot.max(axis=1) - foot.min(axis=1)
-        return out
+        return measure_at(meshes, self.sites, self.volume(meshes))
 
     def volume(self, meshes: np.ndarray) -> np.ndarray:
         """(N,) mm^3 enclosed by the skin: the divergence theorem, sum of a . (b x c) / 6 over
@@ -410,57 +449,244 @@ class BodyShaper:
         stacked = self._stacked(sex)
         return stacked if carry is None else carry(stacked.reshape(len(stacked), -1, 3)).reshape(len(stacked), -1)
 
+    @cached_property
+    def _base_volume(self) -> float:
+        return float(self.volume(self.base.positions[None])[0])
+
+    @lru_cache(maxsize=4)
+    def _estimator(self, sex: str, carry) -> "Estimate":
+        """What the solve's estimate reads (see `solve`): the sites' few vertices, the carried
+        targets over them, and the skin volume's cubic, built once per sex and rig (the cubic
+        from the disk cache)."""
+        stacked = self._carried(sex, carry).reshape(-1, len(self.base.positions), 3)
+        n_skin = self.base.skin_vertex_count
+        shapes = self.base.positions[None, :n_skin, 1] + np.array(
+            [self.sex_shape(sex, age)[:n_skin, 1] for age in AGE_STAGES] + [np.zeros(n_skin)])
+        top = np.flatnonzero((shapes >= shapes.max(axis=1, keepdims=True) - STATURE_BAND_MM).any(axis=0))
+        bottom = np.flatnonzero((shapes <= shapes.min(axis=1, keepdims=True) + STATURE_BAND_MM).any(axis=0))
+        full = self.sites
+        sites = MeasureSites(top, bottom, full.cuts, full.waist, full.acromion_l, full.acromion_r, full.radiale_l,
+                             full.stylion_l, full.crotch, full.foot)
+        kept = sites.vertices()
+        basis = np.concatenate([self.base.positions[None], stacked])[:, :n_skin]
+        key = key_of([BODY_VERSION, "volume-cubic", bytes_digest(basis.tobytes()), bytes_digest(self.skin_tris.tobytes())])
+        cubic = cached_arrays("bodies", key, lambda: {"cubic": volume_cubic(basis, self.skin_tris)},
+                              valid=lambda a: a["cubic"].shape == (len(basis),) * 3)["cubic"]
+        return Estimate(sites.kept(kept), kept, np.ascontiguousarray(stacked[:, kept].reshape(len(stacked), -1)), cubic)
+
     def solve(self, sex: str, targets: np.ndarray, rest: np.ndarray | None = None, ages=np.nan,
-              carry=None) -> tuple[np.ndarray, np.ndarray]:
+              carry=None, lower: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Signed control weights (N, C) and the body measures (N, B) they reach, for body
         values (N, B) of members aged `ages` (N,) years. Each member's mesh is its `rest` (N,
         V, 3) mm (its face and nuance on the base mesh; default the base mesh itself) plus its
         body offsets as `carry` makes them (FaceEngine.carried: what the face rig does with
-        them, linear; default nothing). Quasi-Newton iterations from the Jacobian of the member's age (its stages'
-        blended), each step measured on the mesh itself, until every measure is within
-        SOLVE_GOAL of its tolerance (or SOLVE_ITERATIONS)."""
+        them, linear; default nothing).
+
+        Quasi-Newton iterations from the Jacobian of the member's age (its stages' blended)
+        run on an estimate of the measures, until every measure is within SOLVE_GOAL of its
+        tolerance (or SOLVE_ITERATIONS): the estimate builds only the vertices the measures
+        read (`MeasureSites.vertices`, 2 % of the mesh) and takes the volume from its exact
+        cubic in the target weights (`volume_cubic`, on the base mesh). Then the whole mesh is
+        measured; what the estimate missed there (the member's own face in the volume, above
+        all) is its defect, added to it from then on, and members still off their goal
+        iterate again (ESTIMATE_ROUNDS). The measures returned are the whole mesh's.
+        `lower` (N, C) raises the controls' lower bounds (default -CONTROL_LIMITS)."""
         targets = np.atleast_2d(np.asarray(targets, dtype=float))
         n = len(targets)
         ages = np.broadcast_to(np.asarray(ages, dtype=float), (n,))
         w = age_weights(ages)
         starts = [self.jacobian(sex, age) for age in AGE_STAGES]
-        m0 = sum(w[:, k, None] * m for k, (m, _J) in enumerate(starts))
         J0 = sum(w[:, k, None, None] * J[None] for k, (_m, J) in enumerate(starts))
         rest = np.broadcast_to(self.base.positions, (n, *self.base.positions.shape)) if rest is None else rest
         stacked = self._carried(sex, carry)
+        estimator = self._estimator(sex, carry)
+        rest_kept = rest[:, estimator.kept]
+        lower = np.broadcast_to(-CONTROL_LIMITS if lower is None else lower, (n, len(CONTROLS)))
 
-        def meshes(controls: np.ndarray, rows: np.ndarray) -> np.ndarray:
-            return rest[rows] + (self._coefficients(controls, ages[rows]) @ stacked).reshape(len(rows), -1, 3)
+        corners = {name: np.zeros((n, 1), np.int64) for name in GIRTH_COLUMNS}  # the girths' hulls, per member
+
+        def exact(controls: np.ndarray, rows: np.ndarray) -> np.ndarray:
+            """The whole meshes' measures (and their hulls' corners, kept for the estimate)."""
+            meshes = rest[rows] + (self._coefficients(controls, ages[rows]) @ stacked).reshape(len(rows), -1, 3)
+            found = hull_corners(meshes, self.sites)
+            for name, rings in found.items():
+                width = max(rings.shape[1], corners[name].shape[1])
+                corners[name] = np.pad(corners[name], ((0, 0), (0, width - corners[name].shape[1])), mode="edge")
+                corners[name][rows] = np.pad(rings, ((0, 0), (0, width - rings.shape[1])), mode="edge")
+            return measure_at(meshes, self.sites, self.volume(meshes), found)
+
+        def estimate(controls: np.ndarray, rows: np.ndarray) -> np.ndarray:
+            a = self._coefficients(controls, ages[rows])
+            kept = rest_kept[rows] + (a @ estimator.stacked).reshape(len(rows), -1, 3)
+            return measure_at(kept, estimator.sites, estimator.volume(a),
+                              {name: rings[rows] for name, rings in corners.items()}) + defect[rows]
 
         c = np.zeros((n, len(CONTROLS)))
-        reached = np.array(m0)
+        everyone = np.arange(n)
+        # What the estimate misses before the first whole-mesh measure: the member's own face
+        # and nuance in the volume (the cubic is the base mesh's), as they change the rest.
+        defect = np.zeros((n, len(BODY_MEASURES)))
+        a = self._coefficients(c, ages)
+        kept = rest_kept + (a @ estimator.stacked).reshape(n, -1, 3)
+        corners.update(hull_corners(kept, estimator.sites))
+        reached = estimate(c, everyone)
         prior = CONTROL_PRIOR * np.eye(len(CONTROLS))
         J = np.array(J0)  # (N, B, C), each member's own from here
         scale = 1.0 / tolerance(targets)  # (N, B)
-        for _ in range(SOLVE_ITERATIONS):
-            rows = np.flatnonzero((np.abs(targets - reached) * scale > SOLVE_GOAL).any(axis=1))
-            if not len(rows):
+        off_goal = lambda values, rows: (np.abs(targets[rows] - values) * scale[rows] > SOLVE_GOAL).any(axis=1)  # noqa: E731
+        checked = np.flatnonzero(off_goal(reached, everyone))
+        for _round in range(ESTIMATE_ROUNDS):
+            if not len(checked):
                 break
-            A = J[rows] * scale[rows, :, None]  # (n, B, C)
-            rhs = (targets[rows] - reached[rows]) * scale[rows] + np.einsum("nbc,nc->nb", A, c[rows])
-            # The regularised normal equations of every member at once; a member whose answer
-            # leaves the controls' range is solved again with the bounds (scipy's lsq_linear).
-            normal = np.einsum("nbc,nbd->ncd", A, A) + prior.T @ prior
-            c_new = np.linalg.solve(normal, np.einsum("nbc,nb->nc", A, rhs)[..., None])[..., 0]
-            for k in np.flatnonzero((np.abs(c_new) > CONTROL_LIMITS).any(axis=1)):
-                c_new[k] = lsq_linear(np.vstack([A[k], prior]), np.r_[rhs[k], np.zeros(len(CONTROLS))],
-                                      bounds=(-CONTROL_LIMITS, CONTROL_LIMITS), method="bvls").x
-            step = c_new - c[rows]
-            now = self.measure(meshes(c_new, rows))
-            # Broyden's update (Broyden 1965, Math. Comp. 19: 577-593): each member's Jacobian
-            # takes the change its step really made, so targets that act together (macro
-            # height with the leg and neck lengths) stop pulling the iteration round in circles.
-            norm = np.einsum("nc,nc->n", step, step)
-            moved = norm > 1e-12
-            update = (now - reached[rows] - np.einsum("nbc,nc->nb", J[rows], step))[:, :, None] * step[:, None, :]
-            J[rows[moved]] += update[moved] / norm[moved, None, None]
-            c[rows], reached[rows] = c_new, now
+            guess = reached.copy()
+            rows = checked
+            for _ in range(SOLVE_ITERATIONS):
+                rows = rows[off_goal(guess[rows], rows)]
+                if not len(rows):
+                    break
+                A = J[rows] * scale[rows, :, None]  # (n, B, C)
+                rhs = (targets[rows] - guess[rows]) * scale[rows] + np.einsum("nbc,nc->nb", A, c[rows])
+                # The regularised normal equations of every member at once; a member whose answer
+                # leaves the controls' range is solved again within it.
+                normal = np.einsum("nbc,nbd->ncd", A, A) + prior.T @ prior
+                gradient = np.einsum("nbc,nb->nc", A, rhs)
+                c_new = np.linalg.solve(normal, gradient[..., None])[..., 0]
+                for k in np.flatnonzero(((c_new < lower[rows]) | (c_new > CONTROL_LIMITS)).any(axis=1)):
+                    c_new[k] = bounded_minimum(normal[k], gradient[k], lower[rows[k]], CONTROL_LIMITS, c[rows[k]])
+                step = c_new - c[rows]
+                now = estimate(c_new, rows)
+                # Broyden's update (Broyden 1965, Math. Comp. 19: 577-593): each member's Jacobian
+                # takes the change its step really made, so targets that act together (macro
+                # height with the leg and neck lengths) stop pulling the iteration round in circles.
+                norm = np.einsum("nc,nc->n", step, step)
+                moved = norm > 1e-12
+                update = (now - guess[rows] - np.einsum("nbc,nc->nb", J[rows], step))[:, :, None] * step[:, None, :]
+                J[rows[moved]] += update[moved] / norm[moved, None, None]
+                c[rows], guess[rows] = c_new, now
+                rows = rows[moved]  # a member whose step vanished has gone as far as it can
+            reached[checked] = exact(c[checked], checked)
+            # Against the estimate at the hulls' corners just found (exact() keeps them).
+            defect[checked] += reached[checked] - estimate(c[checked], checked)
+            checked = checked[off_goal(reached[checked], checked)]
         return c, reached
+
+
+def bounded_minimum(H: np.ndarray, g: np.ndarray, lower: np.ndarray, upper: np.ndarray,
+                    start: np.ndarray) -> np.ndarray:
+    """The x in the box lower <= x <= upper that minimises x.H x / 2 - g.x, for H (C, C)
+    positive definite: the primal active-set method (Nocedal & Wright 2006, Numerical
+    Optimization, algorithm 16.3) from `start` (clipped into the box), a bound at a time.
+    Written out because the problems are tiny (one unknown a control) and many: scipy's
+    lsq_linear took 0.4 ms each, most of it its own set-up."""
+    x = np.clip(start, lower, upper).astype(float)
+    side = np.where(x <= lower, -1, np.where(x >= upper, 1, 0))  # the bound a control is held on
+    for _ in range(4 * len(x) + 4):  # each pass holds or frees one bound; the method ends long before
+        free = side == 0
+        target = x.copy()
+        if free.any():
+            held = ~free
+            target[free] = np.linalg.solve(H[np.ix_(free, free)], g[free] - H[np.ix_(free, held)] @ x[held])
+        step = target - x
+        outside = free & ((target < lower) | (target > upper))
+        if outside.any():
+            # Walk toward the target until the first bound it crosses, and hold that one.
+            bound = np.where(step > 0, upper, lower)
+            room = (bound[outside] - x[outside]) / step[outside]
+            first = np.argmin(room)
+            x = x + max(room[first], 0.0) * step
+            k = np.flatnonzero(outside)[first]
+            x[k] = bound[k]
+            side[k] = 1 if step[k] > 0 else -1
+            continue
+        x = target
+        # The held bounds' multipliers: a bound the cost would rather leave is freed.
+        pull = (g - H @ x) * side  # > 0: the cost falls further out, the bound holds it rightly
+        leaving = (side != 0) & (pull < -1e-12)
+        if not leaving.any():
+            return x
+        side[np.flatnonzero(leaving)[np.argmin(pull[leaving])]] = 0
+    return x
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """The body solve's estimate of a sex's measures (BodyShaper._estimator)."""
+
+    sites: MeasureSites  # into `kept`
+    kept: np.ndarray  # the mesh's vertices the sites read
+    stacked: np.ndarray  # (T, K*3) the carried targets over `kept`
+    cubic: np.ndarray  # (1 + T,)*3 the skin volume's cubic (volume_cubic) over the base and the targets
+
+    def volume(self, coefficients: np.ndarray) -> np.ndarray:
+        """(N,) mm^3: the skin's volume of the base mesh plus the targets weighted by
+        `coefficients` (N, T)."""
+        a = np.concatenate([np.ones((len(coefficients), 1)), coefficients], axis=1)
+        r = len(a[0])
+        q = (a @ self.cubic.reshape(r, r * r)).reshape(len(a), r, r)
+        return np.abs(np.einsum("nj,njk,nk->n", a, q, a))
+
+
+def volume_cubic(basis: np.ndarray, tris: np.ndarray) -> np.ndarray:
+    """(R, R, R) mm^3: C such that the skin of the mesh sum_r a_r basis_r, for basis (R, S, 3)
+    skin positions or offsets mm and weights a (R,), encloses |sum_ijk C_ijk a_i a_j a_k|, as
+    `BodyShaper.volume` measures it. The divergence theorem's sum of p0 . (p1 x p2) / 6 over
+    the triangles is trilinear in the corners, each linear in a; the centroid it is taken
+    about is linear in a too, so each row is taken about its own mean."""
+    X = basis - basis.mean(axis=1, keepdims=True)
+    r = len(X)
+    first = X[:, tris[:, 0]].reshape(r, -1)
+    second, third = X[:, tris[:, 1]], X[:, tris[:, 2]]
+    out = np.empty((r, r, r))
+    # One BLAS thread: its sums then round the same in every process that builds the cubic
+    # (two threads rounded them otherwise, and a crowd's workers must agree to the bit).
+    with threadpool_limits(1):
+        for j in range(r):
+            out[:, j, :] = first @ np.cross(second[j][None], third).reshape(r, -1).T / 6.0
+    return out
+
+
+GIRTH_COLUMNS = {"chest": 2, "waist": 3, "hip": 4, "neck": 8}  # their places in BODY_MEASURES
+
+
+def measure_at(meshes: np.ndarray, sites: MeasureSites, volume: np.ndarray,
+               corners: dict[str, np.ndarray] | None = None) -> np.ndarray:
+    """Body measures (N, B) of meshes (N, K, 3) mm read at `sites`, their skin's volumes (N,)
+    mm^3 given (weight in kg). Girths go round their sections' convex hulls, or, with
+    `corners` (name -> (N, H) indices into the section's points, from `hull_corners`), round
+    the polygons through those points: a hull's corners barely change as a body changes a
+    little, and its length is then a product, not a Qhull call per member."""
+    out = np.zeros((len(meshes), len(BODY_MEASURES)))
+    floor = meshes[:, sites.bottom, 1].min(axis=1)
+    out[:, 0] = meshes[:, sites.top, 1].max(axis=1) - floor
+    out[:, 1] = volume * BODY_DENSITY_KG_PER_MM3
+    for name, points in girth_points(meshes, sites).items():
+        out[:, GIRTH_COLUMNS[name]] = ([hull_perimeter(p)[0] for p in points] if corners is None
+                                       else polygon_perimeters(points, corners[name]))
+    acromion_l, acromion_r = meshes[:, sites.acromion_l], meshes[:, sites.acromion_r]
+    out[:, 5] = np.linalg.norm(acromion_l - acromion_r, axis=1)
+    out[:, 6] = meshes[:, sites.crotch, 1] - floor
+    out[:, 7] = (np.linalg.norm(acromion_l - meshes[:, sites.radiale_l], axis=1)
+                 + np.linalg.norm(meshes[:, sites.radiale_l] - meshes[:, sites.stylion_l], axis=1))
+    foot = meshes[:, sites.foot, 2]
+    out[:, 9] = foot.max(axis=1) - foot.min(axis=1)
+    return out
+
+
+def girth_points(meshes: np.ndarray, sites: MeasureSites) -> dict[str, np.ndarray]:
+    """name -> (N, E, 2) the points (x, z) mm each girth's tape goes round."""
+    return {"chest": sites.cuts["chest"].points(meshes), "waist": meshes[:, sites.waist][..., [0, 2]],
+            "hip": sites.cuts["hip"].points(meshes), "neck": sites.cuts["neck"].points(meshes)}
+
+
+def hull_corners(meshes: np.ndarray, sites: MeasureSites) -> dict[str, np.ndarray]:
+    """name -> (N, H) each girth's convex hull corners on meshes (N, K, 3), in order, rows
+    padded with their last corner (see polygon_perimeters)."""
+    out = {}
+    for name, points in girth_points(meshes, sites).items():
+        rings = [hull_perimeter(p)[1] for p in points]
+        width = max(len(r) for r in rings)
+        out[name] = np.array([np.r_[r, np.full(width - len(r), r[-1])] for r in rings])
+    return out
 
 
 def smoothed_on_head(offsets: np.ndarray, engine, iterations: int = SEX_SHAPE_SMOOTHING) -> np.ndarray:
