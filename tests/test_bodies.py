@@ -314,7 +314,7 @@ def test_the_bounded_step_is_the_box_constrained_least_squares_minimum():
 def test_the_solve_estimate_is_the_whole_meshs_measure():
     """The volume's cubic in the target weights gives the skin volume the mesh itself has, and
     the estimate's few vertices give every other measure as the whole mesh does, for weights
-    across the controls' range, both sexes and ages."""
+    across the controls' range, both sexes and ages; a face's volume change is the mesh's."""
     from crowdface.geometry.body import BODY_DENSITY_KG_PER_MM3, CONTROL_LIMITS, hull_corners, measure_at
 
     engine = face_engine()
@@ -333,3 +333,9 @@ def test_the_solve_estimate_is_the_whole_meshs_measure():
         corners = hull_corners(kept, estimator.sites)
         estimate = measure_at(kept, estimator.sites, estimator.volume(a), corners)
         np.testing.assert_allclose(estimate, exact, rtol=1e-9, atol=1e-9)
+        # A face changed alone (the rest a member's solve starts from): its volume change is
+        # read on the face's triangles.
+        faces = np.repeat(shaper.base.positions[None], 3, axis=0)
+        faces[:, shaper.face] += rng.normal(size=(3, len(shaper.face), 3))
+        np.testing.assert_allclose(shaper.volume_change(faces), shaper.volume(faces) - shaper.volume(shaper.base.positions[None]),
+                                   rtol=1e-9, atol=1e-3)

@@ -131,11 +131,12 @@ CONTROL_PRIOR = 0.05
 # and 7 after 40, all but one of those by weight alone. Members that meet theirs stop early.
 SOLVE_ITERATIONS = 40
 SOLVE_GOAL = 0.1
-# The solve's estimate seeks the highest and lowest skin points among the skin vertices this
-# close to the top or the soles of the base mesh and of the sex shapes (a crown 30 mm round is
-# the skull's cap, 70 mm across): a member's crown and soles stay inside, and the whole mesh's
-# measure corrects the estimate where they do not (the defect, see BodyShaper.solve).
-STATURE_BAND_MM = 30.0
+# The solve's estimate seeks each extreme a measure takes (the highest and lowest skin points,
+# the foot's heel and toe tip) among the vertices this close to it on the base mesh and the
+# sex shapes (a crown 10 mm round is the skull's cap, 80 mm across; the soles are flat): a
+# member's extremes stay inside, and the whole mesh's measure corrects the estimate where
+# they do not (the defect, see BodyShaper.solve).
+EXTREME_BAND_MM = 10.0
 # Rounds of estimate then whole-mesh measure, at most: the defect a round finds (the member's
 # face in the volume, the lids, a crown outside the band) barely changes as the controls move,
 # so a second round is rare and a third rarer.
@@ -273,6 +274,7 @@ class BodyShaper:
     base: BaseMesh
     targets: dict[str, np.ndarray]  # name -> (V, 3) mm offsets over the kept mesh
     joints: dict[str, np.ndarray]  # name -> (3,) mm on the base mesh
+    face: np.ndarray  # the vertices the face rig (and its nuance) moves: a member's rest is the base elsewhere
 
     # ------------------------------------------------------------ the measures
 
@@ -450,8 +452,32 @@ class BodyShaper:
         return stacked if carry is None else carry(stacked.reshape(len(stacked), -1, 3)).reshape(len(stacked), -1)
 
     @cached_property
-    def _base_volume(self) -> float:
-        return float(self.volume(self.base.positions[None])[0])
+    def _face_volume_terms(self) -> tuple[np.ndarray, float, np.ndarray, np.ndarray, float, np.ndarray]:
+        """The skin triangles the face moves; over all the base skin's triangles, its
+        divergence sum about the origin (mm^3), its rim sum (see `volume_change`) and its
+        centroid; and the two sums over the face's triangles."""
+        n_skin = self.base.skin_vertex_count
+        skin = self.base.positions[:n_skin]
+        on_face = np.zeros(n_skin, bool)
+        on_face[self.face[self.face < n_skin]] = True
+        tris = self.skin_tris[on_face[self.skin_tris].any(axis=1)]
+        return (tris, *divergence_sums(skin, self.skin_tris), skin.mean(axis=0), *divergence_sums(skin, tris))
+
+    def volume_change(self, meshes: np.ndarray) -> np.ndarray:
+        """(N,) mm^3: the skin volume of meshes (N, V, 3) that are the base mesh but for their
+        faces (`face`), less the base mesh's, read on the face's triangles only (a third of
+        the skin). About its
+        centroid c the volume is the divergence sum about the origin less c . R, R the rim
+        sum (`divergence_sums`: nothing on a closed mesh)."""
+        n_skin = self.base.skin_vertex_count
+        base = self.base.positions[:n_skin]
+        tris, det0, rim0, centre0, det_was, rim_was = self._face_volume_terms
+        out = np.empty(len(meshes))
+        for k, mesh in enumerate(meshes):
+            det_now, rim_now = divergence_sums(mesh[:n_skin], tris)
+            centre = centre0 + (mesh[:n_skin] - base).sum(axis=0) / n_skin
+            out[k] = abs(det0 + det_now - det_was - centre @ (rim0 + rim_now - rim_was))
+        return out - abs(det0 - centre0 @ rim0)
 
     @lru_cache(maxsize=4)
     def _estimator(self, sex: str, carry) -> "Estimate":
@@ -460,13 +486,20 @@ class BodyShaper:
         from the disk cache)."""
         stacked = self._carried(sex, carry).reshape(-1, len(self.base.positions), 3)
         n_skin = self.base.skin_vertex_count
-        shapes = self.base.positions[None, :n_skin, 1] + np.array(
-            [self.sex_shape(sex, age)[:n_skin, 1] for age in AGE_STAGES] + [np.zeros(n_skin)])
-        top = np.flatnonzero((shapes >= shapes.max(axis=1, keepdims=True) - STATURE_BAND_MM).any(axis=0))
-        bottom = np.flatnonzero((shapes <= shapes.min(axis=1, keepdims=True) + STATURE_BAND_MM).any(axis=0))
+        shapes = self.base.positions[None, :n_skin] + np.array(
+            [self.sex_shape(sex, age)[:n_skin] for age in AGE_STAGES] + [np.zeros((n_skin, 3))])
+
+        def near(vertices: np.ndarray, axis: int) -> np.ndarray:
+            """Those of `vertices` within EXTREME_BAND_MM of their top or bottom along `axis`
+            on any of the shapes."""
+            values = shapes[:, vertices, axis]
+            lo, hi = values.min(axis=1, keepdims=True), values.max(axis=1, keepdims=True)
+            return vertices[((values <= lo + EXTREME_BAND_MM) | (values >= hi - EXTREME_BAND_MM)).any(axis=0)]
+
+        skin = near(np.arange(n_skin), 1)
         full = self.sites
-        sites = MeasureSites(top, bottom, full.cuts, full.waist, full.acromion_l, full.acromion_r, full.radiale_l,
-                             full.stylion_l, full.crotch, full.foot)
+        sites = MeasureSites(skin, skin, full.cuts, full.waist, full.acromion_l, full.acromion_r, full.radiale_l,
+                             full.stylion_l, full.crotch, near(full.foot, 2))
         kept = sites.vertices()
         basis = np.concatenate([self.base.positions[None], stacked])[:, :n_skin]
         key = key_of([BODY_VERSION, "volume-cubic", bytes_digest(basis.tobytes()), bytes_digest(self.skin_tris.tobytes())])
@@ -509,15 +542,22 @@ class BodyShaper:
             """The whole meshes' measures (and their hulls' corners, kept for the estimate)."""
             meshes = rest[rows] + (self._coefficients(controls, ages[rows]) @ stacked).reshape(len(rows), -1, 3)
             found = hull_corners(meshes, self.sites)
+            keep_corners(found, rows)
+            return measure_at(meshes, self.sites, self.volume(meshes), found)
+
+        def keep_corners(found: dict[str, np.ndarray], rows: np.ndarray) -> None:
             for name, rings in found.items():
                 width = max(rings.shape[1], corners[name].shape[1])
                 corners[name] = np.pad(corners[name], ((0, 0), (0, width - corners[name].shape[1])), mode="edge")
                 corners[name][rows] = np.pad(rings, ((0, 0), (0, width - rings.shape[1])), mode="edge")
-            return measure_at(meshes, self.sites, self.volume(meshes), found)
+
+        def kept_meshes(controls: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            """The estimate's vertices of members `rows` (n, K, 3) and their target weights."""
+            a = self._coefficients(controls, ages[rows])
+            return rest_kept[rows] + (a @ estimator.stacked).reshape(len(rows), -1, 3), a
 
         def estimate(controls: np.ndarray, rows: np.ndarray) -> np.ndarray:
-            a = self._coefficients(controls, ages[rows])
-            kept = rest_kept[rows] + (a @ estimator.stacked).reshape(len(rows), -1, 3)
+            kept, a = kept_meshes(controls, rows)
             return measure_at(kept, estimator.sites, estimator.volume(a),
                               {name: rings[rows] for name, rings in corners.items()}) + defect[rows]
 
@@ -526,20 +566,18 @@ class BodyShaper:
         # What the estimate misses before the first whole-mesh measure: the member's own face
         # and nuance in the volume (the cubic is the base mesh's), as they change the rest.
         defect = np.zeros((n, len(BODY_MEASURES)))
-        a = self._coefficients(c, ages)
-        kept = rest_kept + (a @ estimator.stacked).reshape(n, -1, 3)
-        corners.update(hull_corners(kept, estimator.sites))
+        defect[:, 1] = self.volume_change(rest) * BODY_DENSITY_KG_PER_MM3
+        corners.update(hull_corners(kept_meshes(c, everyone)[0], estimator.sites))
         reached = estimate(c, everyone)
         prior = CONTROL_PRIOR * np.eye(len(CONTROLS))
         J = np.array(J0)  # (N, B, C), each member's own from here
         scale = 1.0 / tolerance(targets)  # (N, B)
         off_goal = lambda values, rows: (np.abs(targets[rows] - values) * scale[rows] > SOLVE_GOAL).any(axis=1)  # noqa: E731
         checked = np.flatnonzero(off_goal(reached, everyone))
-        for _round in range(ESTIMATE_ROUNDS):
-            if not len(checked):
-                break
-            guess = reached.copy()
-            rows = checked
+
+        def iterate(rows: np.ndarray, guess: np.ndarray) -> None:
+            """Quasi-Newton steps of members `rows` on the estimate, `c`, `J` and `guess` (the
+            estimate at `c`) updated in place."""
             for _ in range(SOLVE_ITERATIONS):
                 rows = rows[off_goal(guess[rows], rows)]
                 if not len(rows):
@@ -564,6 +602,17 @@ class BodyShaper:
                 J[rows[moved]] += update[moved] / norm[moved, None, None]
                 c[rows], guess[rows] = c_new, now
                 rows = rows[moved]  # a member whose step vanished has gone as far as it can
+
+        for _round in range(ESTIMATE_ROUNDS):
+            if not len(checked):
+                break
+            guess = reached.copy()
+            iterate(checked, guess)
+            # The hulls' corners where the steps ended, found on the estimate's own vertices, and
+            # on from there: cheaper than a whole-mesh measure finding them moved.
+            keep_corners(hull_corners(kept_meshes(c[checked], checked)[0], estimator.sites), checked)
+            guess[checked] = estimate(c[checked], checked)
+            iterate(checked, guess)
             reached[checked] = exact(c[checked], checked)
             # Against the estimate at the hulls' corners just found (exact() keeps them).
             defect[checked] += reached[checked] - estimate(c[checked], checked)
@@ -646,6 +695,21 @@ def volume_cubic(basis: np.ndarray, tris: np.ndarray) -> np.ndarray:
 
 
 GIRTH_COLUMNS = {"chest": 2, "waist": 3, "hip": 4, "neck": 8}  # their places in BODY_MEASURES
+
+
+def divergence_sums(skin: np.ndarray, tris: np.ndarray) -> tuple[float, np.ndarray]:
+    """Over triangles `tris` of positions (S, 3) mm: the sum of p0 . (p1 x p2) / 6 (mm^3) and
+    the rim sum of (p0 x p1 + p1 x p2 + p2 x p0) / 6 (3,), one coordinate at a time (as
+    BodyShaper.volume, for the same reason)."""
+    x, y, z = (np.ascontiguousarray(column) for column in skin.T)
+    ax, ay, az = x[tris[:, 0]], y[tris[:, 0]], z[tris[:, 0]]
+    bx, by, bz = x[tris[:, 1]], y[tris[:, 1]], z[tris[:, 1]]
+    cx, cy, cz = x[tris[:, 2]], y[tris[:, 2]], z[tris[:, 2]]
+    det = (ax * (by * cz - bz * cy) + ay * (bz * cx - bx * cz) + az * (bx * cy - by * cx)).sum() / 6.0
+    rim = np.array([(ay * bz - az * by + by * cz - bz * cy + cy * az - cz * ay).sum(),
+                    (az * bx - ax * bz + bz * cx - bx * cz + cz * ax - cx * az).sum(),
+                    (ax * by - ay * bx + bx * cy - by * cx + cx * ay - cy * ax).sum()]) / 6.0
+    return float(det), rim
 
 
 def measure_at(meshes: np.ndarray, sites: MeasureSites, volume: np.ndarray,
@@ -785,4 +849,4 @@ def body_shaper(engine) -> BodyShaper:
         return arrays
 
     arrays = cached_arrays("bodies", key, build, valid=lambda a: all(n in a for n in names))
-    return BodyShaper(base, {n: arrays[n] for n in names}, _joint_positions(base))
+    return BodyShaper(base, {n: arrays[n] for n in names}, _joint_positions(base), engine.rig.moving)
