@@ -502,7 +502,8 @@ class BodyShaper:
                              full.stylion_l, full.crotch, near(full.foot, 2))
         kept = sites.vertices()
         basis = np.concatenate([self.base.positions[None], stacked])[:, :n_skin]
-        key = key_of([BODY_VERSION, "volume-cubic", bytes_digest(basis.tobytes()), bytes_digest(self.skin_tris.tobytes())])
+        key = key_of([BODY_VERSION, "volume-cubic", file_digest(__file__), bytes_digest(basis.tobytes()),
+                      bytes_digest(self.skin_tris.tobytes())])
         cubic = cached_arrays("bodies", key, lambda: {"cubic": volume_cubic(basis, self.skin_tris)},
                               valid=lambda a: a["cubic"].shape == (len(basis),) * 3)["cubic"]
         return Estimate(sites.kept(kept), kept, np.ascontiguousarray(stacked[:, kept].reshape(len(stacked), -1)), cubic)
@@ -518,7 +519,7 @@ class BodyShaper:
         Quasi-Newton iterations from the Jacobian of the member's age (its stages' blended)
         run on an estimate of the measures, until every measure is within SOLVE_GOAL of its
         tolerance (or SOLVE_ITERATIONS): the estimate builds only the vertices the measures
-        read (`MeasureSites.vertices`, 2 % of the mesh) and takes the volume from its exact
+        read (`MeasureSites.vertices`, a twelfth of the mesh) and takes the volume from its exact
         cubic in the target weights (`volume_cubic`, on the base mesh). Then the whole mesh is
         measured; what the estimate missed there (the member's own face in the volume, above
         all) is its defect, added to it from then on, and members still off their goal
