@@ -101,7 +101,7 @@ STORED_DECIMALS = 4
 # stored_array to round it with Python's round(): far above x * 10^4's floating error (2e-9
 # for 2 m in mm), far below any real value's chance of landing there (2 in a million).
 STORED_HALF_MARGIN = 1e-6
-# The fold guard (Crowd._unfold): how much higher a folded member's macro height is held, and
+# The fold guard (Crowd._unfolded): how much higher a folded member's macro height is held, and
 # how often. Derived from the one member it was made for (folded up to height 0, clean from
 # 0.5, solved to -0.21): steps of a quarter reach 0.5 in three.
 FOLD_HEIGHT_STEP = 0.25
@@ -689,7 +689,8 @@ class Crowd:
         target scales the head too); she folds at any height up to 0 and at none from 0.5.
         Such a member whose face folds is solved again with her macro height held
         FOLD_HEIGHT_STEP higher, up to FOLD_RETRIES times: `controls` (N, C) so mended.
-        Members that meet their values are not checked: none of 360 drawn to 3 SD folded."""
+        Members that meet their values are not checked (a fold costs two deformations to find):
+        of 360 members drawn to 3 SD, the one that folded had missed her weight."""
         missed = np.flatnonzero((np.abs(reached - requested) > tolerance(requested)).any(axis=1))
         height = list(CONTROLS).index("height")
         controls = controls.copy()

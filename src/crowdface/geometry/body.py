@@ -137,9 +137,9 @@ SOLVE_GOAL = 0.1
 # member's extremes stay inside, and the whole mesh's measure corrects the estimate where
 # they do not (the defect, see BodyShaper.solve).
 EXTREME_BAND_MM = 10.0
-# Rounds of estimate then whole-mesh measure, at most: the defect a round finds (the member's
-# face in the volume, the lids, a crown outside the band) barely changes as the controls move,
-# so a second round is rare and a third rarer.
+# Rounds of estimate then whole-mesh measure, at most: the defect a round finds (the face's
+# volume as the body changes it, a hull's new corner, an extreme outside the band) barely
+# changes as the controls move: 1.1 whole-mesh measures a member on 512 of two mixes.
 ESTIMATE_ROUNDS = 4
 # Umbrella-smoothing steps of the sex shapes on the head (smoothed_on_head), per age stage.
 # MakeHuman's old target sags the skin under the jaw, where the face rig fades into the neck:
@@ -466,9 +466,8 @@ class BodyShaper:
     def volume_change(self, meshes: np.ndarray) -> np.ndarray:
         """(N,) mm^3: the skin volume of meshes (N, V, 3) that are the base mesh but for their
         faces (`face`), less the base mesh's, read on the face's triangles only (a third of
-        the skin). About its
-        centroid c the volume is the divergence sum about the origin less c . R, R the rim
-        sum (`divergence_sums`: nothing on a closed mesh)."""
+        the skin). About its centroid c a skin's volume is its divergence sum about the
+        origin less c . R, R its rim sum (`divergence_sums`: nothing on a closed mesh)."""
         n_skin = self.base.skin_vertex_count
         base = self.base.positions[:n_skin]
         tris, det0, rim0, centre0, det_was, rim_was = self._face_volume_terms
