@@ -422,18 +422,20 @@ class BodyShaper:
 
     @lru_cache(maxsize=4)
     def jacobian(self, sex: str, age: str = "young") -> tuple[np.ndarray, np.ndarray]:
-        """(B,) the measures of the sex shape at age stage `age` and (B, C) their change per
-        unit of each control (central differences of one unit each way: MakeHuman's targets
-        are linear per side)."""
+        """(2, B, C): the change of the measures of the sex shape at age stage `age` per unit
+        of each control, going down (its decr target) and up (its incr target): one-sided
+        differences of half a unit (MakeHuman's targets are linear per side, and the two sides
+        are different targets)."""
         years = {"young": YOUNG_AGE, "old": OLD_AGE}[age]
         m0 = self.measure(self.base.positions[None] + self.offsets(sex, np.zeros(len(CONTROLS)), years))[0]
-        cols = []
+        down, up = [], []
         for k in range(len(CONTROLS)):
             e = np.zeros(len(CONTROLS))
             e[k] = 0.5
             plus, minus = (self.measure(self.base.positions[None] + self.offsets(sex, s * e, years))[0] for s in (1, -1))
-            cols.append((plus - minus) / 1.0)
-        return m0, np.array(cols).T
+            down.append((m0 - minus) / 0.5)
+            up.append((plus - m0) / 0.5)
+        return np.array([np.array(down).T, np.array(up).T])
 
     def prepare(self, sexes) -> None:
         """Build what solving and shaping members of `sexes` reads (their stacked targets, the
@@ -528,8 +530,7 @@ class BodyShaper:
         n = len(targets)
         ages = np.broadcast_to(np.asarray(ages, dtype=float), (n,))
         w = age_weights(ages)
-        starts = [self.jacobian(sex, age) for age in AGE_STAGES]
-        J0 = sum(w[:, k, None, None] * J[None] for k, (_m, J) in enumerate(starts))
+        sides = sum(w[:, k, None, None, None] * self.jacobian(sex, age)[None] for k, age in enumerate(AGE_STAGES))
         rest = np.broadcast_to(self.base.positions, (n, *self.base.positions.shape)) if rest is None else rest
         stacked = self._carried(sex, carry)
         estimator = self._estimator(sex, carry)
@@ -570,10 +571,17 @@ class BodyShaper:
         corners.update(hull_corners(kept_meshes(c, everyone)[0], estimator.sites))
         reached = estimate(c, everyone)
         prior = CONTROL_PRIOR * np.eye(len(CONTROLS))
-        J = np.array(J0)  # (N, B, C), each member's own from here
         scale = 1.0 / tolerance(targets)  # (N, B)
         off_goal = lambda values, rows: (np.abs(targets[rows] - values) * scale[rows] > SOLVE_GOAL).any(axis=1)  # noqa: E731
         checked = np.flatnonzero(off_goal(reached, everyone))
+        # The first step from each control's own side: a step with both sides' mean slope says
+        # which way each control goes, then each takes the slope of that side's target.
+        J = sides.mean(axis=1)  # (N, B, C), each member's own from here
+        if len(checked):
+            A = J[checked] * scale[checked, :, None]
+            first = np.linalg.solve(np.einsum("nbc,nbd->ncd", A, A) + prior.T @ prior,
+                                    np.einsum("nbc,nb->nc", A, (targets[checked] - reached[checked]) * scale[checked])[..., None])
+            J[checked] = np.where(first[:, None, :, 0] < 0, sides[checked, 0], sides[checked, 1])
 
         def iterate(rows: np.ndarray, guess: np.ndarray) -> None:
             """Quasi-Newton steps of members `rows` on the estimate, `c`, `J` and `guess` (the
