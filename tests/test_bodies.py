@@ -123,6 +123,23 @@ def test_bodies_meet_their_values_and_faces_stay_exact(crowd):
     assert np.ptp(reached[:, STATURE]) > 150 and np.ptp(reached[:, WEIGHT]) > 25
 
 
+def test_the_solves_own_measures_are_the_meshs(crowd):
+    """The solve iterates on an estimate and measures a whole mesh only for members it leaves
+    off their goal: what it says it reached is what the mesh it made measures, to a fifth of
+    each tolerance, for every member of both sexes."""
+    from crowdface.geometry.nuance import nuance_basis
+
+    engine = crowd.engine
+    for sex in ("female", "male"):
+        rows = np.flatnonzero(np.asarray(crowd.sexes) == sex)
+        rest = engine.deform_with(crowd.landmarks[rows], nuance_basis(engine).offsets(crowd.nuance[rows]))
+        controls, reached = crowd.body.solve(sex, crowd.body_requested[rows], rest, crowd.ages[rows], engine.carried)
+        a = crowd.body._coefficients(controls, crowd.ages[rows])
+        meshes = rest + (a @ crowd.body._carried(sex, engine.carried)).reshape(len(rows), -1, 3)
+        error = np.abs(crowd.body.measure(meshes) - reached) / tolerance(crowd.body_requested[rows])
+        assert error.max() < 0.2, (sex, dict(zip(BODY_IDS, error.max(axis=0).round(3))))
+
+
 def test_bodies_fold_nothing_and_join_the_head_without_a_seam(crowd):
     engine = crowd.engine
     meshes = crowd.meshes(0, len(crowd))

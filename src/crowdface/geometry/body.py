@@ -137,10 +137,11 @@ SOLVE_GOAL = 0.1
 # member's extremes stay inside, and the whole mesh's measure corrects the estimate where
 # they do not (the defect, see BodyShaper.solve).
 EXTREME_BAND_MM = 10.0
-# Rounds of estimate then whole-mesh measure, at most: the defect a round finds (the face's
-# volume as the body changes it, a hull's new corner, an extreme outside the band) barely
-# changes as the controls move: 1.1 whole-mesh measures a member on 512 of two mixes.
-ESTIMATE_ROUNDS = 4
+# Rounds of steps, then the hulls' corners found again, at most. The estimate is then the
+# mesh's measure but for the face's volume as the body changes it (under 0.05 of weight's
+# tolerance on 512 members of two mixes); a whole-mesh measure each round found nothing more
+# and cost a third of the solve's time, so only members left off their goal get one.
+ESTIMATE_ROUNDS = 8
 # Umbrella-smoothing steps of the sex shapes on the head (smoothed_on_head), per age stage.
 # MakeHuman's old target sags the skin under the jaw, where the face rig fades into the neck:
 # at 3 steps 3 of 120 NIOSH members aged 50-66 (its weight 0.4-0.6) folded 1-2 triangles
@@ -520,12 +521,15 @@ class BodyShaper:
         Quasi-Newton iterations from the Jacobian of the member's age (its stages' blended)
         run on an estimate of the measures, until every measure is within SOLVE_GOAL of its
         tolerance (or SOLVE_ITERATIONS): the estimate builds only the vertices the measures
-        read (`MeasureSites.vertices`, a twelfth of the mesh) and takes the volume from its exact
-        cubic in the target weights (`volume_cubic`, on the base mesh). Then the whole mesh is
-        measured; what the estimate missed there (the member's own face in the volume, above
-        all) is its defect, added to it from then on, and members still off their goal
-        iterate again (ESTIMATE_ROUNDS). The measures returned are the whole mesh's.
-        `lower` (N, C) raises the controls' lower bounds (default -CONTROL_LIMITS)."""
+        read (`MeasureSites.vertices`, a twelfth of the mesh), takes the volume from its exact
+        cubic in the target weights (`volume_cubic`, on the base mesh) plus the member's own
+        face (`volume_change`), and goes round the girths' hull corners last found. After each
+        round of steps the corners are found again and members off their goal step on
+        (ESTIMATE_ROUNDS). Those still off it are measured on the whole mesh, the estimate
+        corrected by what it missed, and step once more. The measures returned are the
+        estimate's: the mesh's to within a fifth of each tolerance (a test); the export
+        measures the mesh itself. `lower` (N, C) raises the controls' lower bounds (default
+        -CONTROL_LIMITS)."""
         targets = np.atleast_2d(np.asarray(targets, dtype=float))
         n = len(targets)
         ages = np.broadcast_to(np.asarray(ages, dtype=float), (n,))
@@ -616,15 +620,17 @@ class BodyShaper:
                 break
             guess = reached.copy()
             iterate(checked, guess)
-            # The hulls' corners where the steps ended, found on the estimate's own vertices, and
-            # on from there: cheaper than a whole-mesh measure finding them moved.
             keep_corners(hull_corners(kept_meshes(c[checked], checked)[0], estimator.sites), checked)
-            guess[checked] = estimate(c[checked], checked)
-            iterate(checked, guess)
-            reached[checked] = exact(c[checked], checked)
-            # Against the estimate at the hulls' corners just found (exact() keeps them).
-            defect[checked] += reached[checked] - estimate(c[checked], checked)
+            reached[checked] = estimate(c[checked], checked)
             checked = checked[off_goal(reached[checked], checked)]
+        if len(checked):
+            # Members still off their goal (their values cannot all be met, or the estimate
+            # misled them): measured on the whole mesh, the estimate corrected by what it
+            # missed, and a last round of steps from there.
+            reached[checked] = exact(c[checked], checked)
+            defect[checked] += reached[checked] - estimate(c[checked], checked)
+            iterate(checked, reached)
+            reached[checked] = estimate(c[checked], checked)
         return c, reached
 
 
