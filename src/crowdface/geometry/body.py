@@ -422,7 +422,7 @@ class BodyShaper:
         return (self._coefficients(controls, ages) @ self._stacked(sex)).reshape(len(controls), -1, 3)
 
     @lru_cache(maxsize=4)
-    def jacobian(self, sex: str, age: str = "young") -> tuple[np.ndarray, np.ndarray]:
+    def jacobian(self, sex: str, age: str = "young") -> np.ndarray:
         """(2, B, C): the change of the measures of the sex shape at age stage `age` per unit
         of each control, going down (its decr target) and up (its incr target): one-sided
         differences of half a unit (MakeHuman's targets are linear per side, and the two sides
@@ -510,6 +510,10 @@ class BodyShaper:
                               valid=lambda a: a["cubic"].shape == (len(basis),) * 3)["cubic"]
         return Estimate(sites.kept(kept), kept, np.ascontiguousarray(stacked[:, kept].reshape(len(stacked), -1)), cubic)
 
+    # One BLAS thread: OpenBLAS rounds the estimate's small products differently with more
+    # threads (seen on (n, 44) x (44, 3,492) at n >= 13), and a last bit can flip a member's
+    # step; the export's workers run on one thread, the sampling process on all.
+    @threadpool_limits.wrap(limits=1)
     def solve(self, sex: str, targets: np.ndarray, rest: np.ndarray | None = None, ages=np.nan,
               carry=None, lower: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Signed control weights (N, C) and the body measures (N, B) they reach, for body
@@ -541,7 +545,7 @@ class BodyShaper:
         rest_kept = rest[:, estimator.kept]
         lower = np.broadcast_to(-CONTROL_LIMITS if lower is None else lower, (n, len(CONTROLS)))
 
-        corners = {name: np.zeros((n, 1), np.int64) for name in GIRTH_COLUMNS}  # the girths' hulls, per member
+        corners: dict[str, np.ndarray] = {}  # the girths' hull corners, per member (hull_corners)
 
         def exact(controls: np.ndarray, rows: np.ndarray) -> np.ndarray:
             """The whole meshes' measures (and their hulls' corners, kept for the estimate)."""
@@ -552,9 +556,7 @@ class BodyShaper:
 
         def keep_corners(found: dict[str, np.ndarray], rows: np.ndarray) -> None:
             for name, rings in found.items():
-                width = max(rings.shape[1], corners[name].shape[1])
-                corners[name] = np.pad(corners[name], ((0, 0), (0, width - corners[name].shape[1])), mode="edge")
-                corners[name][rows] = np.pad(rings, ((0, 0), (0, width - rings.shape[1])), mode="edge")
+                corners[name][rows] = rings
 
         def kept_meshes(controls: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             """The estimate's vertices of members `rows` (n, K, 3) and their target weights."""
@@ -566,7 +568,7 @@ class BodyShaper:
             return measure_at(kept, estimator.sites, estimator.volume(a),
                               {name: rings[rows] for name, rings in corners.items()}) + defect[rows]
 
-        c = np.zeros((n, len(CONTROLS)))
+        c = np.clip(np.zeros((n, len(CONTROLS))), lower, CONTROL_LIMITS)  # a raised floor holds from the start
         everyone = np.arange(n)
         # What the estimate misses before the first whole-mesh measure: the member's own face
         # and nuance in the volume (the cubic is the base mesh's), as they change the rest.
@@ -757,13 +759,13 @@ def girth_points(meshes: np.ndarray, sites: MeasureSites) -> dict[str, np.ndarra
 
 
 def hull_corners(meshes: np.ndarray, sites: MeasureSites) -> dict[str, np.ndarray]:
-    """name -> (N, H) each girth's convex hull corners on meshes (N, K, 3), in order, rows
-    padded with their last corner (see polygon_perimeters)."""
+    """name -> (N, E) each girth's convex hull corners on meshes (N, K, 3), in order, each row
+    padded with its last corner to the section's E points (see polygon_perimeters): one width
+    whatever the batch, so a member's sum is summed alike whoever shares its batch."""
     out = {}
     for name, points in girth_points(meshes, sites).items():
-        rings = [hull_perimeter(p)[1] for p in points]
-        width = max(len(r) for r in rings)
-        out[name] = np.array([np.r_[r, np.full(width - len(r), r[-1])] for r in rings])
+        width = points.shape[1]
+        out[name] = np.array([np.r_[r, np.full(width - len(r), r[-1])] for r in (hull_perimeter(p)[1] for p in points)])
     return out
 
 
