@@ -441,3 +441,45 @@ def test_the_unit_follows_the_shape_of_a_head_or_a_body():
     assert detect_unit(np.array([1.6, 2.3, 2.0]))[0] == "dm"  # a head in dm
     assert detect_unit(np.array([16.0, 23.0, 20.0]))[0] == "cm"
     assert detect_unit(np.array([620.0, 1750.0, 330.0]))[0] == "mm"
+
+
+def test_an_off_centre_head_is_moved_onto_the_midline_and_its_crowd_is_symmetric(remeshed, tmp_path):
+    """crowdface mirrors left onto right across x = 0. A head away from it: the turned copy is
+    moved across so its midline is x = 0, the mesh itself is refused by generate with the fix
+    named and nothing written, and a crowd on the copy is as symmetric as on the default (it
+    had been lopsided: go-gn 149 mm on the left, 92 on the right)."""
+    from crowdface.crowd import CrowdSpec
+    from crowdface.pipeline import generate_crowd
+
+    path, _R, _truth = remeshed
+    moved = tmp_path / "moved.obj"
+    lines = []
+    for line in path.read_text().splitlines():
+        if line.startswith("v "):
+            x, y, z = (float(v) for v in line.split()[1:4])
+            line = f"v {x + 4.0:.6f} {y - 2.0:.6f} {z + 1.5:.6f}"  # cm, in the file's own (turned) axes
+        lines.append(line)
+    moved.write_text("\n".join(lines) + "\n")
+    out, aligned = tmp_path / "lm.json", tmp_path / "aligned.obj"
+    result = CliRunner().invoke(app, ["base-mesh", "prepare", str(moved), "--out", str(out), "--aligned-obj", str(aligned)])
+    assert result.exit_code == 0, result.output
+    assert "to put its midline at x = 0" in result.output
+    positions = load_base_mesh(aligned, out).landmark_positions()
+    assert abs(np.median([p[0] for k, p in positions.items() if not k.endswith(("_l", "_r"))])) < 0.1
+
+    unaligned = tmp_path / "lm_unaligned.json"
+    assert CliRunner().invoke(app, ["base-mesh", "prepare", str(moved), "--out", str(unaligned)]).exit_code == 0
+    refused = CliRunner().invoke(app, ["generate", "--out", str(tmp_path / "bad"), "--size", "2",
+                                       "--base-mesh", str(moved), "--landmarks", str(unaligned)])
+    assert refused.exit_code == 2 and "midline landmarks lie at x =" in refused.output, refused.output
+    assert "--aligned-obj" in refused.output and not (tmp_path / "bad").exists()
+
+    spec = CrowdSpec(name="c", size=12, female_percent=50, mix={"3dfn-eur": 100}, seed=4)
+    options = dict(formats=[], gallery=False, contact_sheet=False, head_only=True)
+    asymmetry = []
+    for folder, mesh in (("on_copy", {"mesh_path": aligned, "landmark_path": out}), ("default", {})):
+        crowd, _ = generate_crowd(spec, tmp_path / folder, **options, **mesh)
+        ids = list(crowd.measurement_ids)
+        pairs = [(ids.index(i), ids.index(i[:-2] + "_r")) for i in ids if i.endswith("_l")]
+        asymmetry.append(np.mean([np.abs(crowd.sampled[:, a] - crowd.sampled[:, b]).mean() for a, b in pairs]))
+    assert asymmetry[0] < asymmetry[1] + 0.5, f"left-right differences {asymmetry[0]:.2f} mm on the copy, {asymmetry[1]:.2f} on the default"

@@ -30,6 +30,11 @@ from crowdface.geometry.eyes import resize_globes
 from crowdface.geometry.objfile import read_obj
 from crowdface.geometry.mesh import fan_triangulate
 
+# crowdface mirrors a head's left landmarks onto its right across x = 0 (the face model's
+# symmetry, anthropometry.landmark_model), so a base mesh's midline must lie there. Derived:
+# an offset m puts each mirrored landmark 2m off, and 0.5 mm keeps that near the prepared
+# landmarks' own worst placement error (0.66 mm on the registration's ground truth).
+MIDLINE_TOLERANCE_MM = 0.5
 LANDMARK_FORMAT = "crowdface-landmarks/1"
 SKIN_PART = "skin"  # the part of every face whose group the landmark file's "parts" does not name
 

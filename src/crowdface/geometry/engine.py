@@ -24,7 +24,7 @@ from crowdface.anthropometry.landmark_model import Eyes, LandmarkStructure
 from crowdface.anthropometry.measurements import MeasurementSet, load_measurement_set
 from crowdface.cache import bytes_digest
 from crowdface.errors import CrowdfaceError
-from crowdface.geometry.basemesh import BaseMesh, load_base_mesh
+from crowdface.geometry.basemesh import MIDLINE_TOLERANCE_MM, BaseMesh, load_base_mesh
 from crowdface.geometry.eyes import ADULT_GLOBE_RADIUS_MM, eyeballs, slide_lids
 from crowdface.geometry.mesh import flipped_triangles, triangle_normals
 from crowdface.geometry.rig import Rig, load_rig, neck_levels
@@ -211,6 +211,15 @@ class FaceEngine:
             raise CrowdfaceError(f"the landmark set lacks {', '.join(missing)}, which the eye rule needs")
         eyes = Eyes(tuple(idx[f"p_{s}"] for s in "lr"),
                     tuple(tuple(idx[f"{n}_{s}"] for n in ("en", "ex", "ps", "pi")) for s in "lr"))
+        # The face model mirrors a left landmark onto its right one across x = 0 (x negated):
+        # a head whose midline lies elsewhere would come out lopsided (a prepared head at
+        # x = 57 mm sampled go-gn 149 mm on the left and 92 on the right).
+        offset = float(np.median(self.base_landmarks[self.mset.midline, 0]))
+        if abs(offset) > MIDLINE_TOLERANCE_MM:
+            raise CrowdfaceError(
+                f"the base mesh's midline landmarks lie at x = {offset:.1f} mm, not 0: crowdface mirrors left "
+                "and right across x = 0 (Y up, Z forward); write a copy placed so with crowdface base-mesh "
+                "prepare MESH --out LANDMARKS.json --aligned-obj ALIGNED.obj, and use that")
         return LandmarkStructure(self.mset, self.base_landmarks, eyes)
 
     def flipped(self, positions: np.ndarray, rest: np.ndarray | None = None) -> np.ndarray:

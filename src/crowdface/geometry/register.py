@@ -44,7 +44,7 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from crowdface.errors import CrowdfaceError
-from crowdface.geometry.basemesh import LANDMARK_FORMAT, SKIN_PART, load_base_mesh
+from crowdface.geometry.basemesh import LANDMARK_FORMAT, MIDLINE_TOLERANCE_MM, SKIN_PART, load_base_mesh
 from crowdface.geometry.mesh import fan_triangulate, triangle_normals, vertex_normal_sum
 from crowdface.geometry.mesh import unit as unit_vectors  # "unit" here is a length unit
 from crowdface.geometry.objfile import ObjMesh, read_obj
@@ -1005,15 +1005,16 @@ def rotation_angle_deg(rotation: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip((np.trace(rotation) - 1) / 2, -1.0, 1.0))))
 
 
-def turned_obj_text(mesh_path: Path, rotation: np.ndarray) -> str:
-    """The OBJ's text with every `v` and `vn` turned by `rotation` (about the origin, in file
-    units) and every other line as it was, so vertex numbering, UVs, groups and materials stay."""
+def turned_obj_text(mesh_path: Path, rotation: np.ndarray, shift: np.ndarray = np.zeros(3)) -> str:
+    """The OBJ's text with every `v` turned by `rotation` (about the origin) then moved by
+    `shift` (file units), every `vn` turned, and every other line as it was, so vertex
+    numbering, UVs, groups and materials stay."""
     lines = Path(mesh_path).read_text(encoding="utf-8", errors="replace").splitlines()
     out = []
     for line in lines:
         parts = line.split()
         if parts and parts[0] in ("v", "vn") and len(parts) >= 4:
-            x = rotation @ np.array([float(v) for v in parts[1:4]])
+            x = rotation @ np.array([float(v) for v in parts[1:4]]) + (shift if parts[0] == "v" else 0.0)
             out.append(" ".join([parts[0], *(f"{c:.7g}" for c in x), *parts[4:]]))
         else:
             out.append(line)
@@ -1024,11 +1025,8 @@ def check_picture_path(out: Path) -> Path:
     return Path(out).with_suffix(".png")
 
 
-def write_check_picture(prepared: Prepared, mesh_path: Path, path: Path) -> None:
-    """The prepared head turned into Y up, Z forward (mm), its landmarks dotted and named."""
-    from crowdface.exchange.render import render_landmark_check
-
-    target = read_target(Path(mesh_path))
+def turned_landmarks(prepared: Prepared, target: Target) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """The target's positions turned into Y up, Z forward (mm) and its landmarks on them."""
     P = target.obj.positions * prepared.doc["mesh_unit_mm"] @ prepared.rotation.T
     points = {}
     for lid, spec in prepared.doc["landmarks"].items():
@@ -1036,6 +1034,22 @@ def write_check_picture(prepared: Prepared, mesh_path: Path, path: Path) -> None
             points[lid] = P[spec["vertex"]]
         else:
             points[lid] = np.asarray(spec["weights"]) @ P[spec["vertices"]]
+    return P, points
+
+
+def midline_offset_mm(prepared: Prepared, mesh_path: Path) -> float:
+    """Where the prepared head's midline landmarks lie across (x, mm, turned): crowdface wants
+    0 (MIDLINE_TOLERANCE_MM)."""
+    _P, points = turned_landmarks(prepared, read_target(Path(mesh_path)))
+    return float(np.median([p[0] for lid, p in points.items() if not lid.endswith(("_l", "_r"))]))
+
+
+def write_check_picture(prepared: Prepared, mesh_path: Path, path: Path) -> None:
+    """The prepared head turned into Y up, Z forward (mm), its landmarks dotted and named."""
+    from crowdface.exchange.render import render_landmark_check
+
+    target = read_target(Path(mesh_path))
+    P, points = turned_landmarks(prepared, target)
     unsure = {k for k, _ in prepared.unsure}
     kinds = {k: ("hint" if k in prepared.hinted else "unsure" if k in unsure else "found") for k in points}
     render_landmark_check(P, target.triangles, points, kinds, path)
@@ -1082,22 +1096,30 @@ def write_prepared(prepared: Prepared, mesh_path: Path, out: Path, aligned_obj: 
     notes = []
     doc = dict(prepared.doc)
     angle = rotation_angle_deg(prepared.rotation)
+    offset = midline_offset_mm(prepared, mesh_path)
     try:
         mesh_for_file = Path(mesh_path)
         if aligned_obj is not None:
-            atomic_write_text(staged[Path(aligned_obj)], turned_obj_text(mesh_path, prepared.rotation))
+            # Moved across too, so its midline is x = 0, where crowdface mirrors left onto right.
+            shift = np.array([-offset / prepared.doc["mesh_unit_mm"], 0.0, 0.0])
+            atomic_write_text(staged[Path(aligned_obj)], turned_obj_text(mesh_path, prepared.rotation, shift))
             mesh_for_file = staged[Path(aligned_obj)]
             doc["mesh"] = Path(aligned_obj).name
-            notes.append(f"wrote {aligned_obj}: the mesh turned {angle:.1f} degrees into Y up, Z forward "
-                         "(same vertices, order and faces); use it with --base-mesh")
+            notes.append(f"wrote {aligned_obj}: the mesh turned {angle:.1f} degrees into Y up, Z forward and moved "
+                         f"{-offset:.1f} mm across to put its midline at x = 0 (same vertices, order and faces); "
+                         "use it with --base-mesh")
         elif angle > ALIGNED_TOLERANCE_DEG:
             notes.append(f"the mesh's axes are {angle:.1f} degrees from Y up, Z forward: measurements on it would "
                          "be taken along the wrong axes; write a turned copy with --aligned-obj and use that with "
                          "--base-mesh")
+        elif abs(offset) > MIDLINE_TOLERANCE_MM:
+            notes.append(f"the mesh's midline lies at x = {offset:.1f} mm: crowdface mirrors left onto right "
+                         "across x = 0, so generate refuses it; write a copy placed so with --aligned-obj and use "
+                         "that with --base-mesh")
         atomic_write_text(staged[out], json.dumps(doc, indent=1) + "\n")
         write_check_picture(prepared, mesh_path, staged[picture])
         notes.append(f"wrote {picture}: look at it before you trust the landmarks")
-        if aligned_obj is not None or angle <= ALIGNED_TOLERANCE_DEG:
+        if aligned_obj is not None or (angle <= ALIGNED_TOLERANCE_DEG and abs(offset) <= MIDLINE_TOLERANCE_MM):
             # The base mesh's own values, as the default's file records them.
             try:
                 values = measure_base_mesh(load_base_mesh(mesh_for_file, staged[out]), load_measurement_set())
