@@ -358,6 +358,9 @@ test("create a crowd, edit a member, export, restart and find the edit", { timeo
     await page.waitForFunction(() => document.querySelector("#status").className === "error"
       && document.querySelector("#status").textContent.includes("positive number"));
     assert.equal(await width.inputValue(), retried);
+    // The row's words say the kept value too, not the refused one.
+    const words = await page.textContent('.mrow[data-id="ch-ch"] .stats');
+    assert.ok(words.startsWith(`${retried} mm`), `after a refused -5 the row says "${words}"`);
 
     // The member's body: a typed stature is met on the mesh (the server solves MakeHuman's
     // body targets), and the body's picture shows it.

@@ -624,9 +624,11 @@ async function change(id: string, value: number, commit: boolean) {
   if (!member) return;
   if (!(value > 0) || !Number.isFinite(value)) {
     const row = member.measurements.find((r) => r.id === id)!;
-    status(`${row.name}: a length must be a positive number of millimetres; kept ${(edited[id] ?? row.requested).toFixed(1)} mm`, "error");
-    document.querySelector<HTMLDivElement>(`.mrow[data-id="${id}"]`)?.querySelectorAll<HTMLInputElement>("input[type=range], input[type=number]")
-      .forEach((i) => { i.value = (edited[id] ?? row.requested).toFixed(1); });
+    const kept = edited[id] ?? row.requested;
+    status(`${row.name}: a length must be a positive number of millimetres; kept ${kept.toFixed(1)} mm`, "error");
+    const rowEl = document.querySelector<HTMLDivElement>(`.mrow[data-id="${id}"]`);
+    rowEl?.querySelectorAll<HTMLInputElement>("input[type=range], input[type=number]").forEach((i) => { i.value = kept.toFixed(1); });
+    if (rowEl) restateRow(rowEl, row, kept); // its words too, not the refused value's
     return;
   }
   const t0 = performance.now();
