@@ -539,7 +539,12 @@ function renderMeasurements() {
 // server solves MakeHuman's body targets to meet it, ~0.2 s), with the body's picture.
 function renderBody() {
   const panel = $("#body-panel");
-  if (!member || !member.body) { panel.innerHTML = ""; return; }
+  if (!member) { panel.innerHTML = ""; return; }
+  // Said, not just left out: a first-time user on a custom head looked for the body rows.
+  if (!member.body) {
+    panel.innerHTML = `<h3>Body</h3><p class="hint">No body measures in this crowd: a custom base mesh keeps its own body (MakeHuman's body targets fit MakeHuman's mesh only), and crowds made before bodies have none.</p>`;
+    return;
+  }
   const rows = member.body.measures;
   const text = (r: BodyRow, v: number) => {
     const z = (v - r.norm.mean) / r.norm.sd;
