@@ -362,19 +362,11 @@ class BodyShaper:
     def volume(self, meshes: np.ndarray) -> np.ndarray:
         """(N,) mm^3 enclosed by the skin: the divergence theorem, sum of a . (b x c) / 6 over
         its triangles, about each mesh's centroid (so the few open rims, at the eyes and
-        mouth, cost little). One mesh at a time, per coordinate: its gathers then stay in the
-        cache (N meshes at once on (N, T) arrays took 11 times as long, np.cross on (N, T, 3)
-        gathers longer still)."""
-        tris = self.skin_tris
+        mouth, cost little), one mesh at a time (divergence_sums)."""
         out = np.empty(len(meshes))
         for n, mesh in enumerate(meshes):
             skin = mesh[:self.base.skin_vertex_count]
-            x, y, z = (np.ascontiguousarray(column) for column in (skin - skin.mean(axis=0)).T)
-            ax, ay, az = x[tris[:, 0]], y[tris[:, 0]], z[tris[:, 0]]
-            bx, by, bz = x[tris[:, 1]], y[tris[:, 1]], z[tris[:, 1]]
-            cx, cy, cz = x[tris[:, 2]], y[tris[:, 2]], z[tris[:, 2]]
-            det = ax * (by * cz - bz * cy) + ay * (bz * cx - bx * cz) + az * (bx * cy - by * cx)
-            out[n] = abs(det.sum() / 6.0)
+            out[n] = abs(divergence_sums(skin - skin.mean(axis=0), self.skin_tris, rim=False)[0])
         return out
 
     # ------------------------------------------------------------ the shape
@@ -713,19 +705,21 @@ def volume_cubic(basis: np.ndarray, tris: np.ndarray) -> np.ndarray:
 GIRTH_COLUMNS = {"chest": 2, "waist": 3, "hip": 4, "neck": 8}  # their places in BODY_MEASURES
 
 
-def divergence_sums(skin: np.ndarray, tris: np.ndarray) -> tuple[float, np.ndarray]:
-    """Over triangles `tris` of positions (S, 3) mm: the sum of p0 . (p1 x p2) / 6 (mm^3) and
-    the rim sum of (p0 x p1 + p1 x p2 + p2 x p0) / 6 (3,), one coordinate at a time (as
-    BodyShaper.volume, for the same reason)."""
+def divergence_sums(skin: np.ndarray, tris: np.ndarray, rim: bool = True) -> tuple[float, np.ndarray | None]:
+    """Over triangles `tris` of positions (S, 3) mm: the sum of p0 . (p1 x p2) / 6 (mm^3) and,
+    with `rim`, the rim sum of (p0 x p1 + p1 x p2 + p2 x p0) / 6 (3,). One coordinate at a
+    time, so the gathers stay in the cache (N meshes at once on (N, T) arrays took 11 times
+    as long, np.cross on (N, T, 3) gathers longer still)."""
     x, y, z = (np.ascontiguousarray(column) for column in skin.T)
     ax, ay, az = x[tris[:, 0]], y[tris[:, 0]], z[tris[:, 0]]
     bx, by, bz = x[tris[:, 1]], y[tris[:, 1]], z[tris[:, 1]]
     cx, cy, cz = x[tris[:, 2]], y[tris[:, 2]], z[tris[:, 2]]
     det = (ax * (by * cz - bz * cy) + ay * (bz * cx - bx * cz) + az * (bx * cy - by * cx)).sum() / 6.0
-    rim = np.array([(ay * bz - az * by + by * cz - bz * cy + cy * az - cz * ay).sum(),
+    if not rim:
+        return float(det), None
+    return float(det), np.array([(ay * bz - az * by + by * cz - bz * cy + cy * az - cz * ay).sum(),
                     (az * bx - ax * bz + bz * cx - bx * cz + cz * ax - cx * az).sum(),
-                    (ax * by - ay * bx + bx * cy - by * cx + cx * ay - cy * ax).sum()]) / 6.0
-    return float(det), rim
+                                 (ax * by - ay * bx + bx * cy - by * cx + cx * ay - cy * ax).sum()]) / 6.0
 
 
 def measure_at(meshes: np.ndarray, sites: MeasureSites, volume: np.ndarray,

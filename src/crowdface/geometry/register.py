@@ -1037,18 +1037,17 @@ def turned_landmarks(prepared: Prepared, target: Target) -> tuple[np.ndarray, di
     return P, points
 
 
-def midline_offset_mm(prepared: Prepared, mesh_path: Path) -> float:
+def midline_offset_mm(prepared: Prepared, target: Target) -> float:
     """Where the prepared head's midline landmarks lie across (x, mm, turned): crowdface wants
     0 (MIDLINE_TOLERANCE_MM)."""
-    _P, points = turned_landmarks(prepared, read_target(Path(mesh_path)))
+    _P, points = turned_landmarks(prepared, target)
     return float(np.median([p[0] for lid, p in points.items() if not lid.endswith(("_l", "_r"))]))
 
 
-def write_check_picture(prepared: Prepared, mesh_path: Path, path: Path) -> None:
+def write_check_picture(prepared: Prepared, target: Target, path: Path) -> None:
     """The prepared head turned into Y up, Z forward (mm), its landmarks dotted and named."""
     from crowdface.exchange.render import render_landmark_check
 
-    target = read_target(Path(mesh_path))
     P, points = turned_landmarks(prepared, target)
     unsure = {k for k, _ in prepared.unsure}
     kinds = {k: ("hint" if k in prepared.hinted else "unsure" if k in unsure else "found") for k in points}
@@ -1096,7 +1095,8 @@ def write_prepared(prepared: Prepared, mesh_path: Path, out: Path, aligned_obj: 
     notes = []
     doc = dict(prepared.doc)
     angle = rotation_angle_deg(prepared.rotation)
-    offset = midline_offset_mm(prepared, mesh_path)
+    target = read_target(Path(mesh_path))
+    offset = midline_offset_mm(prepared, target)
     try:
         mesh_for_file = Path(mesh_path)
         if aligned_obj is not None:
@@ -1117,7 +1117,7 @@ def write_prepared(prepared: Prepared, mesh_path: Path, out: Path, aligned_obj: 
                          "across x = 0, so generate refuses it; write a copy placed so with --aligned-obj and use "
                          "that with --base-mesh")
         atomic_write_text(staged[out], json.dumps(doc, indent=1) + "\n")
-        write_check_picture(prepared, mesh_path, staged[picture])
+        write_check_picture(prepared, target, staged[picture])
         notes.append(f"wrote {picture}: look at it before you trust the landmarks")
         if aligned_obj is not None or (angle <= ALIGNED_TOLERANCE_DEG and abs(offset) <= MIDLINE_TOLERANCE_MM):
             # The base mesh's own values, as the default's file records them.
