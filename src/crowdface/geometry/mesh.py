@@ -34,9 +34,17 @@ def fan_triangulate(faces: list[np.ndarray], face_uvs: list[np.ndarray] | None =
 
 
 def triangle_normals(positions: np.ndarray, triangles: np.ndarray) -> np.ndarray:
-    """Unnormalised normals (..., T, 3): their length is twice the triangle's area."""
-    p0 = positions[..., triangles[:, 0], :]
-    return np.cross(positions[..., triangles[:, 1], :] - p0, positions[..., triangles[:, 2], :] - p0)
+    """Unnormalised normals (..., T, 3): their length is twice the triangle's area.
+
+    One coordinate at a time, each gathered from its own contiguous copy, the cross product
+    written out: half the time of gathering (..., T, 3) corners and np.cross on them (1.0
+    against 1.9 ms on a 28,044-triangle body), as every exported member pays it."""
+    x, y, z = (np.ascontiguousarray(column) for column in np.moveaxis(np.asarray(positions), -1, 0))
+    a, b, c = triangles[:, 0], triangles[:, 1], triangles[:, 2]
+    xa, ya, za = x[..., a], y[..., a], z[..., a]
+    ux, uy, uz = x[..., b] - xa, y[..., b] - ya, z[..., b] - za
+    vx, vy, vz = x[..., c] - xa, y[..., c] - ya, z[..., c] - za
+    return np.stack([uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx], axis=-1)
 
 
 def flipped_triangles(positions: np.ndarray, triangles: np.ndarray, reference_normals: np.ndarray) -> np.ndarray:
@@ -51,7 +59,8 @@ def vertex_normal_sum(triangles: np.ndarray, n_vertices: int) -> sp.csr_matrix:
 
 
 def unit(vectors: np.ndarray) -> np.ndarray:
-    return vectors / np.maximum(np.linalg.norm(vectors, axis=-1, keepdims=True), 1e-12)
+    length = np.sqrt(np.einsum("...c,...c->...", vectors, vectors))[..., None]
+    return vectors / np.maximum(length, 1e-12)
 
 
 def unique_edges(triangles: np.ndarray) -> np.ndarray:
