@@ -623,3 +623,103 @@ def test_a_coarser_gallery_is_served_beside_the_crowds_own(studio):
     assert again.status_code == 304
     bad = client.get("/api/crowds/plaza/gallery.glb?lod=7")
     assert bad.status_code == 422 and "lod" in bad.json()["errors"]
+
+
+def test_a_gallery_rebuild_holds_back_no_other_crowds_edit(studio, monkeypatch):
+    """A stale gallery is rebuilt under its own crowd's lock: while one crowd's rebuild runs
+    (here held at its start), another crowd's edit is saved."""
+    import threading
+
+    import crowdface.pipeline as pipeline
+    from crowdface.crowd import CrowdSpec
+    from crowdface.pipeline import generate_crowd
+
+    root, _client = studio
+    for name in ("slowgallery", "busy"):
+        generate_crowd(CrowdSpec(name=name, size=2, female_percent=50, mix={"3dfn-eur": 100}, seed=3), root / name,
+                       formats=[], contact_sheet=False)
+    rebuilding, release = threading.Event(), threading.Event()
+    export = pipeline.export_meshes
+
+    def held_export(*args, **kwargs):
+        rebuilding.set()
+        release.wait(120)
+        return export(*args, **kwargs)
+
+    monkeypatch.setattr(pipeline, "export_meshes", held_export)
+    client = TestClient(create_app(root), base_url="http://127.0.0.1")
+    slow_id = client.get("/api/crowds/slowgallery").json()["members"][0]["id"]
+    busy_id = client.get("/api/crowds/busy").json()["members"][0]["id"]
+    assert client.put(f"/api/crowds/slowgallery/members/{slow_id}", json={"values": {"al-al": 39.0}}).status_code == 200
+    answers = {}
+    gallery = threading.Thread(target=lambda: answers.update(gallery=client.get("/api/crowds/slowgallery/gallery.glb")))
+    edit = threading.Thread(target=lambda: answers.update(edit=client.put(f"/api/crowds/busy/members/{busy_id}",
+                                                                          json={"values": {"al-al": 38.0}})))
+    gallery.start()
+    try:
+        assert rebuilding.wait(120), "the stale gallery was not rebuilt"
+        edit.start()
+        edit.join(120)  # a guard against a hung suite, not a speed limit: the edit waits on no rebuild
+        saved_beside_rebuild = not edit.is_alive()
+    finally:
+        release.set()
+        gallery.join(120)
+        edit.join(120)
+    assert saved_beside_rebuild, "the other crowd's edit waited for the rebuild"
+    assert answers["edit"].status_code == 200 and answers["gallery"].status_code == 200
+    busy = Crowd.load(root / "busy")
+    assert abs(busy.requested[0, busy.measurement_ids.index("al-al")] - 38.0) < 0.05
+
+
+def test_ended_jobs_past_the_newest_are_forgotten_with_their_files(studio, monkeypatch):
+    import crowdface.studio.app as app_module
+
+    _root, client = studio
+    monkeypatch.setattr(app_module, "JOBS_KEPT", 2)
+    server = client.app.state.studio
+
+    def leaves_a_file(job, _progress):
+        job.folder.mkdir(parents=True)
+        (job.folder / "left.txt").write_text("a job's file")
+
+    jobs = []
+    for _ in range(4):
+        jobs.append(server.start_job("download", "plaza", leaves_a_file))
+        assert wait_for(client, jobs[-1])["state"] == "done"
+    # Each start forgets all but the newest two ended jobs: at the fourth, the first went, files and all.
+    assert client.get(f"/api/jobs/{jobs[0]}").status_code == 404
+    assert not (server.work_dir / jobs[0]).exists()
+    for kept in jobs[1:]:
+        assert client.get(f"/api/jobs/{kept}").json()["state"] == "done"
+        assert (server.work_dir / kept / "left.txt").exists()
+
+
+def test_a_crowd_folder_linked_to_another_file_system_gets_its_gallery_rebuilt(studio):
+    import os
+    import shutil
+    import tempfile
+    from pathlib import Path
+
+    from crowdface.crowd import CrowdSpec
+    from crowdface.pipeline import generate_crowd
+
+    root, client = studio
+    elsewhere = Path("/dev/shm")
+    if not elsewhere.is_dir() or os.stat(elsewhere).st_dev == os.stat(root).st_dev:
+        pytest.skip("no second file system (/dev/shm) here")
+    folder = tempfile.mkdtemp(dir=elsewhere, prefix="crowdface-test-")
+    target = Path(folder) / "linked"
+    try:
+        generate_crowd(CrowdSpec(name="linked", size=2, female_percent=50, mix={"3dfn-eur": 100}, seed=5), target,
+                       formats=[], contact_sheet=False)
+        (root / "linked").symlink_to(target, target_is_directory=True)
+        before = (target / "gallery.glb").read_bytes()
+        member_id = client.get("/api/crowds/linked").json()["members"][0]["id"]
+        assert client.put(f"/api/crowds/linked/members/{member_id}", json={"values": {"al-al": 40.0}}).status_code == 200
+        r = client.get("/api/crowds/linked/gallery.glb")
+        assert r.status_code == 200, r.text
+        assert r.content != before and r.content == (target / "gallery.glb").read_bytes()
+        assert not list(target.glob(".crowdface-gallery-*"))  # its staging folder went with the rename
+    finally:
+        (root / "linked").unlink(missing_ok=True)
+        shutil.rmtree(folder, ignore_errors=True)

@@ -44,9 +44,15 @@ from crowdface.studio.models import (CrowdRequest, DirectionRequest, ExportReque
                                      GalleryLevel, MemberFormat, RerollRequest, ResetRequest, ValuesRequest, field_errors)
 
 STATIC_DIR = Path(__file__).parent / "static"
-STUDIO_MAX_SIZE = 5000  # members per crowd generated from the page: about 25 s on 2 cores (README: 10,000 in 48 s)
-# A job still running after this long is stuck, not slow (20 times the largest crowd's time): it is stopped.
+# Members per crowd generated from the page, in one process: about a minute here (README:
+# 1,000 members with the gallery in 11.3 s on one core, bodies solved).
+STUDIO_MAX_SIZE = 5000
+# A job still running after this long is stuck, not slow (ten times the largest crowd's time): it is stopped.
 STUDIO_JOB_TIMEOUT_S = 600
+# Ended jobs the studio remembers (their state, messages and error, for a page that polls
+# late); older ones are forgotten as new jobs start, so a studio left running for days does
+# not keep every job's progress lines.
+JOBS_KEPT = 50
 # The slider's blend shape is a finite difference of the exact solve: 0.5 mm is well inside
 # the solver's linear range (faces stay within 0.05 mm of the exact solve per 1 mm step) and
 # far above its 1e-4 mm convergence, so the difference is not noise.
@@ -54,13 +60,16 @@ DIRECTION_STEP_MM = 0.5
 # The member panel's body picture: 360 px high, enough to judge build beside the sliders.
 BODY_PICTURE_SIZE = 360
 CROWD_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]{0,63}")
-# Downloads are staged and zipped, and stale galleries rebuilt, in this folder of the studio's
-# root (not the system's temporary folder): on the crowds' own file system, a crowd-sized zip
-# cannot fill a RAM-backed /tmp and a rebuilt gallery is renamed into place atomically. No
+# Downloads are staged and zipped, and galleries at other levels of detail than a crowd's own
+# made, in this folder of the studio's root (not the system's temporary folder): on the
+# crowds' own file system, a crowd-sized zip cannot fill a RAM-backed /tmp. No
 # crowd can be named so (CROWD_NAME), and no crowd.json lies one level below the root in it,
 # so Studio.crowds() never lists it. Each studio holds a subfolder of its own, locked while it
 # runs: two studios may serve one root, and each removes only dead studios' leftovers.
 WORK_DIR = ".crowdface-studio"
+# A crowd's own stale gallery is rebuilt in a folder so named inside the crowd's folder, and
+# renamed into place from there: one file system, even where the crowd folder links elsewhere.
+GALLERY_STAGING_PREFIX = ".crowdface-gallery-"
 # A zip's text (OBJ, JSON, CSV, USDA, MTL) deflates to about a third at zlib's fastest level,
 # 90 MB/s here; GLB, USDC, PNG and NPZ shrink by a fifth at most at under half that speed,
 # so they are stored as they are.
@@ -108,7 +117,7 @@ class Job:
 
 
 class Studio:
-    """State of one studio: its root directory, background jobs and one lock for crowd files."""
+    """State of one studio: its root directory, background jobs, and a lock per crowd."""
 
     def __init__(self, root: Path):
         self.root = Path(root)
@@ -117,7 +126,8 @@ class Studio:
         except OSError as exc:
             raise CrowdfaceError(f"the studio's crowds folder {self.root} cannot be used: {exc.strerror or exc}") from None
         self.jobs: dict[str, Job] = {}
-        self.lock = threading.Lock()
+        self.lock = threading.Lock()  # the studio's own state: its jobs, the crowds' locks
+        self._crowd_locks: dict[str, threading.Lock] = {}
         for folder in self.root.iterdir():  # a generation killed while swapping its crowd in is finished
             if folder.is_dir() and any(folder.glob(".crowdface-staging-*")):
                 with folder_lock(folder):
@@ -149,6 +159,13 @@ class Studio:
         if not CROWD_NAME.fullmatch(name or ""):
             raise CrowdfaceError(f"'{name}' is not a crowd name (letters, digits, - and _)")
         return self.root / name
+
+    def crowd_lock(self, name: str) -> threading.Lock:
+        """The lock that orders this studio's writes to crowd `name` (edits, gallery rebuilds,
+        exports): one per crowd, so a long rebuild of one crowd's gallery holds back no other
+        crowd's edits."""
+        with self.lock:
+            return self._crowd_locks.setdefault(name, threading.Lock())
 
     def crowds(self) -> list[str]:
         return sorted(p.parent.name for p in self.root.glob(f"*/{CROWD_FILE}"))
@@ -192,6 +209,7 @@ class Studio:
             admit()
             if any(j.state == "running" and j.crowd == crowd and j.kind == kind for j in self.jobs.values()):
                 raise CrowdfaceError(f"crowd '{crowd}' is already being {JOB_KINDS[kind]}")
+            self._forget_old_jobs()
             job = self.jobs[job_id] = Job(kind, crowd, self.work_dir / job_id)
 
         started = time.monotonic()
@@ -223,6 +241,13 @@ class Studio:
 
         threading.Thread(target=run, daemon=True).start()
         return job_id
+
+    def _forget_old_jobs(self) -> None:
+        """All but the newest JOBS_KEPT ended jobs are forgotten, a download's zip with its job
+        (studio lock held)."""
+        ended = [job_id for job_id, job in self.jobs.items() if job.state != "running"]
+        for job_id in ended[:max(len(ended) - JOBS_KEPT, 0)]:
+            shutil.rmtree(self.jobs.pop(job_id).folder, ignore_errors=True)
 
     def _expire_older_downloads(self, newest: Job) -> None:
         """Only the newest zip of a crowd is kept: the earlier ones are removed (studio lock held)."""
@@ -466,18 +491,20 @@ def create_app(root: Path, host: str = "127.0.0.1", token: str | None = None):
 
     @app.get("/api/jobs/{job}")
     def job_state(job: str):
-        if job not in studio.jobs:
-            raise HTTPException(404, "no such job")
-        return studio.jobs[job].as_json(job)
+        found = studio.jobs.get(job)  # one look: an old ended job may be forgotten meanwhile
+        if found is None:
+            raise HTTPException(404, "no such job (an ended job is forgotten once newer jobs have ended)")
+        return found.as_json(job)
 
     @app.delete("/api/jobs/{job}")
     def cancel_job(job: str):
         """Stop a job at its next step (a generation's batch, a download's batch or zip lines);
         nothing of it stays on disk."""
-        if job not in studio.jobs:
+        found = studio.jobs.get(job)
+        if found is None:
             raise HTTPException(404, "no such job")
-        studio.jobs[job].cancel = True
-        return studio.jobs[job].as_json(job)
+        found.cancel = True
+        return found.as_json(job)
 
     @app.get("/api/jobs/{job}/download")
     def job_download(job: str):
@@ -583,9 +610,9 @@ def create_app(root: Path, host: str = "127.0.0.1", token: str | None = None):
         return mesh_response(bust(crowd, (shifted - base) / DIRECTION_STEP_MM), units="mm per mm")
 
     def saved(name: str, member_id: str, change) -> dict:
-        # The thread lock orders this studio's requests; the folder lock orders them against other
-        # processes writing the same crowd, and load() re-reads crowd.json if one of them did.
-        with studio.lock, folder_lock(studio.crowd_dir(name)):
+        # The crowd's thread lock orders this studio's requests; the folder lock orders them against
+        # other processes writing the same crowd, and load() re-reads crowd.json if one of them did.
+        with studio.crowd_lock(name), folder_lock(studio.crowd_dir(name)):
             crowd = change(studio.load(name))
             studio.save(name, crowd)
         return edit.member_view(crowd, member_id)
@@ -655,7 +682,7 @@ def create_app(root: Path, host: str = "127.0.0.1", token: str | None = None):
         busts, kept in the studio's own folder (the crowd's file stays as exported): the page
         asks for it in large crowds, whose full-detail busts a software renderer draws in seconds."""
         folder = studio.crowd_dir(name)
-        with studio.lock, folder_lock(folder):  # one rebuild at a time, never beside an edit
+        with studio.crowd_lock(name), folder_lock(folder):  # one rebuild at a time, never beside an edit
             crowd = studio.load(name)
             level = crowd.exports.gallery_lod if crowd.exports else 0
             own = lod is None or lod == level
@@ -684,16 +711,21 @@ def create_app(root: Path, host: str = "127.0.0.1", token: str | None = None):
 
     def rebuild_gallery(crowd: Crowd, path: Path, level: int) -> None:
         """The gallery export_meshes writes (clustered as the crowd was last exported) at level
-        of detail `level`, staged in the studio's own folder and renamed over `path`."""
+        of detail `level`, staged beside `path` and renamed over it: a crowd folder that is a
+        link to another file system than the studio's cannot take a rename from the studio's
+        own folder (EXDEV)."""
         options = {**crowd.export_options(), "gallery_lod": level}
-        with tempfile.TemporaryDirectory(dir=studio.work_dir) as staging:
+        if path.parent != studio.work_dir:  # (the studio's own folder goes with its studio)
+            for leftover in path.parent.glob(f"{GALLERY_STAGING_PREFIX}*"):  # a studio killed mid-rebuild:
+                shutil.rmtree(leftover, ignore_errors=True)  # both locks are held, so no rebuild runs
+        with tempfile.TemporaryDirectory(dir=path.parent, prefix=GALLERY_STAGING_PREFIX) as staging:
             export_meshes(crowd, Path(staging), formats=[], gallery=True, contact_sheet=False, **options)
             (Path(staging) / GALLERY_FILE).replace(path)
 
     @app.post("/api/crowds/{name}/export")
     def export(name: str, body: ExportRequest = ExportRequest()):
         """Every member in the chosen formats, with the crowd's own solver, region and base mesh."""
-        with studio.lock, folder_lock(studio.crowd_dir(name)):
+        with studio.crowd_lock(name), folder_lock(studio.crowd_dir(name)):
             crowd = studio.load(name)
             # As the crowd was last exported (rig, morphs, levels), else the defaults.
             options = crowd.export_options()

@@ -376,6 +376,21 @@ test("create a crowd, edit a member, export, restart and find the edit", { timeo
     await page.waitForFunction(() => document.querySelector("#body-picture")?.complete
       && document.querySelector("#body-picture").naturalWidth > 100, null, { timeout: 30_000 });
     await page.locator("#body-panel").screenshot({ path: join(artifacts, "studio-body.png") });
+    // A stature typed, then another member opened at once: the body is saved on the member it
+    // was typed on (the change waits its turn in the one chain of saves), the other shows its own.
+    const bodyMember = await page.locator("#member-list li.selected").getAttribute("data-id");
+    const nextMember = await page.locator("#member-list li:not(.selected)").first().getAttribute("data-id");
+    const stature = (doc, id) => doc.members.find((m) => m.id === id).body_requested[0];
+    const secondStature = (Number(wanted) - 30).toFixed(1);
+    await statureInput.fill(secondStature);
+    await statureInput.press("Enter");
+    await page.click(`#member-list li[data-id="${nextMember}"]`);
+    await page.waitForFunction((id) => document.querySelector("#status").textContent.startsWith(id), nextMember, { timeout: 60_000 });
+    const afterBodySwitch = savedDoc();
+    assert.ok(Math.abs(stature(afterBodySwitch, bodyMember) - Number(secondStature)) < 0.05,
+      `${bodyMember} stature ${stature(afterBodySwitch, bodyMember)}, typed ${secondStature}`);
+    assert.ok(Math.abs(Number(await statureInput.inputValue()) - stature(afterBodySwitch, nextMember)) < 0.05,
+      `${nextMember}'s row shows ${await statureInput.inputValue()}, its own stature is ${stature(afterBodySwitch, nextMember)}`);
 
     // "Randomize facial measures" off (thesis Fig. E.1): members at their population's mean.
     await page.click('button[data-tab="new"]');

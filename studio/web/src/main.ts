@@ -3,6 +3,7 @@
 // All geometry arrives from the server in millimetres; the scene works in millimetres too.
 import * as THREE from "three";
 import { OrbitControls } from "three/examples/jsm/controls/OrbitControls.js";
+import { zBand } from "./bands";
 import { download, fraction } from "./downloads";
 import { Gallery } from "./gallery";
 import { type Overview, renderOverview } from "./overview";
@@ -447,7 +448,8 @@ function statsText(r: Row, value: number): string {
   const achieved = r.achieved === null ? "" : ` · on the mesh ${r.achieved.toFixed(1)} mm`;
   return `${value.toFixed(1)} mm · norm ${r.norm.mean.toFixed(1)} ± ${r.norm.sd.toFixed(1)} mm · z ${z >= 0 ? "+" : ""}${z.toFixed(1)}${achieved}`;
 }
-const zClass = (z: number) => (Math.abs(z) > 3 ? "z3" : Math.abs(z) > 2 ? "z2" : "");
+// Rows within 2 SD carry no band class: only the flagged ones are coloured.
+const zClass = (z: number) => (zBand(z) === "z1" ? "" : zBand(z));
 $<HTMLInputElement>("#out-of-range").addEventListener("change", () => { renderMeasurements(); renderBody(); });
 $<HTMLInputElement>("#measure-search").addEventListener("input", () => { renderMeasurements(); renderBody(); });
 // Search: every word must be found in the measurement's name, id, landmarks or group.
@@ -570,24 +572,31 @@ function renderBody() {
     const slider = row.querySelector<HTMLInputElement>('input[type="range"]')!;
     const number = row.querySelector<HTMLInputElement>('input[type="number"]')!;
     const stats = row.querySelector<HTMLSpanElement>(".stats")!;
-    const commit = async (value: number) => {
+    // In the one chain of stored changes, named by the crowd and member it was made on: a face
+    // save queued before it, or another member opened meanwhile, cannot interleave with it.
+    const commit = (value: number) => {
       if (!Number.isFinite(value) || value <= 0) { status(`${r.name} must be a positive number of ${r.unit}`, "error"); return; }
-      status(`shaping ${member!.id}'s body…`, "busy");
-      let answer: MemberView & { limited?: Record<string, string> };
-      try {
-        answer = await api(`/api/crowds/${currentCrowd}/members/${member!.id}/body`, { method: "PUT", body: JSON.stringify({ values: { [id]: value } }) });
-      } catch (err) {
+      const crowd = currentCrowd, memberId = member!.id;
+      const stillOpen = () => currentCrowd === crowd && member?.id === memberId;
+      status(`shaping ${memberId}'s body…`, "busy");
+      return serial(async () => {
+        let answer: MemberView & { limited?: Record<string, string> };
+        try {
+          answer = await api(`/api/crowds/${crowd}/members/${memberId}/body`, { method: "PUT", body: JSON.stringify({ values: { [id]: value } }) });
+        } catch (err) {
+          if (stillOpen()) renderBody();
+          status(notSaved(err as Error), "error");
+          return;
+        }
+        if (!stillOpen()) return;
+        member = answer;
         renderBody();
-        status(notSaved(err as Error), "error");
-        return;
-      }
-      member = answer;
-      renderBody();
-      const limited = Object.values(answer.limited ?? {});
-      // A body the targets cannot reach is saved as near as they get, and the status says so.
-      const missed = (answer.body?.measures ?? []).filter(missedBy).map((b) => `${b.name} reached ${b.achieved!.toFixed(1)} ${b.unit} of ${b.requested.toFixed(1)} asked`);
-      const notes = [...limited, ...missed];
-      status(notes.length ? `saved ${member.id}'s body; ${notes.join("; ")}` : `saved ${member.id}'s body to crowd.json`, missed.length ? "error" : "info");
+        const limited = Object.values(answer.limited ?? {});
+        // A body the targets cannot reach is saved as near as they get, and the status says so.
+        const missed = (answer.body?.measures ?? []).filter(missedBy).map((b) => `${b.name} reached ${b.achieved!.toFixed(1)} ${b.unit} of ${b.requested.toFixed(1)} asked`);
+        const notes = [...limited, ...missed];
+        status(notes.length ? `saved ${memberId}'s body; ${notes.join("; ")}` : `saved ${memberId}'s body to crowd.json`, missed.length ? "error" : "info");
+      });
     };
     slider.addEventListener("input", () => { number.value = Number(slider.value).toFixed(1); stats.textContent = text(r, Number(slider.value)); });
     slider.addEventListener("change", () => { void commit(Number(slider.value)); });
@@ -607,8 +616,10 @@ let pendingCommit: (() => void) | null = null; // the save a commit timer waits 
 // Every change the server stores (saves, undo, reset, re-roll, landmark moves) runs one at a
 // time, in order; a failure puts the saved member back on the page and never ends the chain
 // (every later change would be skipped with it).
+let storing = 0; // changes queued or on their way to the server
 function serial(work: () => Promise<void>): Promise<void> {
-  saveChain = saveChain.then(work).catch((err) => failedSave(err as Error));
+  storing++;
+  saveChain = saveChain.then(work).catch((err) => failedSave(err as Error)).finally(() => { storing--; });
   return saveChain;
 }
 // Before another member or crowd opens: a save still waiting starts now, and every queued
@@ -618,8 +629,9 @@ async function settle() {
   await saveChain;
 }
 let pendingPreview: { values: Record<string, number>; t0: number } | null = null;
-// Unsaved edits: a value typed but not yet stored. Leaving the page then asks first.
-const unsaved = () => Object.keys(edited).length > 0 || commitTimer !== null;
+// Unsaved edits: a value typed but not yet stored, or a change still on its way to the server.
+// Leaving the page then asks first.
+const unsaved = () => Object.keys(edited).length > 0 || commitTimer !== null || storing > 0;
 hooks.unsaved = unsaved;
 window.addEventListener("beforeunload", (e) => {
   if (unsaved()) { e.preventDefault(); e.returnValue = ""; }

@@ -1,5 +1,6 @@
 // The crowd overview: for one measurement, each member as a dot against the norm its members
 // were drawn from. People would rather look than read: an implausible member stands out.
+import { zBand } from "./bands";
 export interface OverviewMember { id: string; sex: string; population: string; age_years: number | null; value: number; achieved: number | null; z: number; norm_mean: number; norm_sd: number; }
 export interface Overview { measure: { id: string; name: string; unit: string }; members: OverviewMember[]; }
 
@@ -18,7 +19,6 @@ const el = <K extends keyof SVGElementTagNameMap>(name: K, attrs: Record<string,
   for (const [k, v] of Object.entries(attrs)) node.setAttribute(k, String(v));
   return node;
 };
-const zClass = (z: number) => (Math.abs(z) > 3 ? "z3" : Math.abs(z) > 2 ? "z2" : "z1");
 
 /** Draw `data` into `host`, one panel per population and sex; a click on a dot calls `open`. */
 export function renderOverview(host: HTMLElement, data: Overview, open: (id: string) => void): void {
@@ -84,7 +84,7 @@ export function renderOverview(host: HTMLElement, data: Overview, open: (id: str
     for (const m of [...group].sort((a, b) => a.value - b.value)) {
       const c = Math.floor(x(m.value) / dot), level = stacks.get(c) ?? 0;
       stacks.set(c, level + 1);
-      const circle = el("circle", { cx: (c + 0.5) * dot, cy: base - (level + 0.5) * dot, r: dot / 2 - 0.4, class: `dot ${zClass(m.z)}`, "data-id": m.id, tabindex: 0 });
+      const circle = el("circle", { cx: (c + 0.5) * dot, cy: base - (level + 0.5) * dot, r: dot / 2 - 0.4, class: `dot ${zBand(m.z)}`, "data-id": m.id, tabindex: 0 });
       const tip = el("title", {});
       const on = m.achieved === null ? "" : `, on the mesh ${m.achieved.toFixed(1)} ${measure.unit}`;
       tip.textContent = `${m.id}: ${m.value.toFixed(1)} ${measure.unit}${on}, z ${m.z >= 0 ? "+" : ""}${m.z.toFixed(1)}${m.age_years === null ? "" : `, ${m.age_years} years`}`;
