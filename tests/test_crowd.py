@@ -199,3 +199,37 @@ def test_stored_array_rounds_every_value_as_python_round_does():
     same = (got == expected) | (np.isnan(got) & np.isnan(expected))
     assert same.all(), values[~same][:10]
     assert (np.signbit(got) == np.signbit(expected)).all()
+
+
+def test_a_folder_lock_is_taken_again_by_its_own_thread_and_clears_killed_writers_leftovers(tmp_path):
+    """A thread that holds a folder's lock may take it again (a load inside an edit finishes a
+    killed run's swap, which locks the folder too); another process's writer waits on it. A
+    writer's leftover files and staged folders (hidden, ending .tmp) go when the lock is taken."""
+    import subprocess
+    import sys
+    import threading
+
+    from crowdface.atomic import folder_lock
+
+    folder = tmp_path / "crowd"
+    (folder / ".crowdface-gallery-x1.tmp").mkdir(parents=True)
+    (folder / ".crowdface-gallery-x1.tmp" / "gallery.glb").write_bytes(b"glTF")
+    (folder / ".crowd.json.abc.tmp").write_text("{")
+    (folder / "keep.tmp").write_text("not hidden: not a writer's")
+    nested = threading.Event()
+
+    def twice():
+        with folder_lock(folder), folder_lock(folder):
+            nested.set()
+
+    thread = threading.Thread(target=twice, daemon=True)
+    thread.start()
+    thread.join(60)  # a guard against a hung suite: a second flock in one thread would wait for ever
+    assert nested.is_set()
+    assert sorted(p.name for p in folder.iterdir()) == [".crowdface.lock", "keep.tmp"]
+    # The lock still keeps out another process while held here.
+    with folder_lock(folder):
+        probe = subprocess.run([sys.executable, "-c", "import fcntl, sys; f = open(sys.argv[1], 'a'); "
+                                "fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)", str(folder / ".crowdface.lock")],
+                               capture_output=True)
+    assert probe.returncode != 0 and b"BlockingIOError" in probe.stderr

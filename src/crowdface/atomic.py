@@ -6,7 +6,9 @@ A crash or a full disk leaves either the old file or the new one, never half of 
 from __future__ import annotations
 
 import os
+import shutil
 import tempfile
+import threading
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -76,10 +78,17 @@ def folder_lock(directory: Path):
     """An exclusive lock on a crowd folder across processes (two studios, a studio and the
     CLI): a read-modify-write inside it sees every write that finished before it.
     POSIX advisory locking (fcntl.flock) on a hidden file; it is released when the process
-    dies, so a killed writer never leaves the folder locked."""
+    dies, so a killed writer never leaves the folder locked. A thread that holds it already
+    goes on (a load inside an edit may finish a killed run's swap, which takes the lock too:
+    flock on a second handle would wait on the first for ever)."""
     import fcntl
 
     directory = Path(directory)
+    key = os.path.realpath(directory)
+    held = _held_folders.__dict__.setdefault("paths", set())
+    if key in held:
+        yield
+        return
     try:
         directory.mkdir(parents=True, exist_ok=True)
         handle = open(directory / LOCK_FILE, "a+b")
@@ -87,11 +96,19 @@ def folder_lock(directory: Path):
         raise CrowdfaceError(f"cannot write {directory}: {exc.strerror or exc}") from exc
     try:
         fcntl.flock(handle.fileno(), fcntl.LOCK_EX)
-        # Writers of this folder's files hold this lock, so a temporary file found now is the
-        # leftover of a writer that was killed: nothing will finish it.
-        for pattern in (".*.tmp", ".*.tmp.*"):  # atomic_write_bytes's and atomic_file's
+        held.add(key)
+        # Writers of this folder's files hold this lock, so a temporary file or folder found
+        # now is the leftover of a writer that was killed: nothing will finish it.
+        for pattern in (".*.tmp", ".*.tmp.*"):  # atomic_write_bytes's and atomic_file's, staged folders
             for leftover in directory.glob(pattern):
-                leftover.unlink(missing_ok=True)
+                if leftover.is_dir() and not leftover.is_symlink():
+                    shutil.rmtree(leftover, ignore_errors=True)
+                else:
+                    leftover.unlink(missing_ok=True)
         yield
     finally:
+        held.discard(key)
         handle.close()  # closing releases the lock
+
+
+_held_folders = threading.local()  # the folders (real paths) each thread holds folder_lock on

@@ -69,7 +69,9 @@ CROWD_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]{0,63}")
 WORK_DIR = ".crowdface-studio"
 # A crowd's own stale gallery is rebuilt in a folder so named inside the crowd's folder, and
 # renamed into place from there: one file system, even where the crowd folder links elsewhere.
-GALLERY_STAGING_PREFIX = ".crowdface-gallery-"
+# One left by a killed studio is removed by the next writer of that folder (folder_lock: a
+# hidden name ending .tmp).
+GALLERY_STAGING = (".crowdface-gallery-", ".tmp")
 # A zip's text (OBJ, JSON, CSV, USDA, MTL) deflates to about a third at zlib's fastest level,
 # 90 MB/s here; GLB, USDC, PNG and NPZ shrink by a fifth at most at under half that speed,
 # so they are stored as they are.
@@ -100,6 +102,7 @@ class Job:
     zip_bytes: int = 0
     zip_name: str | None = None  # the zip's file name, kept once the zip itself is gone
     expired: str | None = None  # why a done download's zip is gone
+    ended: float = math.inf  # time.monotonic() when it stopped running
 
     def as_json(self, job_id: str) -> dict:
         out = {"kind": self.kind, "crowd": self.crowd, "state": self.state, "messages": self.messages}
@@ -163,7 +166,8 @@ class Studio:
     def crowd_lock(self, name: str) -> threading.Lock:
         """The lock that orders this studio's writes to crowd `name` (edits, gallery rebuilds,
         exports): one per crowd, so a long rebuild of one crowd's gallery holds back no other
-        crowd's edits."""
+        crowd's edits. Only for a crowd name (crowd_dir's rule)."""
+        self.crowd_dir(name)
         with self.lock:
             return self._crowd_locks.setdefault(name, threading.Lock())
 
@@ -231,22 +235,23 @@ class Studio:
                 ended = ("error", str(exc))
             else:
                 with self.lock:
-                    job.state = "done"
+                    job.ended, job.state = time.monotonic(), "done"
                     if job.zip_path is not None:
                         self._expire_older_downloads(job)
                 return
             # Cleared before the state says the job ended: whoever reads that finds nothing left.
             shutil.rmtree(job.folder, ignore_errors=True)
-            job.error, job.state = ended[1], ended[0]  # the reason first: an ended state always has one
+            job.error, job.ended = ended[1], time.monotonic()  # first: an ended state always has them
+            job.state = ended[0]
 
         threading.Thread(target=run, daemon=True).start()
         return job_id
 
     def _forget_old_jobs(self) -> None:
-        """All but the newest JOBS_KEPT ended jobs are forgotten, a download's zip with its job
-        (studio lock held)."""
-        ended = [job_id for job_id, job in self.jobs.items() if job.state != "running"]
-        for job_id in ended[:max(len(ended) - JOBS_KEPT, 0)]:
+        """All but the JOBS_KEPT ended last are forgotten, a download's zip with its job
+        (studio lock held); running jobs are kept."""
+        ended = sorted((job.ended, job_id) for job_id, job in self.jobs.items() if job.state != "running")
+        for _ended, job_id in ended[:max(len(ended) - JOBS_KEPT, 0)]:
             shutil.rmtree(self.jobs.pop(job_id).folder, ignore_errors=True)
 
     def _expire_older_downloads(self, newest: Job) -> None:
@@ -695,8 +700,8 @@ def create_app(root: Path, host: str = "127.0.0.1", token: str | None = None):
             served = studio.work_dir / f"sending-{uuid.uuid4().hex[:12]}.glb"
             try:
                 os.link(path, served)
-            except OSError:
-                served = path
+            except OSError:  # another file system (a crowd folder linked elsewhere): a copy, made under the lock
+                shutil.copyfile(path, served)
         done = BackgroundTask(served.unlink, missing_ok=True) if served != path else None
         response = FileResponse(served, media_type="model/gltf-binary", stat_result=served.stat(),
                                 headers={"Cache-Control": "no-cache"}, background=done)
@@ -715,10 +720,8 @@ def create_app(root: Path, host: str = "127.0.0.1", token: str | None = None):
         link to another file system than the studio's cannot take a rename from the studio's
         own folder (EXDEV)."""
         options = {**crowd.export_options(), "gallery_lod": level}
-        if path.parent != studio.work_dir:  # (the studio's own folder goes with its studio)
-            for leftover in path.parent.glob(f"{GALLERY_STAGING_PREFIX}*"):  # a studio killed mid-rebuild:
-                shutil.rmtree(leftover, ignore_errors=True)  # both locks are held, so no rebuild runs
-        with tempfile.TemporaryDirectory(dir=path.parent, prefix=GALLERY_STAGING_PREFIX) as staging:
+        prefix, suffix = GALLERY_STAGING
+        with tempfile.TemporaryDirectory(dir=path.parent, prefix=prefix, suffix=suffix) as staging:
             export_meshes(crowd, Path(staging), formats=[], gallery=True, contact_sheet=False, **options)
             (Path(staging) / GALLERY_FILE).replace(path)
 

@@ -361,6 +361,16 @@ test("create a crowd, edit a member, export, restart and find the edit", { timeo
     // The row's words say the kept value too, not the refused one.
     const words = await page.textContent('.mrow[data-id="ch-ch"] .stats');
     assert.ok(words.startsWith(`${retried} mm`), `after a refused -5 the row says "${words}"`);
+    // A row's own reset puts its sampled value back, one step of the history like any change.
+    const openMember = await page.locator("#member-list li.selected").getAttribute("data-id");
+    const sampledWidth = await page.evaluate(async (id) => (await (await fetch(`/api/crowds/e2e/members/${id}`)).json())
+      .measurements.find((r) => r.id === "ch-ch").sampled, openMember);
+    await page.click('.mrow[data-id="ch-ch"] .reset');
+    await page.waitForFunction(() => document.querySelector("#status").textContent.startsWith("reset ch-ch of"));
+    assert.ok(Math.abs(Number(await width.inputValue()) - sampledWidth) < 0.05, `reset to ${await width.inputValue()}, sampled ${sampledWidth}`);
+    await page.click("#undo");
+    await page.waitForFunction((v) => document.querySelector('.mrow[data-id="ch-ch"] input[type="number"]').value === v
+      && document.querySelector("#status").textContent.startsWith("saved"), retried);
 
     // The member's body: a typed stature is met on the mesh (the server solves MakeHuman's
     // body targets), and the body's picture shows it.

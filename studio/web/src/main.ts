@@ -530,9 +530,9 @@ function renderMeasurements() {
     row.querySelector<HTMLInputElement>(".lock")!.addEventListener("change", (e) => {
       if ((e.target as HTMLInputElement).checked) locks.add(id); else locks.delete(id);
     });
-    row.querySelector<HTMLButtonElement>(".reset")!.addEventListener("click", async () => {
-      member = await api<MemberView>(`/api/crowds/${currentCrowd}/members/${member!.id}/reset`, { method: "POST", body: JSON.stringify({ ids: [id] }) });
-      await refreshMesh();
+    row.querySelector<HTMLButtonElement>(".reset")!.addEventListener("click", () => {
+      // One step of the history like the member's own Reset, in the chain of stored changes.
+      void changeMember("reset", { ids: [id] }, () => `reset ${id} of ${member!.id} to its sampled value`);
     });
   });
 }
@@ -584,8 +584,12 @@ function renderBody() {
         try {
           answer = await api(`/api/crowds/${crowd}/members/${memberId}/body`, { method: "PUT", body: JSON.stringify({ values: { [id]: value } }) });
         } catch (err) {
-          if (stillOpen()) renderBody();
-          status(notSaved(err as Error), "error");
+          if (stillOpen()) {
+            renderBody();
+            status(notSaved(err as Error), "error");
+          } else {
+            status(`${memberId}'s body not saved: ${(err as Error).message.replace(/ Nothing was saved\.$/, "")}`, "error");
+          }
           return;
         }
         if (!stillOpen()) return;
@@ -619,7 +623,10 @@ let pendingCommit: (() => void) | null = null; // the save a commit timer waits 
 let storing = 0; // changes queued or on their way to the server
 function serial(work: () => Promise<void>): Promise<void> {
   storing++;
-  saveChain = saveChain.then(work).catch((err) => failedSave(err as Error)).finally(() => { storing--; });
+  saveChain = saveChain.then(work).catch((err) => {
+    // Putting the page back must not end the chain either (every later change would be skipped).
+    try { failedSave(err as Error); } catch (again) { status(`not saved: ${(err as Error).message}`, "error"); console.error(again); }
+  }).finally(() => { storing--; });
   return saveChain;
 }
 // Before another member or crowd opens: a save still waiting starts now, and every queued
