@@ -575,11 +575,17 @@ class BodyShaper:
         # The first step from each control's own side: a step with both sides' mean slope says
         # which way each control goes, then each takes the slope of that side's target.
         J = sides.mean(axis=1)  # (N, B, C), each member's own from here
+
+        def normal_equations(rows: np.ndarray, rhs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            """The regularised normal equations (n, C, C) and (n, C) of members `rows`, each
+            asked to move its measures by `rhs` (n, B) tolerances."""
+            A = J[rows] * scale[rows, :, None]  # (n, B, C)
+            return np.einsum("nbc,nbd->ncd", A, A) + prior.T @ prior, np.einsum("nbc,nb->nc", A, rhs)
+
         if len(checked):
-            A = J[checked] * scale[checked, :, None]
-            first = np.linalg.solve(np.einsum("nbc,nbd->ncd", A, A) + prior.T @ prior,
-                                    np.einsum("nbc,nb->nc", A, (targets[checked] - reached[checked]) * scale[checked])[..., None])
-            J[checked] = np.where(first[:, None, :, 0] < 0, sides[checked, 0], sides[checked, 1])
+            normal, gradient = normal_equations(checked, (targets[checked] - reached[checked]) * scale[checked])
+            first = np.linalg.solve(normal, gradient[..., None])[..., 0]
+            J[checked] = np.where(first[:, None, :] < 0, sides[checked, 0], sides[checked, 1])
 
         def iterate(rows: np.ndarray, guess: np.ndarray) -> None:
             """Quasi-Newton steps of members `rows` on the estimate, `c`, `J` and `guess` (the
@@ -588,12 +594,10 @@ class BodyShaper:
                 rows = rows[off_goal(guess[rows], rows)]
                 if not len(rows):
                     break
-                A = J[rows] * scale[rows, :, None]  # (n, B, C)
-                rhs = (targets[rows] - guess[rows]) * scale[rows] + np.einsum("nbc,nc->nb", A, c[rows])
-                # The regularised normal equations of every member at once; a member whose answer
-                # leaves the controls' range is solved again within it.
-                normal = np.einsum("nbc,nbd->ncd", A, A) + prior.T @ prior
-                gradient = np.einsum("nbc,nb->nc", A, rhs)
+                # Every member at once, to the controls themselves (the step's rhs plus J c); a
+                # member whose answer leaves the controls' range is solved again within it.
+                rhs = (targets[rows] - guess[rows]) * scale[rows] + np.einsum("nbc,nc->nb", J[rows] * scale[rows, :, None], c[rows])
+                normal, gradient = normal_equations(rows, rhs)
                 c_new = np.linalg.solve(normal, gradient[..., None])[..., 0]
                 for k in np.flatnonzero(((c_new < lower[rows]) | (c_new > CONTROL_LIMITS)).any(axis=1)):
                     c_new[k] = bounded_minimum(normal[k], gradient[k], lower[rows[k]], CONTROL_LIMITS, c[rows[k]])
