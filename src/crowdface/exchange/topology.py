@@ -18,7 +18,7 @@ import numpy as np
 from crowdface.geometry.basemesh import LANDMARK_FORMAT, BaseMesh
 from crowdface.exchange.materials import eye_uvs
 from crowdface.geometry.engine import FaceEngine
-from crowdface.geometry.mesh import fan_triangulate, triangle_normals, unit, vertex_normal_sum
+from crowdface.geometry.mesh import fan_triangulate, triangle_normals, vertex_normal_sum
 
 
 
@@ -43,7 +43,10 @@ class Topology:
 
     def vertex_normals(self, positions: np.ndarray) -> np.ndarray:
         """Area-weighted unit vertex normals (V_kept, 3) of positions over the kept vertices."""
-        return unit(self.corner_sum @ triangle_normals(positions, self.triangles))
+        summed = self.corner_sum @ triangle_normals(positions, self.triangles)
+        # Lengths by einsum, not np.linalg.norm (a third of this function's time on a body):
+        # these normals are written in float32 or fewer bits, where the two agree.
+        return summed / np.maximum(np.sqrt(np.einsum("vc,vc->v", summed, summed))[:, None], 1e-12)
 
 
 def eye_globes(base: BaseMesh) -> list[np.ndarray]:

@@ -59,8 +59,7 @@ def vertex_normal_sum(triangles: np.ndarray, n_vertices: int) -> sp.csr_matrix:
 
 
 def unit(vectors: np.ndarray) -> np.ndarray:
-    length = np.sqrt(np.einsum("...c,...c->...", vectors, vectors))[..., None]
-    return vectors / np.maximum(length, 1e-12)
+    return vectors / np.maximum(np.linalg.norm(vectors, axis=-1, keepdims=True), 1e-12)
 
 
 def unique_edges(triangles: np.ndarray) -> np.ndarray:
