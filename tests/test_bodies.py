@@ -300,32 +300,39 @@ def test_nuance_changes_the_surface_between_landmarks_and_no_measurement(crowd):
 
 
 def test_the_bounded_step_is_the_box_constrained_least_squares_minimum():
-    """The solve's bounded step (an active-set method) against scipy's bounded least squares,
-    on problems shaped like the solve's (measures x controls, some answers far outside the
-    controls' range), from inside and from on the bounds."""
+    """The solve's bounded step (an active-set method, every member at once) against scipy's
+    bounded least squares, on problems shaped like the solve's (measures x controls, some
+    answers far outside the controls' range), from inside and from on the bounds; a problem's
+    answer is the same to the bit alone as among the others."""
     from scipy.optimize import lsq_linear
 
-    from crowdface.geometry.body import CONTROL_LIMITS, CONTROL_PRIOR, bounded_minimum
+    from crowdface.geometry.body import CONTROL_LIMITS, CONTROL_PRIOR, bounded_minima
 
     rng = np.random.default_rng(7)
     prior = CONTROL_PRIOR * np.eye(len(CONTROLS))
-    held = 0
+    problems = []
     for _ in range(200):
         A = rng.normal(size=(len(BODY_IDS), len(CONTROLS))) * rng.uniform(0.1, 30, len(CONTROLS))
         b = rng.normal(size=len(BODY_IDS)) * 40
-        H, g = A.T @ A + prior.T @ prior, A.T @ b
         # Some members' lower bounds raised (the fold guard holds a height up so).
         lower = np.where(rng.random(len(CONTROLS)) < 0.2, rng.uniform(-0.5, 0.5, len(CONTROLS)), -CONTROL_LIMITS)
-        start = rng.normal(size=len(CONTROLS)) * 2
-        x = bounded_minimum(H, g, lower, CONTROL_LIMITS, start)
+        problems.append((A, b, A.T @ A + prior.T @ prior, A.T @ b, lower, rng.normal(size=len(CONTROLS)) * 2))
+    H, g, lower, start = (np.array([p[k] for p in problems]) for k in (2, 3, 4, 5))
+    xs = bounded_minima(H, g, lower, CONTROL_LIMITS, start)
+    held = 0
+    for k, (A, b, Hk, gk, low, _start) in enumerate(problems):
+        x = xs[k]
         ref = lsq_linear(np.vstack([A, prior]), np.r_[b, np.zeros(len(CONTROLS))],
-                         bounds=(lower, CONTROL_LIMITS), method="bvls").x
-        cost = lambda v: 0.5 * v @ H @ v - g @ v  # noqa: E731
-        assert ((x >= lower) & (x <= CONTROL_LIMITS)).all()
+                         bounds=(low, CONTROL_LIMITS), method="bvls").x
+        cost = lambda v: 0.5 * v @ Hk @ v - gk @ v  # noqa: E731
+        assert ((x >= low) & (x <= CONTROL_LIMITS)).all()
         assert cost(x) <= cost(ref) + 1e-9 * max(1.0, abs(cost(ref)))
         np.testing.assert_allclose(x, ref, atol=1e-6)
-        held += int(((ref <= lower + 1e-9) | (ref >= CONTROL_LIMITS - 1e-9)).any())
+        held += int(((ref <= low + 1e-9) | (ref >= CONTROL_LIMITS - 1e-9)).any())
     assert held > 100, "most problems must reach a bound, or the test shows nothing"
+    for k in (0, 57, 199):
+        alone = bounded_minima(H[k:k + 1], g[k:k + 1], lower[k:k + 1], CONTROL_LIMITS, start[k:k + 1])[0]
+        assert alone.tobytes() == xs[k].tobytes()
 
 
 def test_the_solve_estimate_is_the_whole_meshs_measure():

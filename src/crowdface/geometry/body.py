@@ -599,8 +599,9 @@ class BodyShaper:
                 rhs = (targets[rows] - guess[rows]) * scale[rows] + np.einsum("nbc,nc->nb", J[rows] * scale[rows, :, None], c[rows])
                 normal, gradient = normal_equations(rows, rhs)
                 c_new = np.linalg.solve(normal, gradient[..., None])[..., 0]
-                for k in np.flatnonzero(((c_new < lower[rows]) | (c_new > CONTROL_LIMITS)).any(axis=1)):
-                    c_new[k] = bounded_minimum(normal[k], gradient[k], lower[rows[k]], CONTROL_LIMITS, c[rows[k]])
+                out = np.flatnonzero(((c_new < lower[rows]) | (c_new > CONTROL_LIMITS)).any(axis=1))
+                if len(out):
+                    c_new[out] = bounded_minima(normal[out], gradient[out], lower[rows[out]], CONTROL_LIMITS, c[rows[out]])
                 step = c_new - c[rows]
                 now = estimate(c_new, rows)
                 # Broyden's update (Broyden 1965, Math. Comp. 19: 577-593): each member's Jacobian
@@ -632,40 +633,60 @@ class BodyShaper:
         return c, reached
 
 
-def bounded_minimum(H: np.ndarray, g: np.ndarray, lower: np.ndarray, upper: np.ndarray,
-                    start: np.ndarray) -> np.ndarray:
-    """The x in the box lower <= x <= upper that minimises x.H x / 2 - g.x, for H (C, C)
-    positive definite: the primal active-set method (Nocedal & Wright 2006, Numerical
-    Optimization, algorithm 16.3) from `start` (clipped into the box), a bound at a time.
-    Written out because the problems are tiny (one unknown a control) and many: scipy's
-    lsq_linear took 0.4 ms each, most of it its own set-up."""
+def bounded_minima(H: np.ndarray, g: np.ndarray, lower: np.ndarray, upper: np.ndarray,
+                   start: np.ndarray) -> np.ndarray:
+    """For each problem k, the x in the box lower_k <= x <= upper_k that minimises
+    x.H_k x / 2 - g_k.x, for H (n, C, C) positive definite, g, lower, start (n, C) and upper (C,)
+    or (n, C): the primal active-set method (Nocedal & Wright 2006, Numerical Optimization,
+    algorithm 16.3) from `start` (clipped into the box), a bound at a time, every problem at
+    once. Written out because the problems are tiny (one unknown a control) and many: scipy's
+    lsq_linear took 0.4 ms each, most of it its own set-up, and this one problem at a time
+    about 0.1 ms. A held control's row and column are the identity's, so each pass is one
+    stacked solve of the free controls (LAPACK solves each matrix of a stack on its own: a
+    problem's answer is the same whatever else is solved beside it)."""
+    H, g = np.asarray(H, dtype=float), np.asarray(g, dtype=float)
+    n, width = g.shape
+    lower, upper = np.broadcast_to(lower, (n, width)), np.broadcast_to(upper, (n, width))
     x = np.clip(start, lower, upper).astype(float)
     side = np.where(x <= lower, -1, np.where(x >= upper, 1, 0))  # the bound a control is held on
-    for _ in range(4 * len(x) + 4):  # each pass holds or frees one bound; the method ends long before
-        free = side == 0
-        target = x.copy()
-        if free.any():
-            held = ~free
-            target[free] = np.linalg.solve(H[np.ix_(free, free)], g[free] - H[np.ix_(free, held)] @ x[held])
-        step = target - x
-        outside = free & ((target < lower) | (target > upper))
-        if outside.any():
+    active = np.ones(n, bool)
+    eye = np.eye(width, dtype=bool)
+    for _ in range(4 * width + 4):  # each pass holds or frees one bound per problem; it ends long before
+        rows = np.flatnonzero(active)
+        if not len(rows):
+            break
+        free = side[rows] == 0
+        both = free[:, :, None] & free[:, None, :]
+        M = np.where(both, H[rows], np.where(eye, 1.0, 0.0))
+        held_x = np.where(free, 0.0, x[rows])
+        rhs = np.where(free, g[rows] - np.einsum("kij,kj->ki", np.where(free[:, :, None], H[rows], 0.0), held_x),
+                       x[rows])
+        target = np.linalg.solve(M, rhs[..., None])[..., 0]
+        step = target - x[rows]
+        outside = free & ((target < lower[rows]) | (target > upper[rows]))
+        walking = outside.any(axis=1)
+        if walking.any():
             # Walk toward the target until the first bound it crosses, and hold that one.
-            bound = np.where(step > 0, upper, lower)
-            room = (bound[outside] - x[outside]) / step[outside]
-            first = np.argmin(room)
-            x = x + max(room[first], 0.0) * step
-            k = np.flatnonzero(outside)[first]
-            x[k] = bound[k]
-            side[k] = 1 if step[k] > 0 else -1
-            continue
-        x = target
-        # The held bounds' multipliers: a bound the cost would rather leave is freed.
-        pull = (g - H @ x) * side  # > 0: the cost falls further out, the bound holds it rightly
-        leaving = (side != 0) & (pull < -1e-12)
-        if not leaving.any():
-            return x
-        side[np.flatnonzero(leaving)[np.argmin(pull[leaving])]] = 0
+            w = rows[walking]
+            bound = np.where(step[walking] > 0, upper[w], lower[w])
+            with np.errstate(divide="ignore", invalid="ignore"):
+                room = np.where(outside[walking], (bound - x[w]) / step[walking], np.inf)
+            first = np.argmin(room, axis=1)
+            along = np.maximum(room[np.arange(len(w)), first], 0.0)
+            x[w] = x[w] + along[:, None] * step[walking]
+            x[w, first] = bound[np.arange(len(w)), first]
+            side[w, first] = np.where(step[walking][np.arange(len(w)), first] > 0, 1, -1)
+        settled = rows[~walking]
+        if len(settled):
+            x[settled] = target[~walking]
+            # The held bounds' multipliers: a bound the cost would rather leave is freed.
+            pull = (g[settled] - np.einsum("kij,kj->ki", H[settled], x[settled])) * side[settled]
+            leaving = (side[settled] != 0) & (pull < -1e-12)
+            done = ~leaving.any(axis=1)
+            active[settled[done]] = False
+            free_one = settled[~done]
+            if len(free_one):
+                side[free_one, np.argmin(np.where(leaving[~done], pull[~done], np.inf), axis=1)] = 0
     return x
 
 
