@@ -7,6 +7,7 @@ from crowdface.anthropometry.populations import load_populations
 from crowdface.anthropometry.landmark_model import ASYMMETRY_LIMIT
 from crowdface.anthropometry.sampling import CrowdSampler, cached_landmark_model, demographics, largest_remainder
 from crowdface.geometry.engine import face_engine
+from crowdface.errors import CrowdfaceError
 
 MSET = load_measurement_set()
 
@@ -120,6 +121,15 @@ def test_gaussian_truncation(pops, base):
 
     assert np.abs(z_of(2.0)).max() <= 2.0 + 1e-9
     assert np.abs(z_of(3.0)).max() > 2.0
+
+
+def test_a_truncation_too_narrow_to_fit_is_refused_in_its_own_words(pops, base):
+    """At +/- 1 SD a handful of the faces the model draws keep all 74 measurements inside: too
+    few to fit their correlations, and the fit says so, naming --truncate, instead of making
+    a model of NaNs (the crowd then failed on 'landmarks must be (N, 64, 3) finite mm')."""
+    cs = sampler_for(4, 50, {"3dfn-eur": 100}, 5, "gaussian", base, pops, truncate_sd=1.0)
+    with pytest.raises(CrowdfaceError, match=r"--truncate 1: .* \d+ keep all 74 measurements within \+/- 1 SD; more than 74"):
+        cs.members()
 
 
 def test_thesis_sampler_follows_its_rules(pops, base):

@@ -40,6 +40,7 @@ from scipy.special import ndtr, ndtri
 from crowdface.anthropometry.measurements import MeasurementSet
 from crowdface.anthropometry.populations import Norm, nearest_correlation
 from crowdface.anthropometry.streams import MemberStreams
+from crowdface.errors import CrowdfaceError
 
 LANDMARK_MODEL_VERSION = "landmark-2"  # part of the disk-cache key: bump when fit() computes something else
 # Thesis 3.1.4.4: the percentage-of-asymmetry range of a region stays inside +/- 5 %.
@@ -609,6 +610,14 @@ def fit_landmark_model(structure: LandmarkStructure, mset: MeasurementSet, norms
             bound_mean, bound_sd = values.mean(axis=0), values.std(axis=0)
         model.bound_mean, model.bound_sd = bound_mean, bound_sd
         keep = model.within_bounds(values)
+        if keep.sum() <= M:
+            # Too few to estimate M measurements' correlations (the fit would divide by nothing:
+            # of the 8,192 faces of 3DFN women's fitted model, at +/- 1.25 SD none kept all 74
+            # inside, at 1.5 SD 22, at 2 SD 1,839, at 3 SD 7,631).
+            raise CrowdfaceError(f"--truncate {truncate_sd:g}: of the {FIT_SAMPLE} faces drawn to fit the model, "
+                                 f"{int(keep.sum())} keep all {M} measurements within +/- {truncate_sd:g} SD; more "
+                                 f"than {M} are needed to fit their correlations: use a larger truncation (the "
+                                 "default is 3 SD)")
         values = values[keep]
         got_mu, got_sd = values.mean(axis=0), values.std(axis=0)
         got_R = np.corrcoef(values.T)

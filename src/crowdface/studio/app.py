@@ -160,7 +160,8 @@ class Studio:
 
     def crowd_dir(self, name: str) -> Path:
         if not CROWD_NAME.fullmatch(name or ""):
-            raise CrowdfaceError(f"'{name}' is not a crowd name (letters, digits, - and _)")
+            raise CrowdfaceError(f"'{name[:80]}{'…' if len(name or '') > 80 else ''}' is not a crowd name "
+                                 "(1 to 64 letters, digits, - and _, starting with a letter or digit)")
         return self.root / name
 
     def crowd_lock(self, name: str) -> threading.Lock:

@@ -42,7 +42,7 @@ class ValuesRequest(Body):
     values: dict[str, Length]
     # Saves are limited to the plausible range (edit.PLAUSIBLE_SD of the member's norms) unless
     # the artist asks for the extreme on purpose.
-    allow_extreme: bool = False
+    allow_extreme: StrictBool = False
 
 
 class ResetRequest(Body):
@@ -72,7 +72,7 @@ class ImportRequest(Body):
     measurements_mm: Optional[dict[str, Length]] = None
     landmarks_mm: Optional[dict[str, Position]] = None
     align: bool = True  # landmarks in any frame, moved rigidly onto the population's mean face
-    allow_extreme: bool = False  # measurements beyond edit.PLAUSIBLE_SD SD are kept, not limited
+    allow_extreme: StrictBool = False  # measurements beyond edit.PLAUSIBLE_SD SD are kept, not limited
 
     @model_validator(mode="after")
     def one_kind(self) -> "ImportRequest":
@@ -108,7 +108,8 @@ FIELD_MESSAGES = {
     "format": "the format is glb, obj or usd",
     "measure": "name a measure: a face measurement id (such as n-gn) or a body measure id (such as stature)",
     "sampled": "sampled is true or false",
-    "values": "each value must be a number in mm",
+    "values": "each value must be a number: millimetres, or kilograms for weight",
+    "allow_extreme": "allow_extreme is true or false",
     "position": "the position must be three numbers in mm",
     "measurements_mm": "each measurement must be a number in mm",
     "landmarks_mm": "each landmark must be three numbers (x, y, z) in mm",

@@ -386,6 +386,15 @@ test("create a crowd, edit a member, export, restart and find the edit", { timeo
     await page.waitForFunction(() => document.querySelector("#body-picture")?.complete
       && document.querySelector("#body-picture").naturalWidth > 100, null, { timeout: 30_000 });
     await page.locator("#body-panel").screenshot({ path: join(artifacts, "studio-body.png") });
+    // A body edit is a step of the history like a face edit: Undo puts the stature back, Redo
+    // the typed one.
+    const statureWas = (Number(wanted) - 50).toFixed(1);
+    const statureShows = (v) => document.querySelector('.mrow[data-body="stature"] input[type="number"]')?.value === v
+      && document.querySelector("#status").textContent.includes("body to crowd.json");
+    await page.click("#undo");
+    await page.waitForFunction(statureShows, statureWas, { timeout: 30_000 });
+    await page.click("#redo");
+    await page.waitForFunction(statureShows, wanted, { timeout: 30_000 });
     // A stature typed, then another member opened at once: the body is saved on the member it
     // was typed on (the change waits its turn in the one chain of saves), the other shows its own.
     const bodyMember = await page.locator("#member-list li.selected").getAttribute("data-id");

@@ -22,8 +22,11 @@ const $ = <T extends HTMLElement>(sel: string): T => document.querySelector(sel)
 // The status line says what the studio is doing, and says it plainly when something failed.
 const status = (msg: string, kind: "info" | "busy" | "error" = "info") => {
   const el = $("#status");
-  el.textContent = msg;
+  const words = document.createElement("span"); // an error's red runs under its words only
+  words.textContent = msg;
+  el.replaceChildren(words);
   el.className = kind;
+  el.title = msg;
 };
 window.addEventListener("unhandledrejection", (e) => {
   status(String((e.reason as Error)?.message ?? e.reason), "error");
@@ -322,16 +325,38 @@ function keepHistory() {
 
 let crowdRandomized = true; // false: the crowd's faces sit at their populations' means
 async function openCrowd(name: string) {
-  await settle();
-  const summary = await api<CrowdSummary & { spec: { randomize_faces?: boolean } }>(`/api/crowds/${name}`);
-  currentCrowd = name;
-  crowd = summary;
-  crowdRandomized = summary.spec.randomize_faces !== false;
-  await loadTopology(name);
-  renderMemberList();
-  const last = lastOpen();
-  const first = last.crowd === name && crowd.members.some((m) => m.id === last.member) ? last.member! : crowd.members[0]?.id;
-  if (first) await openMember(first);
+  const unlock = lockPanels();
+  try {
+    await settle();
+    const summary = await api<CrowdSummary & { spec: { randomize_faces?: boolean } }>(`/api/crowds/${name}`);
+    currentCrowd = name;
+    crowd = summary;
+    crowdRandomized = summary.spec.randomize_faces !== false;
+    await loadTopology(name);
+    renderMemberList();
+    const last = lastOpen();
+    const first = last.crowd === name && crowd.members.some((m) => m.id === last.member) ? last.member! : crowd.members[0]?.id;
+    if (first) await openMember(first);
+  } finally {
+    unlock();
+  }
+}
+// While another crowd or member opens, the open member's rows take no input: a value typed
+// there would belong to a member on its way out (and with two crowds sharing member ids, to
+// the wrong crowd). A value half typed is committed first (blurring fires its change).
+let panelLocks = 0;
+function lockPanels(): () => void {
+  const panels = ["#measure-panel", "#body-panel"].map((sel) => $<HTMLElement>(sel));
+  const active = document.activeElement as HTMLElement | null;
+  if (active && panels.some((p) => p.contains(active))) active.blur();
+  panelLocks++;
+  panels.forEach((p) => { p.inert = true; });
+  let released = false;
+  return () => {
+    if (released) return;
+    released = true;
+    if (--panelLocks === 0) panels.forEach((p) => { p.inert = false; });
+  };
 }
 // The form offers a name no crowd has yet (plaza, plaza-2, …), so Generate works twice running.
 function suggestName() {
@@ -407,6 +432,14 @@ function openMember(id: string): Promise<void> {
   return done;
 }
 async function openMemberNow(id: string) {
+  const unlock = lockPanels();
+  try {
+    await showMember(id);
+  } finally {
+    unlock();
+  }
+}
+async function showMember(id: string) {
   const mine = ++openRequest;
   await settle();
   const view = await api<MemberView>(`/api/crowds/${currentCrowd}/members/${id}`);
@@ -575,31 +608,24 @@ function renderBody() {
     // In the one chain of stored changes, named by the crowd and member it was made on: a face
     // save queued before it, or another member opened meanwhile, cannot interleave with it.
     const commit = (value: number) => {
-      if (!Number.isFinite(value) || value <= 0) { status(`${r.name} must be a positive number of ${r.unit}`, "error"); return; }
+      if (!Number.isFinite(value) || value <= 0) {
+        // Refused on the spot: the row shows what is kept, as a face row does.
+        slider.value = String(r.requested);
+        number.value = r.requested.toFixed(1);
+        stats.textContent = text(r, r.requested);
+        status(`${r.name} must be a positive number of ${r.unit}; kept ${r.requested.toFixed(1)} ${r.unit}`, "error");
+        return;
+      }
       const crowd = currentCrowd, memberId = member!.id;
-      const stillOpen = () => currentCrowd === crowd && member?.id === memberId;
       status(`shaping ${memberId}'s body…`, "busy");
+      startPendingSave();
       return serial(async () => {
-        let answer: MemberView & { limited?: Record<string, string> };
-        try {
-          answer = await api(`/api/crowds/${crowd}/members/${memberId}/body`, { method: "PUT", body: JSON.stringify({ values: { [id]: value } }) });
-        } catch (err) {
-          if (stillOpen()) {
-            renderBody();
-            status(notSaved(err as Error), "error");
-          } else {
-            status(`${memberId}'s body not saved: ${(err as Error).message.replace(/ Nothing was saved\.$/, "")}`, "error");
-          }
-          return;
+        const before = currentBodyValues();
+        if (await saveBody(crowd, memberId, { [id]: value })) {
+          undoStack.push(before);
+          redoStack.length = 0;
+          refreshUndo();
         }
-        if (!stillOpen()) return;
-        member = answer;
-        renderBody();
-        const limited = Object.values(answer.limited ?? {});
-        // A body the targets cannot reach is saved as near as they get, and the status says so.
-        const missed = (answer.body?.measures ?? []).filter(missedBy).map((b) => `${b.name} reached ${b.achieved!.toFixed(1)} ${b.unit} of ${b.requested.toFixed(1)} asked`);
-        const notes = [...limited, ...missed];
-        status(notes.length ? `saved ${memberId}'s body; ${notes.join("; ")}` : `saved ${memberId}'s body to crowd.json`, missed.length ? "error" : "info");
       });
     };
     slider.addEventListener("input", () => { number.value = Number(slider.value).toFixed(1); stats.textContent = text(r, Number(slider.value)); });
@@ -608,6 +634,40 @@ function renderBody() {
   });
 }
 
+// A body step of the history keeps the body's values under "body:<id>" (body and face ids
+// are apart: stature, weight, ... against n-gn, ...), so one stack holds both in order.
+const BODY_STEP = "body:";
+function currentBodyValues(): Record<string, number> {
+  const out: Record<string, number> = {};
+  for (const b of member?.body?.measures ?? []) out[BODY_STEP + b.id] = b.requested;
+  return out;
+}
+// Body values (mm; weight kg) of one member of one crowd, saved in the chain (the caller's
+// serial()); the page follows when that member is still open. True once stored.
+async function saveBody(crowd: string, memberId: string, values: Record<string, number>): Promise<boolean> {
+  const stillOpen = () => currentCrowd === crowd && member?.id === memberId;
+  let answer: MemberView & { limited?: Record<string, string> };
+  try {
+    answer = await api(`/api/crowds/${crowd}/members/${memberId}/body`, { method: "PUT", body: JSON.stringify({ values }) });
+  } catch (err) {
+    if (stillOpen()) {
+      renderBody();
+      status(notSaved(err as Error), "error");
+    } else {
+      status(`${memberId}'s body not saved: ${(err as Error).message.replace(/ Nothing was saved\.$/, "")}`, "error");
+    }
+    return false;
+  }
+  if (!stillOpen()) return true;
+  member = answer;
+  renderBody();
+  const limited = Object.values(answer.limited ?? {});
+  // A body the targets cannot reach is saved as near as they get, and the status says so.
+  const missed = (answer.body?.measures ?? []).filter(missedBy).map((b) => `${b.name} reached ${b.achieved!.toFixed(1)} ${b.unit} of ${b.requested.toFixed(1)} asked`);
+  const notes = [...limited, ...missed];
+  status(notes.length ? `saved ${memberId}'s body; ${notes.join("; ")}` : `saved ${memberId}'s body to crowd.json`, missed.length ? "error" : "info");
+  return true;
+}
 function currentValues(): Record<string, number> {
   const out: Record<string, number> = {};
   for (const r of member!.measurements) out[r.id] = r.requested;
@@ -632,8 +692,13 @@ function serial(work: () => Promise<void>): Promise<void> {
 // Before another member or crowd opens: a save still waiting starts now, and every queued
 // change finishes, against the member it was made on.
 async function settle() {
-  if (pendingCommit) { clearTimeout(commitTimer!); pendingCommit(); }
+  startPendingSave();
   await saveChain;
+}
+// A typed value still waiting for the control to go idle is queued now, before a change made
+// after it (a reset, an undo, another member): the chain then stores them in the order made.
+function startPendingSave() {
+  if (pendingCommit) { clearTimeout(commitTimer!); pendingCommit(); }
 }
 let pendingPreview: { values: Record<string, number>; t0: number } | null = null;
 // Unsaved edits: a value typed but not yet stored, or a change still on its way to the server.
@@ -669,10 +734,14 @@ async function change(id: string, value: number, commit: boolean) {
     // The status stops saying "saved" at once: the last save's word is not this edit's.
     status(`saving ${member.id}…`, "busy");
     if (commitTimer) clearTimeout(commitTimer);
+    const target = { crowd: currentCrowd, id: member.id }; // the member it was typed on
     pendingCommit = () => {
       commitTimer = null;
       pendingCommit = null;
       void serial(async () => {
+        if (currentCrowd !== target.crowd || member?.id !== target.id) {
+          throw new Error(`${target.id} of ${target.crowd} is no longer open; the value typed there was not saved`);
+        }
         const before = currentValues();
         await save({ ...before, ...edited }, false);
         undoStack.push(before);
@@ -812,12 +881,20 @@ document.addEventListener("keydown", (e) => {
 // One step of the history: `from` gives it, `to` takes the current values; a failed save
 // puts both back as they were.
 function step(from: Record<string, number>[], to: Record<string, number>[]) {
+  startPendingSave();
   return serial(async () => {
     const values = from.pop();
     if (!values || !member) return;
-    to.push(currentValues());
+    const body = Object.keys(values).some((k) => k.startsWith(BODY_STEP));
+    to.push(body ? currentBodyValues() : currentValues());
     try {
-      await save(values);
+      if (!body) await save(values);
+      else if (!await saveBody(currentCrowd, member.id, Object.fromEntries(
+        Object.entries(values).map(([k, v]) => [k.slice(BODY_STEP.length), v])))) {
+        to.pop(); // not stored (the status says why): the step stays where it was
+        from.push(values);
+        return;
+      }
     } catch (err) {
       to.pop();
       from.push(values);
@@ -831,13 +908,17 @@ $("#undo").addEventListener("click", () => step(undoStack, redoStack));
 $("#redo").addEventListener("click", () => step(redoStack, undoStack));
 // A change the server makes to the whole member: one step of its history once it is stored.
 function changeMember(path: string, body: unknown, said: () => string) {
+  startPendingSave();
   return serial(async () => {
     if (!member) return;
     status(`saving ${member.id}…`, "busy");
     const before = currentValues();
     member = await api<MemberView>(`/api/crowds/${currentCrowd}/members/${member.id}/${path}`, { method: "POST", body: JSON.stringify(body) });
-    undoStack.push(before);
-    redoStack.length = 0;
+    // A change that changed nothing (a row reset twice) is no step of the history.
+    if (JSON.stringify(currentValues()) !== JSON.stringify(before)) {
+      undoStack.push(before);
+      redoStack.length = 0;
+    }
     await refreshMesh();
     status(said());
   });
