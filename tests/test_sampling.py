@@ -128,7 +128,7 @@ def test_a_truncation_too_narrow_to_fit_is_refused_in_its_own_words(pops, base):
     few to fit their correlations, and the fit says so, naming --truncate, instead of making
     a model of NaNs (the crowd then failed on 'landmarks must be (N, 64, 3) finite mm')."""
     cs = sampler_for(4, 50, {"3dfn-eur": 100}, 5, "gaussian", base, pops, truncate_sd=1.0)
-    with pytest.raises(CrowdfaceError, match=r"--truncate 1: .* \d+ keep all 74 measurements within \+/- 1 SD; more than 74"):
+    with pytest.raises(CrowdfaceError, match=r"truncation \(--truncate\) 1: .* \d+ keep all 74 measurements within \+/- 1 SD; more than 74"):
         cs.members()
 
 

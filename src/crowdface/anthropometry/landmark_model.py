@@ -609,15 +609,18 @@ def fit_landmark_model(structure: LandmarkStructure, mset: MeasurementSet, norms
         if iteration <= FIT_ITERATIONS // 2:
             bound_mean, bound_sd = values.mean(axis=0), values.std(axis=0)
         model.bound_mean, model.bound_sd = bound_mean, bound_sd
+        if not (np.isfinite(values).all() and (bound_sd > 0).all()):
+            raise CrowdfaceError("the landmark model's fit made faces without finite measurements (is the base "
+                                 "mesh's landmark file right?)")
         keep = model.within_bounds(values)
         if keep.sum() <= M:
             # Too few to estimate M measurements' correlations (the fit would divide by nothing:
             # of the 8,192 faces of 3DFN women's fitted model, at +/- 1.25 SD none kept all 74
             # inside, at 1.5 SD 22, at 2 SD 1,839, at 3 SD 7,631).
-            raise CrowdfaceError(f"--truncate {truncate_sd:g}: of the {FIT_SAMPLE} faces drawn to fit the model, "
-                                 f"{int(keep.sum())} keep all {M} measurements within +/- {truncate_sd:g} SD; more "
-                                 f"than {M} are needed to fit their correlations: use a larger truncation (the "
-                                 "default is 3 SD)")
+            raise CrowdfaceError(f"truncation (--truncate) {truncate_sd:g}: of the {FIT_SAMPLE} faces drawn to fit "
+                                 f"the model, {int(keep.sum())} keep all {M} measurements within +/- {truncate_sd:g} "
+                                 f"SD; more than {M} are needed to fit their correlations: use a larger truncation "
+                                 "(the default is 3 SD)")
         values = values[keep]
         got_mu, got_sd = values.mean(axis=0), values.std(axis=0)
         got_R = np.corrcoef(values.T)

@@ -391,10 +391,21 @@ test("create a crowd, edit a member, export, restart and find the edit", { timeo
     const statureWas = (Number(wanted) - 50).toFixed(1);
     const statureShows = (v) => document.querySelector('.mrow[data-body="stature"] input[type="number"]')?.value === v
       && document.querySelector("#status").textContent.includes("body to crowd.json");
+    const storedStature = (id) => savedDoc().members.find((m) => m.id === id).body_requested[0];
+    const shapedMember = await page.locator("#member-list li.selected").getAttribute("data-id");
     await page.click("#undo");
     await page.waitForFunction(statureShows, statureWas, { timeout: 30_000 });
+    assert.ok(Math.abs(storedStature(shapedMember) - Number(statureWas)) < 0.05, `undone: ${storedStature(shapedMember)}`);
     await page.click("#redo");
     await page.waitForFunction(statureShows, wanted, { timeout: 30_000 });
+    assert.ok(Math.abs(storedStature(shapedMember) - Number(wanted)) < 0.05, `redone: ${storedStature(shapedMember)}`);
+    // Reset draws the body again with the face: one step, whose Undo brings the typed stature back.
+    await page.click("#reset-member");
+    await page.waitForFunction(() => document.querySelector("#status").textContent.startsWith("reset "), null, { timeout: 60_000 });
+    assert.ok(Math.abs(storedStature(shapedMember) - Number(wanted)) > 1, "the reset redrew the stature");
+    await page.click("#undo");
+    await page.waitForFunction(statureShows, wanted, { timeout: 60_000 });
+    assert.ok(Math.abs(storedStature(shapedMember) - Number(wanted)) < 0.05, `reset undone: ${storedStature(shapedMember)}`);
     // A stature typed, then another member opened at once: the body is saved on the member it
     // was typed on (the change waits its turn in the one chain of saves), the other shows its own.
     const bodyMember = await page.locator("#member-list li.selected").getAttribute("data-id");

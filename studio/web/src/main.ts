@@ -311,7 +311,16 @@ function restoreHistory() {
   redoStack.length = 0;
   try {
     const kept = JSON.parse(localStorage.getItem(historyKey()) ?? "null");
-    if (kept && Array.isArray(kept.undo) && Array.isArray(kept.redo)) { undoStack.push(...kept.undo); redoStack.push(...kept.redo); }
+    // Only steps of ids this member has (a crowd made again under the same name, without
+    // bodies or with other measurements, would otherwise block the stack at a step it refuses).
+    const known = new Set([...(member?.measurements ?? []).map((r) => r.id),
+      ...(member?.body?.measures ?? []).map((b) => BODY_STEP + b.id)]);
+    const usable = (entry: unknown): entry is Record<string, number> => !!entry && typeof entry === "object"
+      && Object.keys(entry).length > 0 && Object.entries(entry).every(([k, v]) => known.has(k) && Number.isFinite(v));
+    if (kept && Array.isArray(kept.undo) && Array.isArray(kept.redo)) {
+      undoStack.push(...kept.undo.filter(usable));
+      redoStack.push(...kept.redo.filter(usable));
+    }
   } catch { /* a history this page cannot read is no history */ }
 }
 function keepHistory() {
@@ -345,6 +354,11 @@ async function openCrowd(name: string) {
 // there would belong to a member on its way out (and with two crowds sharing member ids, to
 // the wrong crowd). A value half typed is committed first (blurring fires its change).
 let panelLocks = 0;
+// Undo, redo, resets, re-rolls and landmark drags wait too: they act on the member shown.
+function opensNow(): boolean {
+  if (panelLocks > 0) status("wait a moment: another member is opening", "busy");
+  return panelLocks > 0;
+}
 function lockPanels(): () => void {
   const panels = ["#measure-panel", "#body-panel"].map((sel) => $<HTMLElement>(sel));
   const active = document.activeElement as HTMLElement | null;
@@ -621,7 +635,7 @@ function renderBody() {
       startPendingSave();
       return serial(async () => {
         const before = currentBodyValues();
-        if (await saveBody(crowd, memberId, { [id]: value })) {
+        if (await saveBody(crowd, memberId, { [id]: value }) && JSON.stringify(currentBodyValues()) !== JSON.stringify(before)) {
           undoStack.push(before);
           redoStack.length = 0;
           refreshUndo();
@@ -881,16 +895,20 @@ document.addEventListener("keydown", (e) => {
 // One step of the history: `from` gives it, `to` takes the current values; a failed save
 // puts both back as they were.
 function step(from: Record<string, number>[], to: Record<string, number>[]) {
+  if (opensNow()) return;
   startPendingSave();
   return serial(async () => {
     const values = from.pop();
     if (!values || !member) return;
-    const body = Object.keys(values).some((k) => k.startsWith(BODY_STEP));
-    to.push(body ? currentBodyValues() : currentValues());
+    // A step holds the face's values, the body's ("body:<id>"), or both (a reset, a re-roll).
+    const face = Object.fromEntries(Object.entries(values).filter(([k]) => !k.startsWith(BODY_STEP)));
+    const body = Object.fromEntries(Object.entries(values).filter(([k]) => k.startsWith(BODY_STEP))
+      .map(([k, v]) => [k.slice(BODY_STEP.length), v]));
+    const hasFace = Object.keys(face).length > 0, hasBody = Object.keys(body).length > 0;
+    to.push({ ...(hasFace ? currentValues() : {}), ...(hasBody ? currentBodyValues() : {}) });
     try {
-      if (!body) await save(values);
-      else if (!await saveBody(currentCrowd, member.id, Object.fromEntries(
-        Object.entries(values).map(([k, v]) => [k.slice(BODY_STEP.length), v])))) {
+      if (hasFace) await save(face);
+      if (hasBody && !await saveBody(currentCrowd, member.id, body)) {
         to.pop(); // not stored (the status says why): the step stays where it was
         from.push(values);
         return;
@@ -908,14 +926,17 @@ $("#undo").addEventListener("click", () => step(undoStack, redoStack));
 $("#redo").addEventListener("click", () => step(redoStack, undoStack));
 // A change the server makes to the whole member: one step of its history once it is stored.
 function changeMember(path: string, body: unknown, said: () => string) {
+  if (opensNow()) return;
   startPendingSave();
   return serial(async () => {
     if (!member) return;
     status(`saving ${member.id}…`, "busy");
-    const before = currentValues();
+    // A reset or a re-roll draws the body again too: the step holds both.
+    const both = () => ({ ...currentValues(), ...currentBodyValues() });
+    const before = both();
     member = await api<MemberView>(`/api/crowds/${currentCrowd}/members/${member.id}/${path}`, { method: "POST", body: JSON.stringify(body) });
     // A change that changed nothing (a row reset twice) is no step of the history.
-    if (JSON.stringify(currentValues()) !== JSON.stringify(before)) {
+    if (JSON.stringify(both()) !== JSON.stringify(before)) {
       undoStack.push(before);
       redoStack.length = 0;
     }
@@ -1068,7 +1089,7 @@ function setPointer(e: PointerEvent) {
   raycaster.setFromCamera(pointer, camera);
 }
 renderer.domElement.addEventListener("pointerdown", (e) => {
-  if (!landmarkGroup.visible) return;
+  if (!landmarkGroup.visible || panelLocks > 0) return;
   setPointer(e);
   const hit = raycaster.intersectObjects(landmarkGroup.children)[0];
   if (hit) { dragging = hit.object as THREE.Mesh; controls.enabled = false; }
