@@ -152,3 +152,19 @@ def test_member_import_from_the_command_line(tmp_path):
     assert crowd.requested[1, crowd.column("g-op")] == 201.5 and crowd.requested[1, crowd.column("eu-eu")] == 157
     assert (out / "meshes" / f"{second}.obj").read_bytes() != before[f"{second}.obj"]  # its mesh follows
     assert (out / "meshes" / f"{first}.obj").read_bytes() == before[f"{first}.obj"]
+
+
+def test_a_thesis_crowd_with_a_narrow_truncation_still_takes_an_imported_member():
+    """The thesis sampler has no truncation of its own (only its bodies take the crowd's): a
+    member imported into such a crowd is filled in by the landmark model at the default one,
+    which its fit allows, not at the crowd's 1 SD, which it refuses."""
+    from crowdface.crowd import CrowdSpec
+    from crowdface.pipeline import sample_crowd
+
+    thesis = sample_crowd(CrowdSpec(name="t", size=2, female_percent=50, mix={"3dfn-eur": 100}, seed=3,
+                                    sampler="thesis", truncate_sd=1.0))
+    norms = thesis.norms_of(0)
+    given = {"zy-zy": float(norms.mean[thesis.column("zy-zy")])}
+    made, notes = edit.import_measurements(thesis, thesis.ids[0], given)
+    assert not notes
+    assert made.requested[0, thesis.column("zy-zy")] == pytest.approx(given["zy-zy"], abs=1e-4)

@@ -156,6 +156,11 @@ def parse_mix(text: str) -> dict[str, float]:
     return mix
 
 
+# The gaussian sampler's default truncation: each factor and measurement within +/- 3 SD
+# (3DFN women's fitted model keeps 7,631 of its 8,192 faces inside on all 74 measurements).
+DEFAULT_TRUNCATE_SD = 3.0
+
+
 def valid_truncation(sd) -> bool:
     return isinstance(sd, (int, float)) and not isinstance(sd, bool) and bool(np.isfinite(sd)) and sd > 0
 
@@ -175,7 +180,7 @@ class CrowdSpec:
     mix: dict[str, float]
     seed: int
     sampler: str = "gaussian"
-    truncate_sd: float = 3.0
+    truncate_sd: float = DEFAULT_TRUNCATE_SD
     asymmetry: float = 1.0  # left/right asymmetry strength: 1 is the thesis's +/- 5 % per region, 0 none
     palette: Palette = Palette()  # the skin and iris colours members draw from (crowdface.appearance)
     nuance: float = 1.0  # the shape between landmarks (geometry.nuance): 0 none, 1 its documented default
@@ -216,7 +221,8 @@ class CrowdSpec:
     def from_json(cls, doc: dict) -> "CrowdSpec":
         return cls(name=str(doc["name"]), size=int(doc["size"]), female_percent=float(doc["female_percent"]),
                    mix={str(k): float(v) for k, v in doc["mix"].items()}, seed=int(doc["seed"]),
-                   sampler=str(doc.get("sampler", "gaussian")), truncate_sd=float(doc.get("truncate_sd", 3.0)),
+                   sampler=str(doc.get("sampler", "gaussian")),
+                   truncate_sd=float(doc.get("truncate_sd", DEFAULT_TRUNCATE_SD)),
                    asymmetry=float(doc.get("asymmetry", 1.0)), palette=Palette.from_json(doc.get("palette")),
                    nuance=float(doc.get("nuance", 1.0)),
                    ages=None if doc.get("ages") is None else tuple(int(v) for v in doc["ages"]),

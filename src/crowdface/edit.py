@@ -16,7 +16,7 @@ from crowdface.anthropometry.populations import complete_norms, load_populations
 from crowdface.anthropometry.sampling import CrowdSampler
 from crowdface.anthropometry.streams import MEASURE_STREAM, MemberStreams
 from crowdface.anthropometry.body import BODY_IDS, BODY_MEASURES, draw_bodies, tolerance
-from crowdface.crowd import STORED_DECIMALS, Crowd, NormTable, group_key, stored, stored_array
+from crowdface.crowd import DEFAULT_TRUNCATE_SD, STORED_DECIMALS, Crowd, NormTable, group_key, stored, stored_array
 from crowdface.errors import CrowdfaceError
 from crowdface.geometry.body import AGE_STAGES, CONTROLS, age_weights
 from crowdface.geometry.nuance import NUANCE_IDS, draw_nuance
@@ -193,9 +193,9 @@ def _as_drawn(crowd: Crowd, i: int, landmarks: np.ndarray, values: np.ndarray, *
                                     **changes), i)
 
 
-def _sampler(crowd: Crowd, sampler: str | None = None) -> CrowdSampler:
-    """The crowd's own sampler (or `sampler`, with the crowd's seed, truncation, asymmetry and
-    randomize_faces)."""
+def _sampler(crowd: Crowd, sampler: str | None = None, truncate_sd: float | None = None) -> CrowdSampler:
+    """The crowd's own sampler (or `sampler`, with the crowd's seed, truncation (or
+    `truncate_sd`), asymmetry and randomize_faces)."""
     pops = load_populations()
     missing = sorted(pid for pid in crowd.populations if pid not in pops)
     if missing:
@@ -210,14 +210,17 @@ def _sampler(crowd: Crowd, sampler: str | None = None) -> CrowdSampler:
     spec = crowd.spec
     sampler = sampler or spec.sampler
     return CrowdSampler(spec.size, spec.female_percent, spec.mix, spec.seed, sampler, crowd.base_values, pops,
-                        spec.truncate_sd, structure=crowd.engine.landmark_structure if sampler == "gaussian" else None,
+                        spec.truncate_sd if truncate_sd is None else truncate_sd, structure=crowd.engine.landmark_structure if sampler == "gaussian" else None,
                         asymmetry=spec.asymmetry, ages=spec.ages, randomize_faces=spec.randomize_faces)
 
 
 def _landmark_model(crowd: Crowd, i: int):
-    """Member i's population model in landmark space (also for a crowd the thesis sampler drew)."""
+    """Member i's population model in landmark space; for a crowd the thesis sampler drew (its
+    faces have no truncation: only its bodies take the crowd's), at the default one, which the
+    model's fit always allows."""
     population, sex = crowd.groups[i]
-    return _sampler(crowd, "gaussian").model(population, sex)
+    truncation = None if crowd.spec.sampler == "gaussian" else DEFAULT_TRUNCATE_SD
+    return _sampler(crowd, "gaussian", truncation).model(population, sex)
 
 
 def _drawn(crowd: Crowd, i: int, rerolls: int) -> tuple[np.ndarray, np.ndarray]:
