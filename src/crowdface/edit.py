@@ -210,7 +210,8 @@ def _sampler(crowd: Crowd, sampler: str | None = None, truncate_sd: float | None
     spec = crowd.spec
     sampler = sampler or spec.sampler
     return CrowdSampler(spec.size, spec.female_percent, spec.mix, spec.seed, sampler, crowd.base_values, pops,
-                        spec.truncate_sd if truncate_sd is None else truncate_sd, structure=crowd.engine.landmark_structure if sampler == "gaussian" else None,
+                        spec.truncate_sd if truncate_sd is None else truncate_sd,
+                        structure=crowd.engine.landmark_structure if sampler == "gaussian" else None,
                         asymmetry=spec.asymmetry, ages=spec.ages, randomize_faces=spec.randomize_faces)
 
 

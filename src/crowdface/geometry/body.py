@@ -576,14 +576,17 @@ class BodyShaper:
         # which way each control goes, then each takes the slope of that side's target.
         J = sides.mean(axis=1)  # (N, B, C), each member's own from here
 
-        def normal_equations(rows: np.ndarray, rhs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-            """The regularised normal equations (n, C, C) and (n, C) of members `rows`, each
-            asked to move its measures by `rhs` (n, B) tolerances."""
-            A = J[rows] * scale[rows, :, None]  # (n, B, C)
+        def scaled(rows: np.ndarray) -> np.ndarray:
+            """(n, B, C) members `rows`' Jacobians in tolerances."""
+            return J[rows] * scale[rows, :, None]
+
+        def normal_equations(A: np.ndarray, rhs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            """The regularised normal equations (n, C, C) and (n, C) of scaled Jacobians A, each
+            member asked to move its measures by `rhs` (n, B) tolerances."""
             return np.einsum("nbc,nbd->ncd", A, A) + prior.T @ prior, np.einsum("nbc,nb->nc", A, rhs)
 
         if len(checked):
-            normal, gradient = normal_equations(checked, (targets[checked] - reached[checked]) * scale[checked])
+            normal, gradient = normal_equations(scaled(checked), (targets[checked] - reached[checked]) * scale[checked])
             first = np.linalg.solve(normal, gradient[..., None])[..., 0]
             J[checked] = np.where(first[:, None, :] < 0, sides[checked, 0], sides[checked, 1])
 
@@ -596,8 +599,9 @@ class BodyShaper:
                     break
                 # Every member at once, to the controls themselves (the step's rhs plus J c); a
                 # member whose answer leaves the controls' range is solved again within it.
-                rhs = (targets[rows] - guess[rows]) * scale[rows] + np.einsum("nbc,nc->nb", J[rows] * scale[rows, :, None], c[rows])
-                normal, gradient = normal_equations(rows, rhs)
+                A = scaled(rows)
+                normal, gradient = normal_equations(A, (targets[rows] - guess[rows]) * scale[rows]
+                                                    + np.einsum("nbc,nc->nb", A, c[rows]))
                 c_new = np.linalg.solve(normal, gradient[..., None])[..., 0]
                 out = np.flatnonzero(((c_new < lower[rows]) | (c_new > CONTROL_LIMITS)).any(axis=1))
                 if len(out):
@@ -655,11 +659,10 @@ def bounded_minima(H: np.ndarray, g: np.ndarray, lower: np.ndarray, upper: np.nd
         rows = np.flatnonzero(active)
         if not len(rows):
             break
-        free = side[rows] == 0
-        both = free[:, :, None] & free[:, None, :]
-        M = np.where(both, H[rows], np.where(eye, 1.0, 0.0))
+        free, H_rows = side[rows] == 0, H[rows]
+        M = np.where(free[:, :, None] & free[:, None, :], H_rows, np.where(eye, 1.0, 0.0))
         held_x = np.where(free, 0.0, x[rows])
-        rhs = np.where(free, g[rows] - np.einsum("kij,kj->ki", np.where(free[:, :, None], H[rows], 0.0), held_x),
+        rhs = np.where(free, g[rows] - np.einsum("kij,kj->ki", np.where(free[:, :, None], H_rows, 0.0), held_x),
                        x[rows])
         target = np.linalg.solve(M, rhs[..., None])[..., 0]
         step = target - x[rows]

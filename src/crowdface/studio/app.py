@@ -19,6 +19,7 @@ import shutil
 import threading
 import time
 import zipfile
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field as dataclass_field
 import uuid
 from pathlib import Path
@@ -164,13 +165,18 @@ class Studio:
                                  "(1 to 64 letters, digits, - and _, starting with a letter or digit)")
         return self.root / name
 
-    def crowd_lock(self, name: str) -> threading.Lock:
-        """The lock that orders this studio's writes to crowd `name` (edits, gallery rebuilds,
-        exports): one per crowd, so a long rebuild of one crowd's gallery holds back no other
-        crowd's edits. Only for a crowd name (crowd_dir's rule)."""
-        self.crowd_dir(name)
+    @contextmanager
+    def writing(self, name: str):
+        """Held while this studio writes crowd `name` (edits, gallery rebuilds, exports): the
+        crowd's own thread lock orders this studio's requests (one per crowd, so a long rebuild
+        of one crowd's gallery holds back no other crowd's edits), its folder lock orders them
+        against other processes writing it, and load() re-reads crowd.json if one of them did.
+        Only for a crowd name (crowd_dir's rule)."""
+        folder = self.crowd_dir(name)
         with self.lock:
-            return self._crowd_locks.setdefault(name, threading.Lock())
+            lock = self._crowd_locks.setdefault(name, threading.Lock())
+        with lock, folder_lock(folder):
+            yield
 
     def crowds(self) -> list[str]:
         return sorted(p.parent.name for p in self.root.glob(f"*/{CROWD_FILE}"))
@@ -616,9 +622,7 @@ def create_app(root: Path, host: str = "127.0.0.1", token: str | None = None):
         return mesh_response(bust(crowd, (shifted - base) / DIRECTION_STEP_MM), units="mm per mm")
 
     def saved(name: str, member_id: str, change) -> dict:
-        # The crowd's thread lock orders this studio's requests; the folder lock orders them against
-        # other processes writing the same crowd, and load() re-reads crowd.json if one of them did.
-        with studio.crowd_lock(name), folder_lock(studio.crowd_dir(name)):
+        with studio.writing(name):
             crowd = change(studio.load(name))
             studio.save(name, crowd)
         return edit.member_view(crowd, member_id)
@@ -688,7 +692,7 @@ def create_app(root: Path, host: str = "127.0.0.1", token: str | None = None):
         busts, kept in the studio's own folder (the crowd's file stays as exported): the page
         asks for it in large crowds, whose full-detail busts a software renderer draws in seconds."""
         folder = studio.crowd_dir(name)
-        with studio.crowd_lock(name), folder_lock(folder):  # one rebuild at a time, never beside an edit
+        with studio.writing(name):  # one rebuild at a time, never beside an edit
             crowd = studio.load(name)
             level = crowd.exports.gallery_lod if crowd.exports else 0
             own = lod is None or lod == level
@@ -729,7 +733,7 @@ def create_app(root: Path, host: str = "127.0.0.1", token: str | None = None):
     @app.post("/api/crowds/{name}/export")
     def export(name: str, body: ExportRequest = ExportRequest()):
         """Every member in the chosen formats, with the crowd's own solver, region and base mesh."""
-        with studio.crowd_lock(name), folder_lock(studio.crowd_dir(name)):
+        with studio.writing(name):
             crowd = studio.load(name)
             # As the crowd was last exported (rig, morphs, levels), else the defaults.
             options = crowd.export_options()

@@ -635,11 +635,7 @@ function renderBody() {
       startPendingSave();
       return serial(async () => {
         const before = currentBodyValues();
-        if (await saveBody(crowd, memberId, { [id]: value }) && JSON.stringify(currentBodyValues()) !== JSON.stringify(before)) {
-          undoStack.push(before);
-          redoStack.length = 0;
-          refreshUndo();
-        }
+        if (await saveBody(crowd, memberId, { [id]: value })) recordStep(before, currentBodyValues());
       });
     };
     slider.addEventListener("input", () => { number.value = Number(slider.value).toFixed(1); stats.textContent = text(r, Number(slider.value)); });
@@ -876,6 +872,14 @@ async function refreshMesh(rebuildPanel = true) {
   $<HTMLInputElement>("#show-sampled").checked = false;
   void refreshCompare();
 }
+// A stored change as one step of the history (its values `before`), unless it changed nothing
+// (a row reset twice, a value typed again).
+function recordStep(before: Record<string, number>, now: Record<string, number>) {
+  if (JSON.stringify(now) === JSON.stringify(before)) return;
+  undoStack.push(before);
+  redoStack.length = 0;
+  refreshUndo();
+}
 // Undo and Redo are enabled only when there is something to undo or redo.
 function refreshUndo() {
   $<HTMLButtonElement>("#undo").disabled = undoStack.length === 0;
@@ -935,11 +939,7 @@ function changeMember(path: string, body: unknown, said: () => string) {
     const both = () => ({ ...currentValues(), ...currentBodyValues() });
     const before = both();
     member = await api<MemberView>(`/api/crowds/${currentCrowd}/members/${member.id}/${path}`, { method: "POST", body: JSON.stringify(body) });
-    // A change that changed nothing (a row reset twice) is no step of the history.
-    if (JSON.stringify(both()) !== JSON.stringify(before)) {
-      undoStack.push(before);
-      redoStack.length = 0;
-    }
+    recordStep(before, both());
     await refreshMesh();
     status(said());
   });
