@@ -273,8 +273,57 @@ def case_cluster(n: int) -> dict:
     return out
 
 
+BLENDER_PYTHON = ROOT / ".venv-blender" / "bin" / "python"
+
+
+def case_gallery_load(n: int, clusters: int | None) -> dict:
+    """How fast the gallery of an n-member crowd opens, one bust per member (`clusters` 0)
+    against similar members sharing an instanced bust (`clusters`, the default 1,000): the
+    parse in three.js's GLTFLoader in node (studio/web/scripts/gallery-members.mjs, its own
+    timer, textures left out as node has no image decoder) and the import in Blender
+    (tests/blender_gallery.py), each also timed whole as a process (start and file read
+    included); the file's size and what each made of it (draw calls, mesh objects)."""
+    import shutil
+
+    from crowdface.crowd import CrowdSpec
+    from crowdface.pipeline import generate_crowd
+
+    spec = CrowdSpec(name="bench", size=n, female_percent=50, mix=MIX, seed=3)
+    out: dict = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = Path(tmp) / "c"
+        generate_crowd(spec, folder, formats=[], contact_sheet=False, workers=2, gallery_clusters=clusters)
+        gallery = folder / "gallery.glb"
+        out["gallery_mb"] = round(gallery.stat().st_size / 2**20, 1)
+        node = shutil.which("node")
+        script = ROOT / "studio" / "web" / "scripts" / "gallery-members.mjs"
+        if node and (ROOT / "studio" / "web" / "node_modules" / "three").is_dir():
+            t0 = time.perf_counter()
+            done = subprocess.run([node, "--max-old-space-size=8192", str(script), str(gallery)],
+                                  capture_output=True, text=True, check=True)
+            out["threejs_process_s"] = round(time.perf_counter() - t0, 2)
+            seen = json.loads(done.stdout.strip().splitlines()[-1])
+            out.update(threejs_parse_s=round(seen["parseMs"] / 1000, 2), threejs_draw_calls=seen["drawCalls"],
+                       threejs_members=len(seen["members"]))
+        else:
+            out["threejs"] = "skipped: node or studio/web/node_modules/three missing"
+        if BLENDER_PYTHON.exists():
+            t0 = time.perf_counter()
+            done = subprocess.run([str(BLENDER_PYTHON), str(ROOT / "tests" / "blender_gallery.py"), str(gallery)],
+                                  capture_output=True, text=True, check=True)
+            out["blender_process_s"] = round(time.perf_counter() - t0, 2)
+            seen = json.loads(done.stdout.strip().splitlines()[-1])
+            out.update(blender_import_s=round(seen["import_s"], 2), blender_mesh_objects=seen["mesh_objects"],
+                       blender_mesh_data=seen["mesh_data"],
+                       blender_members=sum(len(node["members"]) for node in seen["nodes"]))
+        else:
+            out["blender"] = "skipped: .venv-blender missing (make .venv-blender/.installed)"
+    return out
+
+
 CASES = {"disk": case_disk, "scale": case_scale, "cluster": case_cluster, "sampling": case_sampling, "heads": case_heads, "faces": case_faces, "crowd": case_crowd, "peer": case_peer,
-         "characters": case_characters, "workers": case_workers, "bodies": case_bodies}
+         "characters": case_characters, "workers": case_workers, "bodies": case_bodies,
+         "gallery_load": case_gallery_load}
 
 
 def run_case(name: str, **kwargs) -> dict:

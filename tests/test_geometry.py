@@ -7,7 +7,7 @@ from scipy.spatial import Delaunay
 from crowdface.geometry.objfile import read_obj
 from crowdface.exchange.topology import build_topology
 from crowdface.geometry.engine import face_engine
-from crowdface.geometry.mesh import fan_triangulate, intrinsic_laplacian, triangle_normals
+from crowdface.geometry.mesh import bounds, fan_triangulate, intrinsic_laplacian, triangle_normals
 
 
 def flat_patch(seed=0, n=15):
@@ -21,6 +21,17 @@ def flat_patch(seed=0, n=15):
     flip = triangle_normals(P, tris)[:, 2] < 0
     tris[flip] = tris[flip][:, ::-1]
     return P, tris, inner
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64, np.int16])
+def test_bounds_are_each_columns_extremes_in_its_own_type(dtype):
+    rng = np.random.default_rng(4)
+    points = (rng.normal(0, 300, (1001, 3))).astype(dtype)[::2]  # a strided view, as a gather may give
+    lo, hi = bounds(points)
+    assert lo.dtype == hi.dtype == dtype
+    np.testing.assert_array_equal(lo, points.min(axis=0))
+    np.testing.assert_array_equal(hi, points.max(axis=0))
+    assert [tuple(v) for v in bounds(points[:1])] == [tuple(points[0])] * 2
 
 
 def test_laplacian_rows_sum_to_zero_and_it_is_symmetric():

@@ -23,6 +23,7 @@ from crowdface.atomic import atomic_file
 from crowdface.exchange.materials import eye_texture_png, material_for
 from crowdface.exchange.topology import Topology
 from crowdface.geometry.faceshapes import Shape
+from crowdface.geometry.mesh import bounds
 from crowdface.geometry.skeleton import Skeleton
 
 
@@ -76,8 +77,8 @@ class _GlbBuilder:
             acc["normalized"] = True
         if minmax:
             cast = int if np.issubdtype(array.dtype, np.integer) else float
-            acc["min"] = [cast(v) for v in array.min(axis=0)]
-            acc["max"] = [cast(v) for v in array.max(axis=0)]
+            lo, hi = bounds(array)
+            acc["min"], acc["max"] = [cast(v) for v in lo], [cast(v) for v in hi]
         self.accessors.append(acc)
         return len(self.accessors) - 1
 
@@ -216,8 +217,9 @@ def _add_targets(b: _GlbBuilder, topology: Topology, shapes: Sequence[Shape]) ->
         if len(rows) == 0:  # a sparse accessor needs one entry; a zero changes nothing
             rows = np.array([0])
         values = offsets[rows].astype(np.float32)
-        lo = values.min(axis=0) if len(rows) == count else np.minimum(values.min(axis=0), 0)
-        hi = values.max(axis=0) if len(rows) == count else np.maximum(values.max(axis=0), 0)
+        lo, hi = bounds(values)
+        if len(rows) < count:  # the vertices left out are at zero
+            lo, hi = np.minimum(lo, 0), np.maximum(hi, 0)
         accessor = {"componentType": FLOAT, "count": count, "type": "VEC3",
                     "min": [float(v) for v in lo], "max": [float(v) for v in hi],
                     "sparse": {"count": int(len(rows)),
@@ -283,7 +285,7 @@ def _quantized_attributes(builder: _GlbBuilder, topology: Topology, positions_mm
     kept = positions_mm if len(positions_mm) == len(topology.vertices) else positions_mm[topology.vertices]
     normals = topology.vertex_normals(kept)[topology.gl_source]
     pos = (kept[topology.gl_source] - np.array([0.0, ground_mm, 0.0])) / 1000.0
-    lo, hi = pos.min(axis=0), pos.max(axis=0)
+    lo, hi = bounds(pos)
     centre = (lo + hi) / 2
     scale = float((hi - lo).max() / 2) or 1.0
     q = np.round((pos - centre) / scale * 32767).astype(np.int16)

@@ -28,6 +28,7 @@ from crowdface.atomic import atomic_file
 from crowdface.exchange.materials import part_colour
 from crowdface.exchange.topology import Topology
 from crowdface.geometry.faceshapes import Shape
+from crowdface.geometry.mesh import bounds
 from crowdface.geometry.skeleton import Skeleton
 
 USD_SPACING_M = 1.0  # the crowd layer's grid: a metre apart, the arms' span of the base mesh
@@ -77,7 +78,7 @@ def _member_stage(tmp: Path, topology: Topology, positions_mm: np.ndarray, name:
     mesh.CreateOrientationAttr(UsdGeom.Tokens.rightHanded)
     mesh.CreateNormalsAttr(Vt.Vec3fArray.FromNumpy(topology.vertex_normals(kept).astype(np.float32)))
     mesh.SetNormalsInterpolation(UsdGeom.Tokens.vertex)
-    mesh.CreateExtentAttr(Vt.Vec3fArray([Gf.Vec3f(*points.min(0)), Gf.Vec3f(*points.max(0))]))
+    mesh.CreateExtentAttr(Vt.Vec3fArray([Gf.Vec3f(*corner) for corner in bounds(points)]))
     # faceVarying st needs a UV on every corner: a mesh with polygons lacking UVs gets none.
     if all(len(t) == len(f) for f, t in zip(topology.faces, topology.face_uvs)):
         st = UsdGeom.PrimvarsAPI(mesh).CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray,
