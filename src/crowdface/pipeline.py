@@ -15,6 +15,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from crowdface.anthropometry.body import BODY_IDS, body_norms, draw_bodies
 from crowdface.anthropometry.measurements import load_measurement_set
@@ -29,7 +30,7 @@ from crowdface.geometry.engine import BATCH
 from crowdface.atomic import atomic_write_bytes, atomic_write_text, folder_lock
 from crowdface.exchange.clusters import GALLERY_CLUSTERS, Clusters, cluster_members
 from crowdface.exchange.fbx import blender_python, convert_to_fbx
-from crowdface.exchange.gltf import DEFAULT_GALLERY_ENCODING, GALLERY_ENCODINGS, GalleryWriter, member_glb
+from crowdface.exchange.gltf import DEFAULT_GALLERY_ENCODING, GALLERY_ENCODINGS, GalleryWriter, bust_centre_m, member_glb
 from crowdface.exchange.materials import eye_texture_png
 from crowdface.exchange.obj import MTL_NAME, eye_texture_name, mtl_text, obj_text
 from crowdface.exchange.render import render_contact_sheet, render_lineup
@@ -223,7 +224,9 @@ class WrittenBatch:
     achieved: np.ndarray  # (B, M) mm, re-measured on the meshes (NaN when only shaping bodies)
     body_achieved: np.ndarray  # (B, body measures) mm (weight kg), re-measured on the meshes; (B, 0) without bodies
     written: list[Path]
-    busts: list[tuple[str, np.ndarray]]  # (id, bust positions float32 mm) for the gallery
+    # For the gallery, (id, bust positions float32 mm, None), or (id, None, its centre m) for a
+    # member whose bust a clustered gallery does not store (MemberWriter.stored_busts).
+    busts: list[tuple[str, np.ndarray | None, np.ndarray | None]]
     sheet: list[tuple[str, np.ndarray]]  # (label, positions) of the first CONTACT_SHEET_MEMBERS
     lineup: list[tuple[str, np.ndarray]]  # (label, positions) of the first LINEUP_MEMBERS, full bodies
     body_controls: np.ndarray  # (B, C) the target weights the bodies were shaped with; (B, 0) without bodies
@@ -248,6 +251,9 @@ class MemberWriter:
     gallery: bool
     contact_sheet: bool
     rig: str = "none"  # the skeleton's name (resolve_rig); "none" where the formats carry no rig
+    # The members whose busts the gallery stores (a clustered gallery's representatives); the
+    # others send only their bust's centre (a thousandth of the bytes). None: every member's.
+    stored_busts: frozenset[int] | None = None
 
     @classmethod
     def shaping_only(cls, crowd: Crowd) -> "MemberWriter":
@@ -357,6 +363,10 @@ class MemberWriter:
             for future in futures:
                 yield future.result()
 
+    # One BLAS thread wherever a batch runs, as in the workers (_adopt_writer): OpenBLAS 0.3.31
+    # (numpy 2.4) on an AMD EPYC rounded a 7-member batch's deformation otherwise with two
+    # threads than with one, so one process and two workers wrote different files.
+    @threadpool_limits.wrap(limits=1)
     def write(self, start: int, stop: int, files: bool = True, controls: np.ndarray | None = None) -> WrittenBatch:
         """Shape the bodies of members start..stop-1 (unless their target weights, `controls`
         or the crowd's, are known), deform and measure them and (with `files`) write their files."""
@@ -377,7 +387,9 @@ class MemberWriter:
             member = crowd.member(i)
             written += self.write_member(i, pos, files)
             if self.gallery:  # only the bust, in float32, for the gallery writer
-                busts.append((member.id, heads[k][self.bust.vertices].astype(np.float32)))
+                bust = heads[k][self.bust.vertices].astype(np.float32)
+                busts.append((member.id, bust, None) if self.stored_busts is None or i in self.stored_busts
+                             else (member.id, None, bust_centre_m(bust, crowd.engine.ground_mm)))
             if self.contact_sheet and i < CONTACT_SHEET_MEMBERS:
                 age = f"  {member.age:.0f} y" if np.isfinite(member.age) else ""
                 sheet.append((f"{member.id}  {member.sex[0].upper()}{age}  {member.population}", heads[k]))
@@ -416,6 +428,7 @@ class MemberWriter:
                 written.append(path)
         return written
 
+    @threadpool_limits.wrap(limits=1)
     def exported_positions(self, i: int) -> np.ndarray:
         """Member i's mesh (V, 3) mm deformed in its export batch, as write() makes it: numpy's
         batched products round by the batch's size, so a member deformed alone would differ
@@ -458,8 +471,6 @@ def _adopt_writer(writer: MemberWriter, parent: int) -> None:
         os._exit(1)
     # The workers share the machine's cores: one BLAS thread each (a forked numpy keeps its
     # parent's thread count). Dask's workers get theirs from its nanny (OMP_NUM_THREADS=1).
-    from threadpoolctl import threadpool_limits
-
     threadpool_limits(limits=1)
     _WORKER_WRITER = writer
 
@@ -501,6 +512,8 @@ def export_meshes(crowd: Crowd, out_dir: Path, *, formats: list[str], gallery: b
     progress(Step("rig", n, n, f"base mesh and rig ready in {time.perf_counter() - started:.2f} s"))
     mesh_dir, looks, globe = writer.mesh_dir, writer.looks, writer.globe_radius_mm
     clusters = gallery_clusters_for(crowd, looks, gallery_clusters) if gallery else None
+    if clusters is not None:
+        writer = replace(writer, stored_busts=frozenset(int(r) for r in clusters.representatives))
     written: list[Path] = []
     # The gallery is written as its busts come (its vertex data spilled to disk): memory stays
     # bounded by a batch whatever the crowd's size.
@@ -519,8 +532,8 @@ def export_meshes(crowd: Crowd, out_dir: Path, *, formats: list[str], gallery: b
         body_achieved[rows] = batch.body_achieved
         body_controls[rows] = batch.body_controls
         written += batch.written
-        for k, (name, bust) in enumerate(batch.busts):
-            gallery_writer.add(name, bust, looks[batch.start + k])
+        for k, (name, bust, centre) in enumerate(batch.busts):
+            gallery_writer.add(name, bust, looks[batch.start + k], centre)
         sheet_members += batch.sheet
         lineup_members += batch.lineup
     crowd = replace(crowd, body_controls=body_controls)

@@ -302,6 +302,14 @@ GALLERY_ENCODINGS = ("plain", "quantized")
 DEFAULT_GALLERY_ENCODING = "plain"
 
 
+def bust_centre_m(positions_mm: np.ndarray, ground_mm: float) -> np.ndarray:
+    """(3,) m: the mean of a bust's vertices (mm, over its topology's kept vertices, as every
+    level of detail keeps them), above the floor: where a clustered gallery puts the centre of
+    the bust it shows in the member's place. Export workers take it for the members whose
+    busts the gallery does not store, so only the stored busts travel to the gallery's writer."""
+    return (positions_mm.mean(axis=0) - np.array([0.0, ground_mm, 0.0])) / 1000.0
+
+
 class GalleryWriter:
     """The gallery GLB, one member at a time (`add`), then `finish`: its busts' vertex data
     goes to a temporary file as it comes, so memory stays bounded whatever the crowd's size.
@@ -335,9 +343,16 @@ class GalleryWriter:
         self.centres = np.zeros((count, 3))  # m: each bust's centre above the floor (clustered)
         self.shared: dict[int, tuple[int, list[float], float]] = {}  # cluster -> (mesh, its centre, scale)
 
-    def add(self, name: str, positions_mm: np.ndarray, look: Look) -> None:
+    def stores(self, k: int) -> bool:
+        """Whether member k's own bust goes into the file (with clusters: its representatives'
+        only); the others need only their bust's centre (`add`)."""
+        return self.clusters is None or int(self.clusters.representatives[self.clusters.of_member[k]]) == k
+
+    def add(self, name: str, positions_mm: np.ndarray | None, look: Look, centre_m: np.ndarray | None = None) -> None:
+        """The next member's bust (mm, the gallery topology's vertices), or with clusters, for a
+        member whose bust the file does not store (`stores`), its centre (`bust_centre_m`) alone."""
         if self.clusters is not None:
-            self._add_clustered(name, positions_mm, look)
+            self._add_clustered(name, positions_mm, look, centre_m)
             return
         k = len(self.meshes)
         centre, scale = self._add_mesh(name, positions_mm, look)
@@ -362,13 +377,14 @@ class GalleryWriter:
                                                           for part, indices in self.part_indices]})
         return centre, scale
 
-    def _add_clustered(self, name: str, positions_mm: np.ndarray, look: Look) -> None:
+    def _add_clustered(self, name: str, positions_mm: np.ndarray | None, look: Look, centre_m: np.ndarray | None) -> None:
         k = len(self.names)
+        if positions_mm is None and (centre_m is None or self.stores(k)):
+            raise ValueError(f"gallery member {k} ({name}): its bust is stored, so its positions are needed")
         self.names.append(name)
-        kept = positions_mm if len(positions_mm) == len(self.topology.vertices) else positions_mm[self.topology.vertices]
-        self.centres[k] = (kept.mean(axis=0) - np.array([0.0, self.ground_mm, 0.0])) / 1000.0
+        self.centres[k] = bust_centre_m(positions_mm, self.ground_mm) if centre_m is None else centre_m
         cluster = int(self.clusters.of_member[k])
-        if self.clusters.representatives[cluster] == k:
+        if self.stores(k):
             centre, scale = self._add_mesh(f"cluster_{cluster:04d} ({name})", positions_mm, look)
             self.shared[cluster] = (len(self.meshes) - 1, centre, scale)
 
