@@ -2,6 +2,8 @@
 
 Run:  make bench          (all sizes: 10 / 1,000 / 10,000 members)
       .venv/bin/python benchmarks/run.py --sizes 10,1000
+      .venv/bin/python benchmarks/run.py --scale 1000,10000,100000   (benchmarks/scale.json)
+      .venv/bin/python benchmarks/run.py --case gallery_load --kwargs '{"n": 10000, "clusters": 0}'
 Each case runs in its own process, so its peak memory is its own. Writes
 benchmarks/results.json and prints a table. Timings are wall-clock on this machine:
 compare them only with runs on the same machine. If the optional peer's venv exists
@@ -276,9 +278,10 @@ def case_cluster(n: int) -> dict:
 BLENDER_PYTHON = ROOT / ".venv-blender" / "bin" / "python"
 
 
-def case_gallery_load(n: int, clusters: int | None) -> dict:
+def case_gallery_load(n: int, clusters: int | None, encoding: str = "plain") -> dict:
     """How fast the gallery of an n-member crowd opens, one bust per member (`clusters` 0)
-    against similar members sharing an instanced bust (`clusters`, the default 1,000): the
+    against similar members sharing an instanced bust (`clusters`, the default 1,000), its
+    vertices `encoding` (plain float32 or quantized): the
     parse in three.js's GLTFLoader in node (studio/web/scripts/gallery-members.mjs, its own
     timer, textures left out as node has no image decoder) and the import in Blender
     (tests/blender_gallery.py), each also timed whole as a process (start and file read
@@ -292,7 +295,8 @@ def case_gallery_load(n: int, clusters: int | None) -> dict:
     out: dict = {}
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp) / "c"
-        generate_crowd(spec, folder, formats=[], contact_sheet=False, workers=2, gallery_clusters=clusters)
+        generate_crowd(spec, folder, formats=[], contact_sheet=False, workers=2, gallery_clusters=clusters,
+                       gallery_encoding=encoding)
         gallery = folder / "gallery.glb"
         out["gallery_mb"] = round(gallery.stat().st_size / 2**20, 1)
         node = shutil.which("node")
@@ -340,7 +344,8 @@ def main() -> None:
     parser.add_argument("--case")
     parser.add_argument("--kwargs", default="{}")
     parser.add_argument("--scale", help="only the whole-job cases at these sizes (e.g. 1000,10000,100000), "
-                                        "into benchmarks/scale.json; per-member files up to 10,000")
+                                        "into benchmarks/scale.json; per-member files up to 10,000; then "
+                                        "the gallery's load in three.js and Blender")
     args = parser.parse_args()
     if args.case:
         result = CASES[args.case](**json.loads(args.kwargs))
@@ -395,6 +400,11 @@ def scale_main(sizes: list[int]) -> None:
                 _save_scale(rows)
     rows.append(run_case("cluster", n=min(sizes)))
     _save_scale(rows)
+    # The gallery's layout as it opens in three.js and Blender: shared instanced busts (the
+    # default past 1,000 members) against one bust per member, at the largest size with files.
+    for clusters in (None, 0):
+        rows.append(run_case("gallery_load", n=min(max(sizes), FILES_UP_TO), clusters=clusters))
+        _save_scale(rows)
 
 
 def _save_scale(rows: list[dict]) -> None:

@@ -180,6 +180,24 @@ def test_a_custom_base_mesh_is_used_by_generate_report_studio_and_edit(tmp_path,
         Crowd.load(moved)
 
 
+def test_measurements_csv_gives_three_decimals_and_leaves_what_no_mesh_measured_empty(small_crowd):
+    import csv
+    import io
+
+    _out, crowd = small_crowd
+    achieved, body = np.array(crowd.achieved), np.array(crowd.body_achieved)
+    achieved[3, 5], body[7, 0], body[7, 2] = np.nan, np.inf, -np.inf
+    text = io.StringIO()
+    replace(crowd, achieved=achieved, body_achieved=body).write_measurements_csv(text)
+    rows = list(csv.DictReader(io.StringIO(text.getvalue())))
+    assert len(rows) == len(crowd)
+    mid, (stature, chest) = crowd.measurement_ids[5], (f"{b}_achieved_mm" for b in ("stature", "chest_circumference"))
+    assert rows[3][f"{mid}_achieved_mm"] == "" and rows[7][stature] == rows[7][chest] == ""
+    assert rows[4][f"{mid}_achieved_mm"] == f"{achieved[4, 5]:.3f}"
+    assert rows[7][f"{crowd.measurement_ids[0]}_mm"] == f"{crowd.requested[7, 0]:.3f}"
+    assert rows[0]["id"] == crowd.ids[0] and rows[0]["age_years"] == f"{crowd.ages[0]:.0f}"
+
+
 def test_stored_array_rounds_every_value_as_python_round_does():
     """stored_array is vectorised (a 100,000-member crowd has 50 million values); it must give
     the very doubles that round(value, STORED_DECIMALS) gives, as every earlier crowd was
