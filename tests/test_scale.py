@@ -1,5 +1,9 @@
 """Scale: the member export spread over worker processes writes the same bytes."""
 
+import os
+import subprocess
+import sys
+
 import pytest
 
 from crowdface.crowd import CrowdSpec
@@ -45,6 +49,37 @@ def test_a_local_dask_cluster_writes_the_same_files_as_one_process(tmp_path):
               and p.name != ".crowdface.lock"} for out in (tmp_path / "one", tmp_path / "cluster")]
     assert list(files[0]) == list(files[1]) and len(files[0]) > BATCH
     assert [k for k in files[0] if files[0][k] != files[1][k]] == []
+
+
+CHURN = """
+import resource, sys
+import numpy as np
+from crowdface.pipeline import _undo_dask_malloc_trim
+
+def faults():  # minor page faults of 200 temporaries of 1 MB, as a batch's numpy makes them
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    for _ in range(200):
+        np.ones(2**17).sum()
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
+
+faults()
+pinned = faults()
+_undo_dask_malloc_trim()
+faults()
+print(pinned, faults())
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's malloc thresholds")
+def test_a_dask_workers_pinned_malloc_thresholds_are_restored_for_its_batches():
+    """Dask's nanny starts workers with MALLOC_TRIM_THRESHOLD_=65536, and every temporary over
+    128 KiB then faults in fresh pages at each use (batches ran 2.4x slower there): counted in
+    page faults, which a noisy machine does not change."""
+    env = {**os.environ, "MALLOC_TRIM_THRESHOLD_": "65536"}
+    done = subprocess.run([sys.executable, "-c", CHURN], env=env, capture_output=True, text=True, check=True)
+    pinned, restored = map(int, done.stdout.split())
+    assert pinned > 200 * 200  # each 1 MB temporary faulted in its 256 pages again
+    assert restored < pinned / 50
 
 
 def test_no_scheduler_at_the_address_is_one_clear_error(tmp_path):

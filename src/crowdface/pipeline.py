@@ -480,7 +480,38 @@ def _write_in_worker(batch: tuple[int, int]) -> WrittenBatch:
 
 
 def _write_batch(writer: MemberWriter, batch: tuple[int, int]) -> WrittenBatch:
+    """A batch on a Dask worker."""
+    _undo_dask_malloc_trim()
     return writer.write(*batch)
+
+
+# glibc's malloc thresholds for a batch's temporaries (mallopt's M_MMAP_THRESHOLD, at glibc's
+# 64-bit maximum, and M_TRIM_THRESHOLD twice that, as glibc's own dynamic rule pairs them).
+MMAP_THRESHOLD_BYTES = 32 * 2**20
+TRIM_THRESHOLD_BYTES = 64 * 2**20
+_malloc_tuned = False
+
+
+def _undo_dask_malloc_trim() -> None:
+    """Dask's nanny starts its workers with MALLOC_TRIM_THRESHOLD_=65536 (to give memory back
+    to the system), which pins glibc's mmap threshold at 128 KiB: every numpy temporary larger
+    than that (a body's 26,756 triangles' coordinates are 214 KB) is then mapped and unmapped
+    at each use, faulting in fresh pages. A batch ran 2.4x slower on a Dask worker than on a
+    local one (the skin's volume sum 1.8 against 0.28 ms); with these thresholds restored, as
+    fast. A worker's memory then stays at what a batch needs, as a local worker's does."""
+    global _malloc_tuned
+    if _malloc_tuned or "MALLOC_TRIM_THRESHOLD_" not in os.environ or not sys.platform.startswith("linux"):
+        return
+    import ctypes
+
+    M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3  # malloc.h
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        libc.mallopt(M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES)
+        libc.mallopt(M_TRIM_THRESHOLD, TRIM_THRESHOLD_BYTES)
+    except (OSError, AttributeError):  # not glibc (musl): its malloc has no such thresholds
+        pass
+    _malloc_tuned = True
 
 
 def export_meshes(crowd: Crowd, out_dir: Path, *, formats: list[str], gallery: bool = True,
