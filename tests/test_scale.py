@@ -1,6 +1,7 @@
 """Scale: the member export spread over worker processes writes the same bytes."""
 
 import os
+import platform
 import subprocess
 import sys
 
@@ -49,6 +50,24 @@ def test_a_local_dask_cluster_writes_the_same_files_as_one_process(tmp_path):
               and p.name != ".crowdface.lock"} for out in (tmp_path / "one", tmp_path / "cluster")]
     assert list(files[0]) == list(files[1]) and len(files[0]) > BATCH
     assert [k for k in files[0] if files[0][k] != files[1][k]] == []
+
+
+@pytest.mark.skipif(platform.machine() not in ("x86_64", "AMD64"), reason="OpenBLAS's x86-64 kernel names")
+def test_a_cluster_whose_workers_round_otherwise_is_refused_before_anything_is_written(tmp_path):
+    """A worker on other OpenBLAS kernels than this process (OPENBLAS_CORETYPE, as another CPU
+    would pick them) would shape some bodies otherwise: refused in words, nothing written."""
+    from distributed import LocalCluster
+
+    from crowdface.pipeline import numeric_build
+
+    other = "Nehalem" if "Nehalem" not in numeric_build() else "Prescott"
+    spec = CrowdSpec(name="k", size=3, female_percent=50, mix={"3dfn-eur": 100}, seed=6)
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None,
+                      env={"OPENBLAS_CORETYPE": other}) as cluster:
+        with pytest.raises(CrowdfaceError, match=r"1 of the cluster's 1 workers compute with other numerics .*"
+                                                 r"OPENBLAS_CORETYPE"):
+            generate_crowd(spec, tmp_path / "k", scheduler=cluster.scheduler_address, contact_sheet=False)
+    assert not (tmp_path / "k").exists()
 
 
 CHURN = """

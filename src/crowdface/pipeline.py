@@ -15,7 +15,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
-from threadpoolctl import threadpool_limits
+from threadpoolctl import threadpool_info, threadpool_limits
 
 from crowdface.anthropometry.body import BODY_IDS, body_norms, draw_bodies
 from crowdface.anthropometry.measurements import load_measurement_set
@@ -357,6 +357,7 @@ class MemberWriter:
         except (OSError, TimeoutError, ValueError) as exc:
             raise CrowdfaceError(f"--scheduler: no Dask scheduler answers at {scheduler} ({exc})") from None
         with client:
+            _check_cluster_numerics(client.run(numeric_build))
             # The writer goes to every worker once; each task then names only its batch.
             [remote] = client.scatter([self], broadcast=True)
             futures = client.map(_write_batch, [remote] * len(batches), batches, pure=False)
@@ -477,6 +478,32 @@ def _adopt_writer(writer: MemberWriter, parent: int) -> None:
 
 def _write_in_worker(batch: tuple[int, int]) -> WrittenBatch:
     return _WORKER_WRITER.write(*batch)
+
+
+def numeric_build() -> str:
+    """numpy's version and its BLAS's, with the kernels that BLAS chose for this CPU: what a
+    member's bits depend on besides the seed and the request. scipy's own BLAS is loaded
+    first, so that a fresh worker lists what a busy process does."""
+    importlib.import_module("scipy.linalg")
+
+    blas = sorted(f"{lib['internal_api']} {lib['version']} {lib.get('architecture') or ''}".strip()
+                  for lib in threadpool_info() if lib["user_api"] == "blas")
+    return f"numpy {np.__version__}, {', '.join(blas) or 'no BLAS found'}"
+
+
+def _check_cluster_numerics(workers: dict[str, str]) -> None:
+    """Refuse a cluster whose workers compute otherwise than this process: another numpy, or
+    OpenBLAS kernels for another CPU (it picks them per CPU), round the body solve's products
+    otherwise, and a member's body can then take another path (with Sandybridge kernels in
+    place of Haswell ones, 12 of 300 members' target weights differed, by up to 0.79)."""
+    here = numeric_build()
+    other = {address: build for address, build in workers.items() if build != here}
+    if other:
+        listed = "; ".join(f"{address}: {build}" for address, build in sorted(other.items())[:3])
+        raise CrowdfaceError(f"--scheduler: {len(other)} of the cluster's {len(workers)} workers compute with other "
+                             f"numerics than this process ({here}; {listed}), so their members would not be a single "
+                             "process's, bit for bit. Install the same numpy everywhere and set OPENBLAS_CORETYPE "
+                             "to one kernel every CPU runs (Haswell on x86-64 with AVX2) for the workers and here.")
 
 
 def _write_batch(writer: MemberWriter, batch: tuple[int, int]) -> WrittenBatch:
