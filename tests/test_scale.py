@@ -160,6 +160,28 @@ def test_a_killed_generation_resumes_to_the_files_of_an_uninterrupted_one(tmp_pa
     assert not list(out.glob(f"{STAGING_PREFIX}*"))
 
 
+def test_a_run_stopped_on_other_numerics_is_done_again_not_resumed(tmp_path, monkeypatch):
+    """A run stopped (Ctrl-C) after its first batch resumes on the same machine; one whose
+    numerics (numpy, BLAS, its kernels) differ from the resuming process's starts afresh, as
+    its finished batches would not be this machine's bits."""
+    import crowdface.pipeline as pipeline
+
+    def stop_after_a_batch(step):
+        if step.stage == "faces" and step.done >= BATCH:
+            raise KeyboardInterrupt
+
+    spec = CrowdSpec(name="n", size=BATCH + 2, female_percent=50, mix={"3dfn-eur": 100}, seed=2)
+    options = dict(formats=["glb"], head_only=True, rig="none", morphs=["none"], lods=1, contact_sheet=False)
+    summaries = []
+    for numerics in (pipeline.numeric_build(), "numpy 0.0, openblas 0.0 another CPU's kernels"):
+        with pytest.raises(KeyboardInterrupt):
+            generate_crowd(spec, tmp_path / "n", force=True, progress=stop_after_a_batch, **options)
+        monkeypatch.setattr(pipeline, "numeric_build", lambda numerics=numerics: numerics)
+        summaries.append(generate_crowd(spec, tmp_path / "n", force=True, resume=True, **options)[1])
+        monkeypatch.undo()
+    assert f"resumed after {BATCH} members" in summaries[0] and "resumed" not in summaries[1]
+
+
 def test_resume_without_a_killed_run_generates_from_the_start(tmp_path):
     spec = CrowdSpec(name="r", size=2, female_percent=50, mix={"3dfn-eur": 100}, seed=2)
     crowd, summary = generate_crowd(spec, tmp_path / "r", formats=["glb"], lods=1, contact_sheet=False, resume=True)

@@ -784,7 +784,9 @@ def _write_crowd_folder(crowd: Crowd, out_dir: Path, force: bool, meshes: bool, 
                         contact_sheet: bool, progress: Progress, started: float, options: dict) -> tuple[Crowd, str]:
     resume = options.pop("resume", False)
     # What the files depend on (not how many processes make them): a resumed run must match.
-    request = {"crowdface": __version__, "spec": crowd.spec.as_json(), "faces": crowd.faces_json(),
+    # The numerics too: a run killed on one machine and resumed on another CPU starts afresh.
+    request = {"crowdface": __version__, "numerics": numeric_build(), "spec": crowd.spec.as_json(),
+               "faces": crowd.faces_json(),
                "base_mesh": crowd.engine.base.fingerprint,  # the OBJ's and landmark file's contents
                "meshes": meshes, "formats": list(formats), "gallery": gallery, "contact_sheet": contact_sheet,
                **{k: v for k, v in options.items() if k not in ("workers", "scheduler")}}
