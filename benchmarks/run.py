@@ -398,7 +398,7 @@ def scale_main(sizes: list[int]) -> None:
                     row["disk_over_crowd_write"] = round(rows[0]["dd_mb_per_s"] / max(row["write_mb_per_s"], 1e-9), 1)
                 rows.append(row)
                 _save_scale(rows)
-    rows.append(run_case("cluster", n=min(sizes)))
+    rows.append(run_case("cluster", n=min(max(sizes), FILES_UP_TO)))  # enough batches to repay the workers' start
     _save_scale(rows)
     # The gallery's layout as it opens in three.js and Blender: shared instanced busts (the
     # default past 1,000 members) against one bust per member, at the largest size with files.
@@ -409,7 +409,11 @@ def scale_main(sizes: list[int]) -> None:
 
 def _save_scale(rows: list[dict]) -> None:
     """benchmarks/scale.json with the rows so far (a long run's figures survive its end), and the newest printed."""
-    out = {"machine": platform.platform(), "python": platform.python_version(), "cpus": os.cpu_count(), "results": rows}
+    from crowdface.pipeline import numeric_build
+
+    commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True, text=True)
+    out = {"machine": platform.platform(), "python": platform.python_version(), "cpus": os.cpu_count(),
+           "numerics": numeric_build(), "commit": commit.stdout.strip() or None, "results": rows}
     (ROOT / "benchmarks" / "scale.json").write_text(json.dumps(out, indent=1) + "\n")
     print(" | ".join(f"{k}={v}" for k, v in rows[-1].items()), flush=True)
 
