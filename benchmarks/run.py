@@ -278,9 +278,9 @@ def case_cluster(n: int) -> dict:
 BLENDER_PYTHON = ROOT / ".venv-blender" / "bin" / "python"
 
 
-def case_gallery_load(n: int, clusters: int | None, encoding: str = "plain") -> dict:
+def case_gallery_load(n: int, clusters: int | None = None, encoding: str = "plain") -> dict:
     """How fast the gallery of an n-member crowd opens, one bust per member (`clusters` 0)
-    against similar members sharing an instanced bust (`clusters`, the default 1,000), its
+    against similar members sharing an instanced bust (`clusters`; None: the default 1,000), its
     vertices `encoding` (plain float32 or quantized): the
     parse in three.js's GLTFLoader in node (studio/web/scripts/gallery-members.mjs, its own
     timer, textures left out as node has no image decoder) and the import in Blender

@@ -58,7 +58,7 @@ def test_a_cluster_whose_workers_round_otherwise_is_refused_before_anything_is_w
     would pick them) would shape some bodies otherwise: refused in words, nothing written."""
     from distributed import LocalCluster
 
-    from crowdface.pipeline import numeric_build
+    from crowdface.numerics import numeric_build
 
     other = "Nehalem" if "Nehalem" not in numeric_build() else "Prescott"
     spec = CrowdSpec(name="k", size=3, female_percent=50, mix={"3dfn-eur": 100}, seed=6)
@@ -73,7 +73,7 @@ def test_a_cluster_whose_workers_round_otherwise_is_refused_before_anything_is_w
 CHURN = """
 import resource, sys
 import numpy as np
-from crowdface.pipeline import _undo_dask_malloc_trim
+from crowdface.numerics import undo_dask_malloc_trim
 
 def faults():  # minor page faults of 200 temporaries of 1 MB, as a batch's numpy makes them
     before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
@@ -83,7 +83,7 @@ def faults():  # minor page faults of 200 temporaries of 1 MB, as a batch's nump
 
 faults()
 pinned = faults()
-_undo_dask_malloc_trim()
+undo_dask_malloc_trim()
 faults()
 print(pinned, faults())
 """

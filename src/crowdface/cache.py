@@ -17,6 +17,8 @@ from typing import Callable
 
 import numpy as np
 
+from crowdface.numerics import use_one_blas_thread
+
 # A version digest of a file: 16 hex digits (64 bits) name a population or measurement
 # file's content unambiguously in crowd.json while staying readable.
 VERSION_DIGITS = 16
@@ -53,6 +55,7 @@ def cached_arrays(kind: str, key: str, build: Callable[[], dict[str, np.ndarray]
                 return arrays
         except (OSError, ValueError, KeyError, EOFError):
             pass  # a damaged entry is rebuilt below
+    use_one_blas_thread()  # a cached entry outlives its process: its bits must not be its thread count's
     arrays = build()
     try:
         path.parent.mkdir(parents=True, exist_ok=True)

@@ -24,6 +24,16 @@ base_mesh_app = typer.Typer(add_completion=False, no_args_is_help=True,
 app.add_typer(base_mesh_app, name="base-mesh")
 
 
+@app.callback()
+def _one_blas_thread_throughout() -> None:
+    # Every command, the studio's server with all its threads included, computes on one BLAS
+    # thread (crowdface.numerics): a crowd's members, an edit's re-solved face, come out the
+    # same bits on a 2-core laptop and a 64-core farm node.
+    from crowdface.numerics import use_one_blas_thread
+
+    use_one_blas_thread()
+
+
 def fail(message: str) -> None:
     typer.echo(f"crowdface: error: {message}", err=True)
     raise typer.Exit(code=2)

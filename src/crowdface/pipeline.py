@@ -15,7 +15,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
-from threadpoolctl import threadpool_info, threadpool_limits
+from threadpoolctl import threadpool_limits
 
 from crowdface.anthropometry.body import BODY_IDS, body_norms, draw_bodies
 from crowdface.anthropometry.measurements import load_measurement_set
@@ -41,6 +41,7 @@ from crowdface.geometry.nuance import draw_nuance
 from crowdface.geometry.body import CONTROLS
 from crowdface.geometry.morphs import measure_morphs
 from crowdface.geometry.skeleton import RIG_NAMES, load_skeleton
+from crowdface.numerics import numeric_build, one_blas_thread, undo_dask_malloc_trim
 from crowdface.progress import Progress, Step, quiet
 
 FORMATS = ("obj", "glb", "usd", "fbx")
@@ -65,6 +66,7 @@ DEFAULT_MORPHS = ("arkit",)
 
 
 
+@one_blas_thread  # the thesis solver's landmarks came out otherwise on two BLAS threads
 def sample_crowd(spec: CrowdSpec, faces: FaceSettings = FaceSettings(),
                  base_mesh: BaseMeshRef = BaseMeshRef(), progress: Progress = quiet,
                  shape_bodies: bool = True) -> Crowd:
@@ -357,17 +359,18 @@ class MemberWriter:
         except (OSError, TimeoutError, ValueError) as exc:
             raise CrowdfaceError(f"--scheduler: no Dask scheduler answers at {scheduler} ({exc})") from None
         with client:
-            _check_cluster_numerics(client.run(numeric_build))
+            here = numeric_build()
+            _check_cluster_numerics(client.run(numeric_build), here)
             # The writer goes to every worker once; each task then names only its batch.
             [remote] = client.scatter([self], broadcast=True)
-            futures = client.map(_write_batch, [remote] * len(batches), batches, pure=False)
+            futures = client.map(_write_batch, [remote] * len(batches), batches, [here] * len(batches), pure=False)
             for future in futures:
                 yield future.result()
 
     # One BLAS thread wherever a batch runs, as in the workers (_adopt_writer): OpenBLAS 0.3.31
     # (numpy 2.4) on an AMD EPYC rounded a 7-member batch's deformation otherwise with two
     # threads than with one, so one process and two workers wrote different files.
-    @threadpool_limits.wrap(limits=1)
+    @one_blas_thread
     def write(self, start: int, stop: int, files: bool = True, controls: np.ndarray | None = None) -> WrittenBatch:
         """Shape the bodies of members start..stop-1 (unless their target weights, `controls`
         or the crowd's, are known), deform and measure them and (with `files`) write their files."""
@@ -429,7 +432,7 @@ class MemberWriter:
                 written.append(path)
         return written
 
-    @threadpool_limits.wrap(limits=1)
+    @one_blas_thread
     def exported_positions(self, i: int) -> np.ndarray:
         """Member i's mesh (V, 3) mm deformed in its export batch, as write() makes it: numpy's
         batched products round by the batch's size, so a member deformed alone would differ
@@ -480,65 +483,32 @@ def _write_in_worker(batch: tuple[int, int]) -> WrittenBatch:
     return _WORKER_WRITER.write(*batch)
 
 
-def numeric_build() -> str:
-    """numpy's version and its BLAS's, with the kernels that BLAS chose for this CPU: what a
-    member's bits depend on besides the seed and the request. scipy's own BLAS is loaded
-    first, so that a fresh worker lists what a busy process does."""
-    importlib.import_module("scipy.linalg")
-
-    blas = sorted(f"{lib['internal_api']} {lib['version']} {lib.get('architecture') or ''}".strip()
-                  for lib in threadpool_info() if lib["user_api"] == "blas")
-    return f"numpy {np.__version__}, {', '.join(blas) or 'no BLAS found'}"
-
-
-def _check_cluster_numerics(workers: dict[str, str]) -> None:
-    """Refuse a cluster whose workers compute otherwise than this process: another numpy, or
-    OpenBLAS kernels for another CPU (it picks them per CPU), round the body solve's products
-    otherwise, and a member's body can then take another path (with Sandybridge kernels in
-    place of Haswell ones, 12 of 300 members' target weights differed, by up to 0.79)."""
-    here = numeric_build()
+def _check_cluster_numerics(workers: dict[str, str], here: str) -> None:
+    """Refuse a cluster whose workers compute otherwise than this process (`here`, its
+    numeric_build): another numpy, its SIMD loops or OpenBLAS's kernels for another CPU round
+    the body solve's products otherwise, and a member's body can then take another path (with
+    Sandybridge kernels in place of Haswell ones, 12 of 300 members' target weights differed,
+    by up to 0.79)."""
+    if not workers:
+        raise CrowdfaceError("--scheduler: the cluster has no workers yet; start them, then run again")
     other = {address: build for address, build in workers.items() if build != here}
     if other:
         listed = "; ".join(f"{address}: {build}" for address, build in sorted(other.items())[:3])
         raise CrowdfaceError(f"--scheduler: {len(other)} of the cluster's {len(workers)} workers compute with other "
                              f"numerics than this process ({here}; {listed}), so their members would not be a single "
-                             "process's, bit for bit. Install the same numpy everywhere and set OPENBLAS_CORETYPE "
-                             "to one kernel every CPU runs (Haswell on x86-64 with AVX2) for the workers and here.")
+                             "process's, bit for bit. Install the same numpy everywhere, set OPENBLAS_CORETYPE to one "
+                             "kernel every CPU runs (Haswell on x86-64 with AVX2) and NPY_DISABLE_CPU_FEATURES to the "
+                             "SIMD targets some CPUs lack, for the workers and here.")
 
 
-def _write_batch(writer: MemberWriter, batch: tuple[int, int]) -> WrittenBatch:
-    """A batch on a Dask worker."""
-    _undo_dask_malloc_trim()
+def _write_batch(writer: MemberWriter, batch: tuple[int, int], numerics: str) -> WrittenBatch:
+    """A batch on a Dask worker, which must compute as the calling process does (`numerics`:
+    its numeric_build); a worker that joined after the cluster's check is checked here."""
+    undo_dask_malloc_trim()
+    _check_cluster_numerics({"this worker": numeric_build()}, numerics)
     return writer.write(*batch)
 
 
-# glibc's malloc thresholds for a batch's temporaries (mallopt's M_MMAP_THRESHOLD, at glibc's
-# 64-bit maximum, and M_TRIM_THRESHOLD twice that, as glibc's own dynamic rule pairs them).
-MMAP_THRESHOLD_BYTES = 32 * 2**20
-TRIM_THRESHOLD_BYTES = 64 * 2**20
-_malloc_tuned = False
-
-
-def _undo_dask_malloc_trim() -> None:
-    """Dask's nanny starts its workers with MALLOC_TRIM_THRESHOLD_=65536 (to give memory back
-    to the system), which pins glibc's mmap threshold at 128 KiB: every numpy temporary larger
-    than that (a body's 26,756 triangles' coordinates are 214 KB) is then mapped and unmapped
-    at each use, faulting in fresh pages. A batch ran 2.4x slower on a Dask worker than on a
-    local one (the skin's volume sum 1.8 against 0.28 ms); with these thresholds restored, as
-    fast. A worker's memory then stays at what a batch needs, as a local worker's does."""
-    global _malloc_tuned
-    if _malloc_tuned or "MALLOC_TRIM_THRESHOLD_" not in os.environ or not sys.platform.startswith("linux"):
-        return
-    import ctypes
-
-    M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3  # malloc.h
-    try:
-        libc = ctypes.CDLL("libc.so.6")
-        libc.mallopt(M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES)
-        libc.mallopt(M_TRIM_THRESHOLD, TRIM_THRESHOLD_BYTES)
-    except (OSError, AttributeError):  # not glibc (musl): its malloc has no such thresholds
-        pass
-    _malloc_tuned = True
 
 
 def export_meshes(crowd: Crowd, out_dir: Path, *, formats: list[str], gallery: bool = True,
@@ -642,6 +612,7 @@ def export_meshes(crowd: Crowd, out_dir: Path, *, formats: list[str], gallery: b
 MEMBER_FORMATS = ("glb", "obj", "usd")
 
 
+@one_blas_thread  # as the export's batches: its morph targets' solves too
 def export_member(crowd: Crowd, i: int, out_dir: Path, fmt: str, *, rig: str | None = None,
                   morphs: list[str] | None = None) -> list[Path]:
     """Member i's file in `fmt` (MEMBER_FORMATS) into out_dir/meshes, byte for byte as

@@ -41,6 +41,7 @@ from crowdface.anthropometry.measurements import MeasurementSet
 from crowdface.anthropometry.populations import Norm, nearest_correlation
 from crowdface.anthropometry.streams import MemberStreams
 from crowdface.errors import CrowdfaceError
+from crowdface.numerics import one_blas_thread
 
 LANDMARK_MODEL_VERSION = "landmark-2"  # part of the disk-cache key: bump when fit() computes something else
 # Thesis 3.1.4.4: the percentage-of-asymmetry range of a region stays inside +/- 5 %.
@@ -518,6 +519,7 @@ class LandmarkModel:
         return self.mset.measure(X)
 
 
+@one_blas_thread  # cached on disk: the same bits whatever process fits it
 def fit_landmark_model(structure: LandmarkStructure, mset: MeasurementSet, norms: dict[str, Norm],
                        correlations: dict[tuple[str, str], float], truncate_sd: float) -> tuple[LandmarkModel, dict]:
     """Fit one population and sex (see the module's docstring). Returns the model and its fit

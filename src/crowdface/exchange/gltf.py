@@ -382,6 +382,8 @@ class GalleryWriter:
         if positions_mm is None and (centre_m is None or self.stores(k)):
             raise ValueError(f"gallery member {k} ({name}): its bust is stored, so its positions are needed")
         self.names.append(name)
+        if positions_mm is not None and len(positions_mm) != len(self.topology.vertices):
+            positions_mm = positions_mm[self.topology.vertices]  # the whole base mesh's, as _add_mesh takes too
         self.centres[k] = bust_centre_m(positions_mm, self.ground_mm) if centre_m is None else centre_m
         cluster = int(self.clusters.of_member[k])
         if self.stores(k):

@@ -45,7 +45,6 @@ import numpy as np
 from scipy.sparse.csgraph import connected_components
 import scipy.sparse as sp
 from scipy.spatial import ConvexHull
-from threadpoolctl import threadpool_limits
 
 from crowdface.anthropometry.body import BODY_MEASURES, tolerance
 from crowdface.cache import bytes_digest, cached_arrays, file_digest, key_of
@@ -53,6 +52,7 @@ from crowdface.errors import CrowdfaceError
 from crowdface.geometry.basemesh import BaseMesh, anny_data_dir, default_mesh_path
 from crowdface.geometry.mesh import unique_edges
 from crowdface.geometry.objfile import read_obj
+from crowdface.numerics import one_blas_thread, use_one_blas_thread
 
 BODY_VERSION = "body-2"  # part of the cache key: bump when the targets or measures are read otherwise
 TARGETS_IN_ANNY = "mpfb2/targets"
@@ -504,8 +504,8 @@ class BodyShaper:
 
     # One BLAS thread: OpenBLAS rounds the estimate's small products differently with more
     # threads (seen on (n, 44) x (44, 3,492) at n >= 13), and a last bit can flip a member's
-    # step; the export's workers run on one thread, the sampling process on all.
-    @threadpool_limits.wrap(limits=1)
+    # step (crowdface.numerics).
+    @one_blas_thread
     def solve(self, sex: str, targets: np.ndarray, rest: np.ndarray | None = None, ages=np.nan,
               carry=None, lower: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Signed control weights (N, C) and the body measures (N, B) they reach, for body
@@ -724,9 +724,9 @@ def volume_cubic(basis: np.ndarray, tris: np.ndarray) -> np.ndarray:
     out = np.empty((r, r, r))
     # One BLAS thread: its sums then round the same in every process that builds the cubic
     # (two threads rounded them otherwise, and a crowd's workers must agree to the bit).
-    with threadpool_limits(1):
-        for j in range(r):
-            out[:, j, :] = first @ np.cross(second[j][None], third).reshape(r, -1).T / 6.0
+    use_one_blas_thread()
+    for j in range(r):
+        out[:, j, :] = first @ np.cross(second[j][None], third).reshape(r, -1).T / 6.0
     return out
 
 

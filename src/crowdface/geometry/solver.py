@@ -23,6 +23,7 @@ import numpy as np
 
 from crowdface.errors import CrowdfaceError
 from crowdface.anthropometry.measurements import AXES, MeasurementSet
+from crowdface.numerics import one_blas_thread
 
 SOLVERS = ("joint", "thesis")
 # A measurement met "exactly" weighs 1/(sd^2 MU) against the unit prior: at MU = 1e-6 a
@@ -74,6 +75,7 @@ class JointSolver:
     _cache: dict
 
     @classmethod
+    @one_blas_thread
     def build(cls, mset: MeasurementSet, base_landmarks: np.ndarray) -> "JointSolver":
         L = len(mset.landmark_ids)
         d = np.linalg.norm(base_landmarks[:, None] - base_landmarks[None], axis=-1)
