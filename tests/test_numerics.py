@@ -6,6 +6,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 from threadpoolctl import threadpool_info, threadpool_limits
 
 from crowdface.numerics import numeric_build, one_blas_thread
@@ -23,19 +24,22 @@ def test_an_entry_puts_the_process_on_one_blas_thread_and_leaves_it_there():
         return blas_threads()
 
     with threadpool_limits(limits=2):
-        assert blas_threads() == {2}
+        if blas_threads() != {2}:
+            pytest.skip("OpenBLAS caps its threads at this machine's cores: one")
         assert inside() == {1}
         assert blas_threads() == {1}
 
 
 def test_the_command_line_puts_every_command_on_one_blas_thread():
+    """numpy's and scipy's own OpenBLAS both (a limit reaches only what is loaded: scipy's is
+    imported after the command, and would show the count it started with)."""
     script = ("from typer.testing import CliRunner; from crowdface.cli import app; "
-              "from threadpoolctl import threadpool_info; import numpy; "
               "CliRunner().invoke(app, ['measurements', '--json']); "
-              "print({lib['num_threads'] for lib in threadpool_info() if lib['user_api'] == 'blas'})")
+              "import scipy.linalg; from threadpoolctl import threadpool_info; "
+              "print(sorted({lib['num_threads'] for lib in threadpool_info() if lib['user_api'] == 'blas'}))")
     env = {**os.environ, "OPENBLAS_NUM_THREADS": "2"}
     done = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, check=True)
-    assert done.stdout.split("\n")[-2] == "{1}"
+    assert done.stdout.strip().splitlines()[-1] == "[1]"
 
 
 SAMPLE = """
@@ -46,6 +50,8 @@ from crowdface.pipeline import sample_crowd
 
 spec = CrowdSpec(name="t", size=600, female_percent=50, seed=5, sampler="thesis",
                  mix={"3dfn-eur": 40, "ansur2-black": 30, "niosh2003-hispanic": 30})
+from threadpoolctl import threadpool_info
+print(max(lib["num_threads"] for lib in threadpool_info() if lib["user_api"] == "blas"))
 crowd = sample_crowd(spec, shape_bodies=False)
 print(hashlib.sha256(np.ascontiguousarray(crowd.landmarks).tobytes()).hexdigest())
 """
@@ -55,11 +61,15 @@ def test_a_thesis_crowds_faces_do_not_depend_on_the_processs_blas_threads():
     """The same request in a process of one BLAS thread and of two (a laptop and a farm node):
     the thesis solver's landmarks differed in the last bits, from what each process builds
     once on first use."""
-    digests = []
+    digests, started_on = [], []
     for threads in ("1", "2"):
         env = {**os.environ, "OPENBLAS_NUM_THREADS": threads}
         done = subprocess.run([sys.executable, "-c", SAMPLE], env=env, capture_output=True, text=True, check=True)
-        digests.append(done.stdout.split()[-1])
+        started, digest = done.stdout.split()[-2:]
+        started_on.append(int(started))
+        digests.append(digest)
+    if started_on[1] < 2:
+        pytest.skip("OpenBLAS caps its threads at this machine's cores: one")
     assert digests[0] == digests[1]
 
 

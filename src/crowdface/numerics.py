@@ -3,8 +3,9 @@ them the same wherever a crowd is made.
 
 - **BLAS threads.** OpenBLAS splits a product's sums otherwise on more threads: the thesis
   solver's landmarks and a 7-member export batch came out different on one and two threads.
-  Everything that makes members runs on one BLAS thread (`one_blas_thread`), in every
-  process, whatever its cores; the process stays on one thread afterwards.
+  What makes members runs on one BLAS thread (`one_blas_thread`: every command from its start,
+  and the library's entries: sampling, the export, the body solve, the solvers' and models'
+  builds), in every process, whatever its cores; the process stays on one thread afterwards.
 - **numpy, its BLAS, and the kernels both picked for this CPU** (`numeric_build`): OpenBLAS
   chooses its kernels per CPU (Haswell, SkylakeX, ...), numpy its SIMD loops. A cluster whose
   workers report another build is refused; a run is resumed only on its own build.
@@ -28,7 +29,9 @@ def use_one_blas_thread() -> None:
     entry saw, so one thread leaving left another thread's batch on two threads (the studio
     exports in threads), and restoring from worker threads left the count at random. Once a
     process's main thread has set the count, OpenBLAS 0.3.31 ignores another thread's setting
-    (seen here): the command line sets it in its main thread, before any other starts."""
+    (seen here): the command line sets it in its main thread, before any other starts.
+    scipy's own OpenBLAS is loaded first: a limit reaches only the libraries loaded."""
+    importlib.import_module("scipy.linalg")
     threadpool_limits(limits=1)
 
 
