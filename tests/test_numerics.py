@@ -42,6 +42,16 @@ def test_the_command_line_puts_every_command_on_one_blas_thread():
     assert done.stdout.strip().splitlines()[-1] == "[1]"
 
 
+def test_importing_crowdface_puts_its_process_on_one_blas_thread():
+    """Before any entry: what a process builds once (the engine, the body's Jacobians) is built
+    on one thread whatever is called first."""
+    script = ("import crowdface.geometry.body, scipy.linalg; from threadpoolctl import threadpool_info; "
+              "print(sorted({lib['num_threads'] for lib in threadpool_info() if lib['user_api'] == 'blas'}))")
+    env = {**os.environ, "OPENBLAS_NUM_THREADS": "2"}
+    done = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, check=True)
+    assert done.stdout.strip().splitlines()[-1] == "[1]"
+
+
 SAMPLE = """
 import hashlib, sys
 import numpy as np

@@ -3,6 +3,7 @@ them the same wherever a crowd is made.
 
 - **BLAS threads.** OpenBLAS splits a product's sums otherwise on more threads: the thesis
   solver's landmarks and a 7-member export batch came out different on one and two threads.
+  Importing crowdface puts its process on one BLAS thread.
   What makes members runs on one BLAS thread (`one_blas_thread`: every command from its start,
   and the library's entries: sampling, the export, the body solve, the solvers' and models'
   builds), in every process, whatever its cores; the process stays on one thread afterwards.
@@ -42,6 +43,14 @@ def one_blas_thread(fn):
         use_one_blas_thread()
         return fn(*args, **kwargs)
     return on_one_thread
+
+
+# From the moment crowdface is imported: what a process builds once and keeps (the engine,
+# the body targets carried through the face rig, their Jacobians) must not be built on the
+# caller's BLAS threads before its first entry limits them. A test module that shaped a body
+# before sampling anything kept Jacobians of two threads, and its crowd's files differed
+# from a Dask worker's.
+use_one_blas_thread()
 
 
 def numeric_build() -> str:
