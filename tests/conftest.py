@@ -7,6 +7,7 @@ import json
 import os
 import shutil
 import subprocess
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -60,13 +61,26 @@ def blender_json(script: str, *args) -> dict:
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
-@pytest.fixture(scope="session", autouse=True)
-def isolated_dirs(tmp_path_factory):
-    root = tmp_path_factory.mktemp("env")
+def pytest_configure(config):
+    """The suite's own cache and data folders, set before any test module is collected: a module
+    that builds the engine at import (test_ages) otherwise built it from the user's cache, and a
+    Dask worker, which starts later, from the suite's (their files then differed)."""
+    root = Path(tempfile.mkdtemp(prefix="crowdface-tests-"))
+    config._crowdface_env = root
     os.environ["CROWDFACE_CACHE"] = str(root / "cache")
     os.environ["XDG_DATA_HOME"] = str(root / "data")
     os.environ.pop("CROWDFACE_POPULATIONS", None)
-    yield root
+
+
+def pytest_unconfigure(config):
+    root = getattr(config, "_crowdface_env", None)
+    if root is not None:
+        shutil.rmtree(root, ignore_errors=True)
+
+
+@pytest.fixture(scope="session", autouse=True)
+def isolated_dirs(pytestconfig):
+    yield pytestconfig._crowdface_env
 
 
 @pytest.fixture(scope="session")
