@@ -53,15 +53,16 @@ def test_importing_crowdface_puts_its_process_on_one_blas_thread():
 
 
 SAMPLE = """
-import hashlib, sys
+import hashlib
 import numpy as np
+import scipy.linalg
+from threadpoolctl import threadpool_info
+print(max(lib["num_threads"] for lib in threadpool_info() if lib["user_api"] == "blas"))  # before crowdface
 from crowdface.crowd import CrowdSpec
 from crowdface.pipeline import sample_crowd
 
 spec = CrowdSpec(name="t", size=600, female_percent=50, seed=5, sampler="thesis",
                  mix={"3dfn-eur": 40, "ansur2-black": 30, "niosh2003-hispanic": 30})
-from threadpoolctl import threadpool_info
-print(max(lib["num_threads"] for lib in threadpool_info() if lib["user_api"] == "blas"))
 crowd = sample_crowd(spec, shape_bodies=False)
 print(hashlib.sha256(np.ascontiguousarray(crowd.landmarks).tobytes()).hexdigest())
 """
