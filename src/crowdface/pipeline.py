@@ -15,7 +15,6 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
-from threadpoolctl import threadpool_limits
 
 from crowdface.anthropometry.body import BODY_IDS, body_norms, draw_bodies
 from crowdface.anthropometry.measurements import load_measurement_set
@@ -41,7 +40,7 @@ from crowdface.geometry.nuance import draw_nuance
 from crowdface.geometry.body import CONTROLS
 from crowdface.geometry.morphs import measure_morphs
 from crowdface.geometry.skeleton import RIG_NAMES, load_skeleton
-from crowdface.numerics import numeric_build, one_blas_thread, undo_dask_malloc_trim
+from crowdface.numerics import numeric_build, one_blas_thread, undo_dask_malloc_trim, use_one_blas_thread
 from crowdface.progress import Progress, Step, quiet
 
 FORMATS = ("obj", "glb", "usd", "fbx")
@@ -475,7 +474,7 @@ def _adopt_writer(writer: MemberWriter, parent: int) -> None:
         os._exit(1)
     # The workers share the machine's cores: one BLAS thread each (a forked numpy keeps its
     # parent's thread count). Dask's workers get theirs from its nanny (OMP_NUM_THREADS=1).
-    threadpool_limits(limits=1)
+    use_one_blas_thread()
     _WORKER_WRITER = writer
 
 
@@ -507,8 +506,6 @@ def _write_batch(writer: MemberWriter, batch: tuple[int, int], numerics: str) ->
     undo_dask_malloc_trim()
     _check_cluster_numerics({"this worker": numeric_build()}, numerics)
     return writer.write(*batch)
-
-
 
 
 def export_meshes(crowd: Crowd, out_dir: Path, *, formats: list[str], gallery: bool = True,

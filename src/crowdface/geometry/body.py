@@ -52,7 +52,7 @@ from crowdface.errors import CrowdfaceError
 from crowdface.geometry.basemesh import BaseMesh, anny_data_dir, default_mesh_path
 from crowdface.geometry.mesh import unique_edges
 from crowdface.geometry.objfile import read_obj
-from crowdface.numerics import one_blas_thread, use_one_blas_thread
+from crowdface.numerics import one_blas_thread
 
 BODY_VERSION = "body-2"  # part of the cache key: bump when the targets or measures are read otherwise
 TARGETS_IN_ANNY = "mpfb2/targets"
@@ -722,9 +722,8 @@ def volume_cubic(basis: np.ndarray, tris: np.ndarray) -> np.ndarray:
     first = X[:, tris[:, 0]].reshape(r, -1)
     second, third = X[:, tris[:, 1]], X[:, tris[:, 2]]
     out = np.empty((r, r, r))
-    # One BLAS thread: its sums then round the same in every process that builds the cubic
-    # (two threads rounded them otherwise, and a crowd's workers must agree to the bit).
-    use_one_blas_thread()
+    # Built inside cached_arrays, on one BLAS thread: its sums then round the same in every
+    # process that builds the cubic (two threads rounded them otherwise).
     for j in range(r):
         out[:, j, :] = first @ np.cross(second[j][None], third).reshape(r, -1).T / 6.0
     return out
